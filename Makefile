@@ -1,0 +1,54 @@
+# Public verbs of the project. Every target bootstraps .venv on a fresh machine.
+#   make test        run the test suite
+#   make demo        the main job on the embedded synthetic dataset (no downloads)
+#   make precompute  SPEC=...  normalize -> template -> DDK trajectories
+#   make train       SPEC=...  fit the regressor on the spec's trajectory store
+#   make bench       speed/memory benchmarks, printed as ratios to a baseline measured in the same run
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# The CPU wheel of this version is on disk here; a GPU user installs their own torch into
+# .venv first and this step leaves it alone.
+TORCH_VERSION ?= 2.13.0
+SPEC ?= data_specs/specs/demo.toml
+STAMP := $(VENV)/.installed
+
+.PHONY: venv test demo precompute normalize template ddk train sample evaluate inspect bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install -q torch==$(TORCH_VERSION)
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+demo: $(STAMP)
+	$(BIN)/python -m pipeline demo $(SPEC)
+
+precompute: $(STAMP)
+	$(BIN)/ddm-pipeline precompute $(SPEC)
+
+normalize: $(STAMP)
+	$(BIN)/ddm-pipeline normalize $(SPEC)
+
+template: $(STAMP)
+	$(BIN)/ddm-pipeline template $(SPEC)
+
+ddk: $(STAMP)
+	$(BIN)/ddm-pipeline ddk $(SPEC)
+
+inspect: $(STAMP)
+	$(BIN)/ddm-pipeline inspect $(STORE)
+
+train: $(STAMP)
+	$(BIN)/ddm-train fit $(SPEC)
+
+bench: $(STAMP)
+	$(BIN)/python -m bench
+
+clean:
+	rm -rf runs report

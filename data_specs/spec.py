@@ -1,0 +1,371 @@
+"""Experiment specs: one declarative TOML file per experiment, loaded into frozen dataclasses.
+
+Every section is a frozen dataclass whose fields (names, types, defaults) *are* the schema of
+that section; `load_spec` rejects unknown fields and wrong types with a `SpecError` that names
+the file, the section and the field.  See `data_specs/README.md` for what each field means.
+
+Only numpy-free standard library code lives here so that both `pipeline` and `trainer` can
+import it cheaply.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib  # type: ignore[no-redef]
+
+TASKS = ("pointcloud", "mesh", "face")
+NORMALIZATIONS = ("unit_bbox", "unit_sphere", "none")
+SAMPLINGS = ("montecarlo", "poisson")
+TEMPLATE_KINDS = ("average", "sphere", "given", "gaussian")
+LAPLACIAN_REFERENCES = ("previous", "template")
+MODEL_SIZES = ("tiny", "small", "paper")
+CONDITIONINGS = ("none", "latent")
+PRIORS = ("normal", "flow")
+KERNELS = ("ddk", "gdk")
+
+
+class SpecError(ValueError):
+    """A spec file is malformed: the message names the file, the section and the field."""
+
+
+@dataclass(frozen=True)
+class ExperimentSection:
+    name: str = "experiment"
+    task: str = "pointcloud"
+    seed: int = 0
+    output: str = "runs/experiment"
+
+    def check(self, where: str) -> None:
+        _choice(where, "task", self.task, TASKS)
+        _nonempty(where, "name", self.name)
+        _nonempty(where, "output", self.output)
+
+
+@dataclass(frozen=True)
+class SourceSection:
+    path: str = "synthetic:blobs"
+    count: int = 0
+    split_file: str = ""
+    split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
+
+    def check(self, where: str) -> None:
+        _nonempty(where, "path", self.path)
+        _at_least(where, "count", self.count, 0)
+        if len(self.split_fractions) != 3 or any(f < 0 for f in self.split_fractions):
+            raise SpecError(f"{where}.split_fractions: expected three non-negative numbers (train, val, test), got {list(self.split_fractions)}")
+        if abs(sum(self.split_fractions) - 1.0) > 1e-6:
+            raise SpecError(f"{where}.split_fractions: must sum to 1, got {sum(self.split_fractions):g}")
+
+    @property
+    def is_synthetic(self) -> bool:
+        return self.path.startswith("synthetic:")
+
+
+@dataclass(frozen=True)
+class NormalizeSection:
+    convention: str = "unit_bbox"
+    n_points: int = 2048
+    sampling: str = "montecarlo"
+    max_faces: int = 10000
+
+    def check(self, where: str) -> None:
+        _choice(where, "convention", self.convention, NORMALIZATIONS)
+        _choice(where, "sampling", self.sampling, SAMPLINGS)
+        _at_least(where, "n_points", self.n_points, 16)
+        _at_least(where, "max_faces", self.max_faces, 4)
+
+
+@dataclass(frozen=True)
+class TemplateSection:
+    kind: str = "average"
+    n_vertices: int = 2048
+    path: str = ""
+    gaussian_std: float = 0.2
+    average_steps: int = 2000
+    average_batch: int = 8
+    average_lambda_p: float = 0.01
+    average_eta: float = 1.0
+
+    def check(self, where: str) -> None:
+        _choice(where, "kind", self.kind, TEMPLATE_KINDS)
+        _at_least(where, "n_vertices", self.n_vertices, 4)
+        if self.kind == "given" and not self.path:
+            raise SpecError(f"{where}.path: required when kind = 'given' (a mesh file, e.g. the neutral face)")
+        _positive(where, "gaussian_std", self.gaussian_std)
+        _at_least(where, "average_steps", self.average_steps, 1)
+        _at_least(where, "average_batch", self.average_batch, 1)
+
+
+@dataclass(frozen=True)
+class DDKSection:
+    steps: int = 500
+    interval: int = 50
+    eta: float = 1.0
+    lambda_c: float = 1.0
+    lambda_e: float = 0.0
+    lambda_n: float = 0.0
+    lambda_l: float = 0.0
+    lambda_p: float = 0.01
+    potential_k: int = 8
+    relaxation_steps: float = 0.0
+    noise_std_start: float = 1e-3
+    noise_std_end: float = 0.0
+    laplacian_reference: str = "previous"
+    target_points: int = 0
+    batch_size: int = 16
+
+    def check(self, where: str) -> None:
+        _at_least(where, "steps", self.steps, 1)
+        _at_least(where, "interval", self.interval, 1)
+        if self.steps % self.interval:
+            raise SpecError(f"{where}.interval: must divide steps ({self.steps}), got {self.interval}")
+        _positive(where, "eta", self.eta)
+        for name in ("lambda_c", "lambda_e", "lambda_n", "lambda_l", "lambda_p", "noise_std_start", "noise_std_end", "relaxation_steps"):
+            _at_least(where, name, getattr(self, name), 0.0)
+        _at_least(where, "potential_k", self.potential_k, 1)
+        _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
+        _at_least(where, "target_points", self.target_points, 0)
+        _at_least(where, "batch_size", self.batch_size, 1)
+
+    @property
+    def n_frames(self) -> int:
+        """K: kept frames t = 0, interval, ..., steps."""
+        return self.steps // self.interval + 1
+
+    @property
+    def tau(self) -> float:
+        """Loss normaliser in steps (see README): `relaxation_steps`, or steps / 2.5 when 0."""
+        return self.relaxation_steps if self.relaxation_steps > 0 else self.steps / 2.5
+
+
+@dataclass(frozen=True)
+class TrainSection:
+    stores: tuple[str, ...] = ()
+    kernel: str = "ddk"
+    model_size: str = "tiny"
+    conditioning: str = "none"
+    latent_dim: int = 64
+    kl_weight: float = 1e-3
+    prior: str = "normal"
+    batch_size: int = 32
+    max_steps: int = 100_000
+    lr: float = 2e-4
+    weight_decay: float = 1e-6
+    beta: float = 0.05
+    checkpoint_every: int = 1000
+    log_every: int = 10
+    shuffle_buffer: int = 256
+    workers: int = 0
+    seed: int = 0
+    output: str = ""
+
+    def check(self, where: str) -> None:
+        _choice(where, "kernel", self.kernel, KERNELS)
+        _choice(where, "model_size", self.model_size, MODEL_SIZES)
+        _choice(where, "conditioning", self.conditioning, CONDITIONINGS)
+        _choice(where, "prior", self.prior, PRIORS)
+        for name in ("latent_dim", "batch_size", "max_steps", "checkpoint_every", "log_every", "shuffle_buffer"):
+            _at_least(where, name, getattr(self, name), 1)
+        _at_least(where, "workers", self.workers, 0)
+        _positive(where, "lr", self.lr)
+        for name in ("weight_decay", "beta", "kl_weight"):
+            _at_least(where, name, getattr(self, name), 0.0)
+
+
+@dataclass(frozen=True)
+class SampleSection:
+    n: int = 16
+    steps: int = 0
+    seed: int = 0
+    beta: float = -1.0
+
+    def check(self, where: str) -> None:
+        _at_least(where, "n", self.n, 1)
+        _at_least(where, "steps", self.steps, 0)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A whole experiment. `path` is where it was loaded from (not part of the hash)."""
+
+    experiment: ExperimentSection = field(default_factory=ExperimentSection)
+    source: SourceSection = field(default_factory=SourceSection)
+    normalize: NormalizeSection = field(default_factory=NormalizeSection)
+    template: TemplateSection = field(default_factory=TemplateSection)
+    ddk: DDKSection = field(default_factory=DDKSection)
+    train: TrainSection = field(default_factory=TrainSection)
+    sample: SampleSection = field(default_factory=SampleSection)
+    path: str = field(default="", compare=False)
+
+    # ---- derived paths (all under experiment.output) --------------------------------------
+    @property
+    def output_dir(self) -> Path:
+        return Path(self.experiment.output)
+
+    @property
+    def normalized_store(self) -> Path:
+        return self.output_dir / "normalized.zarr"
+
+    @property
+    def template_store(self) -> Path:
+        return self.output_dir / "template.zarr"
+
+    @property
+    def trajectory_store(self) -> Path:
+        return self.output_dir / "trajectories.zarr"
+
+    @property
+    def train_output(self) -> Path:
+        return Path(self.train.output) if self.train.output else self.output_dir / "train"
+
+    @property
+    def train_stores(self) -> tuple[Path, ...]:
+        return tuple(Path(s) for s in self.train.stores) or (self.trajectory_store,)
+
+    # ---- serialisation --------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name == "path":
+                continue
+            out[f.name] = _jsonable(dataclasses.asdict(getattr(self, f.name)))
+        return out
+
+    def precompute_dict(self) -> dict[str, Any]:
+        """The sections that determine the trajectories (train/sample excluded)."""
+        d = self.to_dict()
+        return {k: d[k] for k in ("experiment", "source", "normalize", "template", "ddk")}
+
+    def precompute_sha256(self) -> str:
+        d = self.precompute_dict()
+        d["experiment"] = {k: v for k, v in d["experiment"].items() if k != "output"}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    def replace(self, section: str, **changes: Any) -> "Spec":
+        """A copy with some fields of one section changed (validated again)."""
+        new = dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
+        new.check()
+        return new
+
+    def check(self) -> None:
+        where = self.path or "<spec>"
+        for f in dataclasses.fields(self):
+            if f.name != "path":
+                getattr(self, f.name).check(f"{where}: [{f.name}]")
+
+
+SECTIONS: dict[str, type] = {
+    "experiment": ExperimentSection,
+    "source": SourceSection,
+    "normalize": NormalizeSection,
+    "template": TemplateSection,
+    "ddk": DDKSection,
+    "train": TrainSection,
+    "sample": SampleSection,
+}
+
+
+def load_spec(path: str | Path) -> Spec:
+    """Load and validate a TOML spec. Raises SpecError naming the file and the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"{path}: spec file not found (specs shipped with the project live in data_specs/specs/)")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: not valid TOML: {exc}") from exc
+    return spec_from_dict(raw, where=str(path))
+
+
+def spec_from_dict(raw: dict[str, Any], where: str = "<spec>") -> Spec:
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        raise SpecError(f"{where}: unknown section [{unknown[0]}]; allowed sections: {', '.join(SECTIONS)}")
+    sections = {}
+    for name, cls in SECTIONS.items():
+        table = raw.get(name, {})
+        if not isinstance(table, dict):
+            raise SpecError(f"{where}: [{name}] must be a table")
+        sections[name] = _build_section(cls, table, f"{where}: [{name}]")
+    spec = Spec(**sections, path=where)
+    spec.check()
+    return spec
+
+
+def _build_section(cls: type, table: dict[str, Any], where: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for key, value in table.items():
+        if key not in fields:
+            close = [n for n in fields if n.startswith(key[:3])]
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise SpecError(f"{where}.{key}: unknown field{hint}; allowed: {', '.join(fields)}")
+        kwargs[key] = _coerce(hints[key], value, f"{where}.{key}")
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise SpecError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        args = typing.get_args(hint)
+        item = args[0]
+        return tuple(_coerce(item, v, where) for v in value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise SpecError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SpecError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise SpecError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise SpecError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise SpecError(f"{where}: unsupported field type {hint}")  # pragma: no cover
+
+
+def _jsonable(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_jsonable(v) for v in d]
+    return d
+
+
+def _choice(where: str, name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise SpecError(f"{where}.{name}: {value!r} is not one of {', '.join(map(repr, allowed))}")
+
+
+def _nonempty(where: str, name: str, value: str) -> None:
+    if not value:
+        raise SpecError(f"{where}.{name}: must not be empty")
+
+
+def _at_least(where: str, name: str, value: float, low: float) -> None:
+    if value < low:
+        raise SpecError(f"{where}.{name}: must be >= {low}, got {value}")
+
+
+def _positive(where: str, name: str, value: float) -> None:
+    if not value > 0:
+        raise SpecError(f"{where}.{name}: must be > 0, got {value}")

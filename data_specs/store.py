@@ -1,0 +1,259 @@
+"""The trajectory store: the only interface between `pipeline` (writer) and `trainer` (reader).
+
+A Zarr v3 group, `trajectories.zarr`.  Everything a reader needs is written down here; a
+reader may re-implement this with zarr alone.
+
+Frame convention: frame k holds diffusion time t = k * interval.  t = 0 is the *data end*
+(the template deformed onto the shape), t = T = steps is the *template end*, so
+``frames[s, K-1]`` equals the template for every shape.  A training pair is
+(x_t, x_{t-1}) = (frames[s, k], frames[s, k-1]) for k = 1..K-1.
+
+Root attributes (all required):
+
+===================  ============================================================
+schema               "ddm.trajectories"
+schema_version       SCHEMA_VERSION (a reader refuses any other)
+task                 "pointcloud" | "mesh" | "face"
+n_shapes, n_frames,  S, K, V (checked against the arrays), M target points
+n_vertices,
+n_target_points
+steps, interval      T and the frame spacing i, with K = T / i + 1
+frame_times          [0, i, 2i, ..., T]
+normalization        convention used by the pipeline (e.g. "unit_bbox")
+spec                 the full resolved experiment spec (dict)
+spec_sha256          hash of the precompute sections of the spec
+pipeline_version     version string of the writer
+===================  ============================================================
+
+Arrays:
+
+====================  =========  ============  =====================================
+name                  dtype      shape         chunks
+====================  =========  ============  =====================================
+frames                float32    (S, K, V, 3)  (1, Kc, V, 3), Kc = frames_chunk(K, V)
+template_vertices     float32    (V, 3)        whole
+template_faces        int32      (F, 3)        whole (F = 0 for point clouds)
+target_points         float32    (S, M, 3)     (1, M, 3)
+target_normals        float32    (S, M, 3)     (1, M, 3)
+shape_id              str        (S,)          whole
+source_path           str        (S,)          whole
+source_sha256         str        (S,)          whole
+split                 uint8      (S,)          whole; 0 train, 1 val, 2 test
+final_chamfer         float32    (S,)          (1,)  CD(frame t=0, target), mean-reduced
+complete              bool       (S,)          (1,)  written last, per shape
+====================  =========  ============  =====================================
+
+`final_chamfer` and `complete` are chunked one shape per chunk so that parallel writers
+(`--shard I/N`) never share a chunk.  A shape counts only once `complete[s]` is true; the
+writer sets it after its frames are on disk, so a killed run never leaves a half shape counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+SCHEMA = "ddm.trajectories"
+SCHEMA_VERSION = 1
+SPLITS = {"train": 0, "val": 1, "test": 2}
+FRAME_CHUNK_BYTES = 4 * 1024 * 1024
+
+REQUIRED_ATTRS = (
+    "schema", "schema_version", "task", "n_shapes", "n_frames", "n_vertices", "n_target_points",
+    "steps", "interval", "frame_times", "normalization", "spec", "spec_sha256", "pipeline_version",
+)
+ARRAYS: dict[str, tuple[str, str]] = {
+    # name: (dtype kind, shape in the letters above)
+    "frames": ("float32", "S,K,V,3"),
+    "template_vertices": ("float32", "V,3"),
+    "template_faces": ("int32", "F,3"),
+    "target_points": ("float32", "S,M,3"),
+    "target_normals": ("float32", "S,M,3"),
+    "shape_id": ("str", "S"),
+    "source_path": ("str", "S"),
+    "source_sha256": ("str", "S"),
+    "split": ("uint8", "S"),
+    "final_chamfer": ("float32", "S"),
+    "complete": ("bool", "S"),
+}
+
+
+class StoreError(ValueError):
+    """A trajectory store is missing, malformed or from another schema version."""
+
+
+def frames_chunk(n_frames: int, n_vertices: int) -> int:
+    """Frames per chunk along K: all of them unless one shape's frames exceed ~4 MiB."""
+    per_frame = n_vertices * 3 * 4
+    return int(max(1, min(n_frames, FRAME_CHUNK_BYTES // per_frame)))
+
+
+def frame_times(steps: int, interval: int) -> np.ndarray:
+    """(K,) int64 diffusion times of the kept frames, t = 0 (data) ... steps (template)."""
+    return np.arange(0, steps + 1, interval, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class StoreInfo:
+    """What a reader needs to know about a validated store."""
+
+    path: str
+    task: str
+    n_shapes: int
+    n_frames: int
+    n_vertices: int
+    n_target_points: int
+    steps: int
+    interval: int
+    frame_times: np.ndarray
+    spec_sha256: str
+    spec: dict[str, Any]
+    complete: np.ndarray  # (S,) bool
+    split: np.ndarray  # (S,) uint8
+
+    @property
+    def n_complete(self) -> int:
+        return int(self.complete.sum())
+
+
+def open_store(path: str | Path, mode: str = "r") -> zarr.Group:
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"{path}: no trajectory store here (run `ddm-pipeline ddk SPEC` to write one)")
+    try:
+        group = zarr.open_group(str(path), mode=mode)
+    except Exception as exc:  # zarr raises several types for a non-store folder
+        raise StoreError(f"{path}: not a Zarr v3 group ({exc}); was it written by `ddm-pipeline ddk`?") from exc
+    return group
+
+
+def validate_store(path_or_group: str | Path | zarr.Group, require_complete: bool = False, check_values: bool = True) -> StoreInfo:
+    """Check a trajectory store against this schema and return its StoreInfo.
+
+    Cheap: reads attributes, array metadata, the per-shape flags and (if `check_values`)
+    the last frame of up to 4 complete shapes.  Raises StoreError naming the store and the fix.
+    """
+    group = open_store(path_or_group) if not isinstance(path_or_group, zarr.Group) else path_or_group
+    where = str(group.store) if isinstance(path_or_group, zarr.Group) else str(path_or_group)
+    attrs = dict(group.attrs)
+    if attrs.get("schema") != SCHEMA:
+        raise StoreError(f"{where}: not a DDM trajectory store (schema attribute is {attrs.get('schema')!r}, expected {SCHEMA!r})")
+    version = attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise StoreError(
+            f"{where}: written with trajectory schema version {version}, this code reads version {SCHEMA_VERSION}; "
+            f"rewrite it with this version's `ddm-pipeline ddk SPEC --force` (or use the release that wrote it)"
+        )
+    missing = [a for a in REQUIRED_ATTRS if a not in attrs]
+    if missing:
+        raise StoreError(f"{where}: missing root attributes {missing}; the store is damaged, rewrite it with `ddm-pipeline ddk SPEC --force`")
+    dims = {
+        "S": attrs["n_shapes"], "K": attrs["n_frames"], "V": attrs["n_vertices"],
+        "M": attrs["n_target_points"], "3": 3,
+    }
+    members = set(group.array_keys())
+    for name, (dtype, shape_letters) in ARRAYS.items():
+        if name not in members:
+            raise StoreError(f"{where}: array {name!r} is missing; the store is damaged, rewrite it with `ddm-pipeline ddk SPEC --force`")
+        arr = group[name]
+        letters = shape_letters.split(",")
+        for axis, letter in enumerate(letters):
+            if letter == "F":
+                continue
+            if axis >= arr.ndim or arr.shape[axis] != dims[letter]:
+                raise StoreError(f"{where}: array {name!r} has shape {arr.shape}, expected ({shape_letters}) with {dims}")
+        if arr.ndim != len(letters):
+            raise StoreError(f"{where}: array {name!r} has {arr.ndim} dims, expected ({shape_letters})")
+        if dtype != "str" and np.dtype(arr.dtype) != np.dtype(dtype):
+            raise StoreError(f"{where}: array {name!r} has dtype {arr.dtype}, expected {dtype}")
+    times = np.asarray(attrs["frame_times"], dtype=np.int64)
+    expect = frame_times(attrs["steps"], attrs["interval"])
+    if times.shape != expect.shape or not np.array_equal(times, expect):
+        raise StoreError(f"{where}: frame_times {times.tolist()} are not equispaced 0..{attrs['steps']} by {attrs['interval']}")
+    complete = np.asarray(group["complete"][:], dtype=bool)
+    split = np.asarray(group["split"][:], dtype=np.uint8)
+    if split.size and split.max(initial=0) > 2:
+        raise StoreError(f"{where}: split values must be 0/1/2 (train/val/test)")
+    if require_complete and not complete.all():
+        todo = int((~complete).sum())
+        raise StoreError(f"{where}: {todo} of {complete.size} shapes are not complete; finish them with `ddm-pipeline ddk SPEC --resume`")
+    if check_values and complete.any():
+        template = np.asarray(group["template_vertices"][:])
+        for s in np.flatnonzero(complete)[:4]:
+            last = np.asarray(group["frames"][s, -1])
+            if not np.isfinite(last).all():
+                raise StoreError(f"{where}: shape {s} has non-finite frames")
+            if not np.array_equal(last, template):
+                raise StoreError(f"{where}: shape {s}: frame t=T differs from the template (frame order reversed?)")
+    return StoreInfo(
+        path=where, task=attrs["task"], n_shapes=int(attrs["n_shapes"]), n_frames=int(attrs["n_frames"]),
+        n_vertices=int(attrs["n_vertices"]), n_target_points=int(attrs["n_target_points"]),
+        steps=int(attrs["steps"]), interval=int(attrs["interval"]), frame_times=times,
+        spec_sha256=str(attrs["spec_sha256"]), spec=dict(attrs["spec"]), complete=complete, split=split,
+    )
+
+
+def create_store(
+    path: str | Path,
+    *,
+    task: str,
+    template_vertices: np.ndarray,
+    template_faces: np.ndarray,
+    target_points: np.ndarray,
+    target_normals: np.ndarray,
+    shape_id: list[str],
+    source_path: list[str],
+    source_sha256: list[str],
+    split: np.ndarray,
+    steps: int,
+    interval: int,
+    normalization: str,
+    spec: dict[str, Any],
+    spec_sha256: str,
+    pipeline_version: str,
+) -> zarr.Group:
+    """Create an empty (no shape complete) trajectory store at `path` (which must not exist).
+
+    Shared by the pipeline writer and by `mock_trajectory_store`, so both produce the schema.
+    """
+    S, M = target_points.shape[:2]
+    V = template_vertices.shape[0]
+    K = steps // interval + 1
+    group = zarr.open_group(str(path), mode="w-")
+    group.create_array("frames", shape=(S, K, V, 3), chunks=(1, frames_chunk(K, V), V, 3), dtype="float32", fill_value=np.nan,
+                       dimension_names=("shape", "frame", "vertex", "xyz"))
+    group.create_array("template_vertices", data=np.asarray(template_vertices, np.float32))
+    faces = np.asarray(template_faces, np.int32).reshape(-1, 3)
+    group.create_array("template_faces", shape=faces.shape, dtype="int32", chunks=(max(1, faces.shape[0]), 3))
+    if faces.size:
+        group["template_faces"][:] = faces
+    for name, data in (("target_points", target_points), ("target_normals", target_normals)):
+        arr = group.create_array(name, shape=(S, M, 3), chunks=(1, M, 3), dtype="float32")
+        arr[:] = np.asarray(data, np.float32)
+    for name, values in (("shape_id", shape_id), ("source_path", source_path), ("source_sha256", source_sha256)):
+        arr = group.create_array(name, shape=(S,), dtype=str, chunks=(max(S, 1),))
+        arr[:] = np.asarray(values, dtype=str)
+    group.create_array("split", data=np.asarray(split, np.uint8))
+    group.create_array("final_chamfer", shape=(S,), chunks=(1,), dtype="float32", fill_value=np.nan)
+    group.create_array("complete", shape=(S,), chunks=(1,), dtype="bool", fill_value=False)
+    group.attrs.update({
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "task": task,
+        "n_shapes": int(S), "n_frames": int(K), "n_vertices": int(V), "n_target_points": int(M),
+        "steps": int(steps), "interval": int(interval), "frame_times": frame_times(steps, interval).tolist(),
+        "normalization": normalization, "spec": spec, "spec_sha256": spec_sha256, "pipeline_version": pipeline_version,
+    })
+    return group
+
+
+def write_shape(group: zarr.Group, index: int, frames: np.ndarray, final_chamfer: float) -> None:
+    """Write one shape's (K, V, 3) frames, then its chamfer, then (last) its completion flag."""
+    frames = np.asarray(frames, np.float32)
+    if not np.isfinite(frames).all():
+        raise StoreError(f"shape {index}: refusing to write non-finite frames (the deformation diverged; lower ddk.eta)")
+    group["frames"][index] = frames
+    group["final_chamfer"][index] = np.float32(final_chamfer)
+    group["complete"][index] = True
