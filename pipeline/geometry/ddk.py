@@ -1,0 +1,189 @@
+"""The Differential Deformation Kernel (paper Algorithm 1): gradient steps plus Gaussian noise.
+
+One DDK step, for a batch of B shapes sharing one template of V vertices::
+
+    x <- x - (eta / tau) * grad( lc*l_c + le*l_e + ln*l_n + ll*l_l + lp*l_p )(x)  +  N(0, sigma_j^2 I)
+
+with the terms of :mod:`pipeline.geometry.energies` as the paper writes them (sum reductions).
+
+Loss normalisation (the paper leaves it open, see data_specs/README.md): the weighted sum is
+divided by ``tau`` (in steps; ``steps / 2.5`` unless the spec sets ``relaxation_steps``).  With
+sum reductions the chamfer pull on a vertex is ``2 (p - q)``, so an un-normalised step of
+eta = 1 overshoots (p -> 2q - p) and diverges; with mean reductions it is ``2 (p - q) / V``, far
+too slow for 500 steps.  Dividing by tau makes every vertex close a fraction ``2 eta / tau`` of
+its gap per step, independent of V: the deformation converges geometrically within the spec's
+steps (gap after T steps ~ exp(-5 eta)) and stays gradual, because an interval of i steps closes
+at most ``1 - (1 - 2 eta / tau)^i`` of the remaining gap (0.39 for the paper's 500 steps / 50).
+
+The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
+separate from the training noise beta of the trainer.
+
+Iterate j = 0 is the template and j = T the deformed shape.  The kept frames are returned in the
+store's order: frame k holds diffusion time t = k * interval = T - j, so frame 0 is the data end
+and frame K-1 the template.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from . import energies as E
+from .neighbors import PointIndex, drop_self
+from .topology import MeshTopology
+
+
+@dataclass(frozen=True)
+class DDKConfig:
+    """Hyper-parameters of one DDK run (the [ddk] section of a spec)."""
+
+    steps: int = 500
+    interval: int = 50
+    eta: float = 1.0
+    lambda_c: float = 1.0
+    lambda_e: float = 0.0
+    lambda_n: float = 0.0
+    lambda_l: float = 0.0
+    lambda_p: float = 0.01
+    potential_k: int = 8
+    tau: float = 200.0
+    noise_std_start: float = 1e-3
+    noise_std_end: float = 0.0
+    laplacian_reference: str = "previous"
+    workers: int = 1
+
+    @classmethod
+    def from_section(cls, ddk, workers: int = 1) -> "DDKConfig":
+        """From a `data_specs.DDKSection`."""
+        return cls(
+            steps=ddk.steps, interval=ddk.interval, eta=ddk.eta, lambda_c=ddk.lambda_c, lambda_e=ddk.lambda_e,
+            lambda_n=ddk.lambda_n, lambda_l=ddk.lambda_l, lambda_p=ddk.lambda_p, potential_k=ddk.potential_k,
+            tau=ddk.tau, noise_std_start=ddk.noise_std_start, noise_std_end=ddk.noise_std_end,
+            laplacian_reference=ddk.laplacian_reference, workers=workers,
+        )
+
+    @property
+    def uses_mesh(self) -> bool:
+        return self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0
+
+    def noise_std(self, j: int) -> float:
+        """Standard deviation of the noise added by step j (0-based, j < steps)."""
+        frac = j / max(self.steps - 1, 1)
+        return self.noise_std_start + frac * (self.noise_std_end - self.noise_std_start)
+
+
+@dataclass
+class Targets:
+    """A batch of target shapes prepared for repeated nearest-neighbour queries."""
+
+    points: torch.Tensor  # (B, M, 3)
+    normals: torch.Tensor | None  # (B, M, 3) unit, or None
+    index: PointIndex
+
+
+@dataclass
+class KernelResult:
+    frames: torch.Tensor  # (B, K, V, 3), frame k at t = k * interval (0 = data end)
+    final_chamfer: torch.Tensor  # (B,) mean-reduced CD(frame t=0, target)
+
+
+class DeformationKernel:
+    """Deforms a template toward batches of targets. Pure tensors in and out; no I/O."""
+
+    def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None):
+        if config.uses_mesh and topology is None:
+            raise ValueError("DDK: lambda_e/lambda_n/lambda_l need a mesh template (faces); set them to 0 for point clouds")
+        if config.laplacian_reference not in ("previous", "template"):
+            raise ValueError(f"DDK: laplacian_reference must be 'previous' or 'template', got {config.laplacian_reference!r}")
+        self.config = config
+        self.template = template  # (V, 3)
+        self.topology = topology.to(template.device, template.dtype) if topology is not None else None
+        self._delta_template = (
+            E.laplacian_coordinates(template.unsqueeze(0), self.topology) if self.topology is not None else None
+        )
+
+    def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
+        points = points.to(self.template.device, self.template.dtype)
+        if normals is not None:
+            normals = normals.to(self.template.device, self.template.dtype)
+        return Targets(points, normals, PointIndex(points, self.config.workers))
+
+    def gradient(self, x: torch.Tensor, targets: Targets) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gradient of the normalised DDK loss at x (B, V, 3), and the mean-reduced chamfer (B,)."""
+        c = self.config
+        _, idx_xy = targets.index.query(x, 1)
+        idx_xy = idx_xy[..., 0].to(x.device)
+        # One KD-tree over x answers both the reverse chamfer and the potential's kNN.
+        x_index = PointIndex(x, c.workers)
+        _, idx_yx = x_index.query(targets.points, 1)
+        idx_yx = idx_yx[..., 0].to(x.device)
+        grad = c.lambda_c * E.chamfer_grad(x, targets.points, idx_xy, idx_yx)
+        if c.lambda_p > 0:
+            _, knn = x_index.query(x, c.potential_k + 1)
+            grad += c.lambda_p * E.potential_grad(x, drop_self(knn.to(x.device)))
+        topo = self.topology
+        if topo is not None:
+            if c.lambda_e > 0:
+                grad += c.lambda_e * E.edge_length_grad(x, topo)
+            if c.lambda_l > 0:
+                # With the previous state as reference the term and its gradient vanish at x itself:
+                # an explicit step sees no Laplacian force (documented in data_specs/README.md).
+                ref = self._delta_template if c.laplacian_reference == "template" else E.laplacian_coordinates(x, topo)
+                grad += c.lambda_l * E.laplacian_grad(x, topo, ref.expand_as(x))
+            if c.lambda_n > 0:
+                if targets.normals is None:
+                    raise ValueError("DDK: lambda_n > 0 needs target normals")
+                grad += c.lambda_n * E.normal_consistency_grad(x, topo, E.gather_points(targets.normals, idx_xy))
+        d2_xy = ((x - E.gather_points(targets.points, idx_xy)) ** 2).sum(-1)
+        d2_yx = ((targets.points - E.gather_points(x, idx_yx)) ** 2).sum(-1)
+        return grad / c.tau, E.chamfer_mean(d2_xy, d2_yx)
+
+    def step(self, x: torch.Tensor, targets: Targets, j: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
+        """x_{j+1} = x_j - eta * grad L(x_j) + N(0, sigma_j^2 I); one generator per shape."""
+        grad, _ = self.gradient(x, targets)
+        x = x - self.config.eta * grad
+        sigma = self.config.noise_std(j)
+        if sigma > 0:
+            x = x + sigma * _noise(x, generators)
+        return x
+
+    def run(
+        self,
+        points: torch.Tensor,
+        normals: torch.Tensor | None,
+        seeds: Sequence[int],
+        progress: Callable[[int], None] | None = None,
+    ) -> KernelResult:
+        """Deform the template toward every target of the batch and keep the equispaced frames.
+
+        Args:
+            points: (B, M, 3) target points; normals: (B, M, 3) or None.
+            seeds: one integer per shape; the noise of shape b depends only on seeds[b], so a
+                shape's trajectory does not depend on which batch it was computed in.
+            progress: called with the number of steps done after every step.
+        """
+        c = self.config
+        if len(seeds) != points.shape[0]:
+            raise ValueError(f"DDK: got {len(seeds)} seeds for {points.shape[0]} shapes")
+        targets = self.prepare(points, normals)
+        generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        x = self.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
+        kept = [x]
+        for j in range(c.steps):
+            x = self.step(x, targets, j, generators)
+            if (j + 1) % c.interval == 0:
+                kept.append(x)
+            if progress is not None:
+                progress(j + 1)
+        _, final_cd = self.gradient(x, targets)
+        frames = torch.stack(kept[::-1], dim=1)  # (B, K, V, 3), t = 0 first
+        return KernelResult(frames=frames, final_chamfer=final_cd)
+
+
+def _noise(x: torch.Tensor, generators: Sequence[torch.Generator]) -> torch.Tensor:
+    # Drawn on the CPU from per-shape generators so that results do not depend on the batch
+    # composition or the device.
+    eps = torch.stack([torch.randn(x.shape[1:], generator=g, dtype=torch.float32) for g in generators])
+    return eps.to(x.device, x.dtype)

@@ -1,0 +1,142 @@
+"""The shape regularisers of the paper's Section 2.2, exactly as written there (sum reductions).
+
+Every term comes as a pair:
+
+* ``<term>(x, ...) -> (B,)``: its value per shape, written with differentiable torch ops
+  (used by tests, the naive benchmark baseline and for logging);
+* ``<term>_grad(x, ...) -> (B, V, 3)``: its gradient in closed form, which is what the DDK uses
+  (autograd would rebuild a graph every step for what is a handful of gathers and scatters).
+
+Nearest-neighbour assignments (chamfer, normal, potential) are inputs: they are piecewise
+constant in x, computed by :mod:`pipeline.geometry.neighbors`, and carry no gradient.
+
+Letters: B shapes, V deformed vertices, M target points, E edges, k neighbours.
+Units: coordinates in the normalised frame of the data; every value is a squared length
+(chamfer, normal, laplacian, edge) or dimensionless (potential).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .topology import MeshTopology
+
+
+def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """points (B, M, 3), idx (B, N) int64 -> (B, N, 3) with out[b, n] = points[b, idx[b, n]]."""
+    return torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, points.shape[-1]))
+
+
+def _scatter_rows(values: torch.Tensor, idx: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Sum values (B, N, 3) into rows idx (B, N) of a (B, n_rows, 3) zero tensor."""
+    out = values.new_zeros((values.shape[0], n_rows, values.shape[-1]))
+    return out.scatter_add_(1, idx.unsqueeze(-1).expand_as(values), values)
+
+
+# ---- chamfer ----------------------------------------------------------------------------------
+def chamfer(x: torch.Tensor, y: torch.Tensor, idx_xy: torch.Tensor, idx_yx: torch.Tensor) -> torch.Tensor:
+    """l_c = sum_p min_q |p - q|^2 + sum_q min_p |p - q|^2, per shape.
+
+    Args:
+        x: (B, V, 3) deformed shape P; y: (B, M, 3) target points Q.
+        idx_xy: (B, V) nearest q of every p; idx_yx: (B, M) nearest p of every q.
+    Returns: (B,)
+    """
+    forward = ((x - gather_points(y, idx_xy)) ** 2).sum((-1, -2))
+    backward = ((y - gather_points(x, idx_yx)) ** 2).sum((-1, -2))
+    return forward + backward
+
+
+def chamfer_grad(x: torch.Tensor, y: torch.Tensor, idx_xy: torch.Tensor, idx_yx: torch.Tensor) -> torch.Tensor:
+    """d l_c / d x: 2 (p - q(p)) plus, for every q whose nearest point is p, 2 (p - q). (B, V, 3)."""
+    grad = 2.0 * (x - gather_points(y, idx_xy))
+    return grad + _scatter_rows(2.0 * (gather_points(x, idx_yx) - y), idx_yx, x.shape[1])
+
+
+# ---- normal consistency ------------------------------------------------------------------------
+def normal_consistency(x: torch.Tensor, topo: MeshTopology, normals: torch.Tensor) -> torch.Tensor:
+    """l_n = sum_p sum_{k in N(p)} <p - k, n_q(p)>^2 (Pixel2Mesh), per shape.
+
+    Args:
+        x: (B, V, 3); normals: (B, V, 3) the target normal at the target point nearest to each p
+            (``gather_points(target_normals, idx_xy)``), unit length.
+    Returns: (B,)
+    """
+    p, k = topo.pairs[:, 0], topo.pairs[:, 1]
+    s = ((x[:, p] - x[:, k]) * normals[:, p]).sum(-1)  # (B, 2E)
+    return (s**2).sum(-1)
+
+
+def normal_consistency_grad(x: torch.Tensor, topo: MeshTopology, normals: torch.Tensor) -> torch.Tensor:
+    p, k = topo.pairs[:, 0], topo.pairs[:, 1]
+    n_p = normals[:, p]
+    g = 2.0 * ((x[:, p] - x[:, k]) * n_p).sum(-1, keepdim=True) * n_p  # (B, 2E, 3)
+    return x.new_zeros(x.shape).index_add_(1, p, g).index_add_(1, k, -g)
+
+
+# ---- Laplacian -----------------------------------------------------------------------------------
+def laplacian_coordinates(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    """Uniform Laplacian coordinates delta_p = p - mean_{k in N(p)} k. (B, V, 3)."""
+    p, k = topo.pairs[:, 0], topo.pairs[:, 1]
+    neighbour_sum = x.new_zeros(x.shape).index_add_(1, p, x[:, k])
+    return x - neighbour_sum / topo.degree.to(x.dtype).view(1, -1, 1)
+
+
+def laplacian(x: torch.Tensor, topo: MeshTopology, delta_ref: torch.Tensor) -> torch.Tensor:
+    """l_l = sum_p |delta'_p - delta_p|^2 with delta' of x and delta = delta_ref (B, V, 3) the
+    Laplacian coordinates of the reference shape (before the deformation). Returns (B,)."""
+    return ((laplacian_coordinates(x, topo) - delta_ref) ** 2).sum((-1, -2))
+
+
+def laplacian_grad(x: torch.Tensor, topo: MeshTopology, delta_ref: torch.Tensor) -> torch.Tensor:
+    # l = |L x - d|^2 with L = I - W (W row-normalised adjacency): grad = 2 L^T r = 2 (r - W^T r).
+    p, k = topo.pairs[:, 0], topo.pairs[:, 1]
+    r = laplacian_coordinates(x, topo) - delta_ref
+    w_r = r[:, p] / topo.degree.to(x.dtype)[p].view(1, -1, 1)
+    return 2.0 * (r - x.new_zeros(x.shape).index_add_(1, k, w_r))
+
+
+# ---- edge length ---------------------------------------------------------------------------------
+def edge_length(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    """l_e = sum over unique mesh edges (p, k) of |p - k|^2, per shape. Returns (B,).
+
+    The paper writes sum_p sum_{k in N(p)}, which counts every edge twice; we count it once
+    (the factor 2 is absorbed in lambda_e) so that the value is the plain sum over edges.
+    """
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    return ((x[:, i] - x[:, j]) ** 2).sum((-1, -2))
+
+
+def edge_length_grad(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    g = 2.0 * (x[:, i] - x[:, j])
+    return x.new_zeros(x.shape).index_add_(1, i, g).index_add_(1, j, -g)
+
+
+# ---- potential energy ----------------------------------------------------------------------------
+def potential(x: torch.Tensor, knn_idx: torch.Tensor) -> torch.Tensor:
+    """l_p = sum_p sum_{k in kNN(p)} 1 / (1 + |p - k|^2), per shape.
+
+    Args:
+        x: (B, V, 3); knn_idx: (B, V, k) the k nearest other points of each p (edges or not).
+    Returns: (B,)
+    """
+    B, V, k = knn_idx.shape
+    nb = gather_points(x, knn_idx.reshape(B, V * k)).reshape(B, V, k, 3)
+    d2 = ((x.unsqueeze(2) - nb) ** 2).sum(-1)
+    return (1.0 / (1.0 + d2)).sum((-1, -2))
+
+
+def potential_grad(x: torch.Tensor, knn_idx: torch.Tensor) -> torch.Tensor:
+    B, V, k = knn_idx.shape
+    flat = knn_idx.reshape(B, V * k)
+    diff = x.unsqueeze(2) - gather_points(x, flat).reshape(B, V, k, 3)  # p - k
+    d2 = (diff**2).sum(-1, keepdim=True)
+    g = -2.0 * diff / (1.0 + d2) ** 2  # d/dp of 1/(1+|p-k|^2); the neighbour gets the opposite
+    return g.sum(2) - _scatter_rows(g.reshape(B, V * k, 3), flat, V)
+
+
+# ---- metric form ---------------------------------------------------------------------------------
+def chamfer_mean(d2_xy: torch.Tensor, d2_yx: torch.Tensor) -> torch.Tensor:
+    """Mean-reduced chamfer (the PointFlow/metrics form) from squared NN distances (B, V), (B, M): (B,)."""
+    return d2_xy.mean(-1) + d2_yx.mean(-1)

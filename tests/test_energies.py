@@ -1,0 +1,169 @@
+"""Each DDK term: hand-computed values, closed-form gradient vs autograd/finite differences,
+and the KD-tree fast path vs a plain torch.cdist reference."""
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.geometry import energies as E
+from pipeline.geometry.neighbors import PointIndex, knn_self, nearest
+from pipeline.geometry.template import sphere_mesh
+from pipeline.geometry.topology import topology_from_faces
+
+TETRA_V = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=torch.float64)
+TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+SQUARE = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=torch.float64)
+
+
+@pytest.fixture
+def tetra():
+    return TETRA_V[None].clone(), topology_from_faces(TETRA_F, 4).to("cpu", torch.float64)
+
+
+def test_topology_of_tetrahedron(tetra):
+    _, topo = tetra
+    assert topo.edges.shape == (6, 2) and topo.pairs.shape == (12, 2)
+    assert torch.equal(topo.degree, torch.full((4,), 3.0, dtype=torch.float64))
+
+
+def test_edge_length_hand_value(tetra):
+    x, topo = tetra
+    # three unit edges from the origin, three of length sqrt(2): 3*1 + 3*2
+    assert E.edge_length(x, topo).item() == pytest.approx(9.0)
+
+
+def test_laplacian_hand_value(tetra):
+    x, topo = tetra
+    delta = E.laplacian_coordinates(x, topo)[0]
+    assert torch.allclose(delta[0], torch.tensor([-1 / 3, -1 / 3, -1 / 3], dtype=torch.float64))
+    assert torch.allclose(delta[1], torch.tensor([1.0, -1 / 3, -1 / 3], dtype=torch.float64))
+    # |d0|^2 = 1/3, |d1|^2 = |d2|^2 = |d3|^2 = 1 + 2/9; sum = 4. Against its own delta: 0.
+    assert E.laplacian(x, topo, torch.zeros_like(x)).item() == pytest.approx(4.0)
+    assert E.laplacian(x, topo, delta[None]).item() == pytest.approx(0.0)
+
+
+def test_normal_consistency_hand_value(tetra):
+    x, topo = tetra
+    normals = torch.zeros_like(x)
+    normals[..., 2] = 1.0
+    # only pairs touching the apex (0,0,1) have a z offset: 3 pairs each way, <.,n>^2 = 1
+    assert E.normal_consistency(x, topo, normals).item() == pytest.approx(6.0)
+
+
+def test_potential_hand_value():
+    x = SQUARE[None]
+    # k=2: the two side neighbours at distance 1 -> 1/(1+1) each; 4 points * 2 * 0.5
+    assert E.potential(x, knn_self(x, 2)).item() == pytest.approx(4.0)
+    # k=3 adds the diagonal (d^2 = 2): 4 * (0.5 + 0.5 + 1/3)
+    assert E.potential(x, knn_self(x, 3)).item() == pytest.approx(16 / 3)
+
+
+def test_chamfer_hand_value():
+    x = torch.tensor([[[0.0, 0, 0], [1, 0, 0]]], dtype=torch.float64)
+    y = torch.tensor([[[0.0, 0, 1]]], dtype=torch.float64)
+    _, i_xy = nearest(x, y)
+    _, i_yx = nearest(y, x)
+    # forward: |(0,0,-1)|^2 + |(1,0,-1)|^2 = 1 + 2; backward: min(1, 2) = 1
+    assert E.chamfer(x, y, i_xy, i_yx).item() == pytest.approx(4.0)
+
+
+def _random_mesh(n=40, seed=0):
+    v, f = sphere_mesh(n)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.tensor(v) + 0.05 * torch.randn(v.shape, generator=g, dtype=torch.float64)
+    return x[None], topology_from_faces(f, n).to("cpu", torch.float64)
+
+
+def _terms(x, topo, seed=1):
+    """(value_fn, grad_fn) pairs with every neighbour assignment frozen at x."""
+    g = torch.Generator().manual_seed(seed)
+    y = torch.randn((1, 30, 3), generator=g, dtype=torch.float64)
+    normals = torch.nn.functional.normalize(torch.randn((1, x.shape[1], 3), generator=g, dtype=torch.float64), dim=-1)
+    delta_ref = torch.randn(x.shape, generator=g, dtype=torch.float64) * 0.1
+    _, i_xy = nearest(x, y)
+    _, i_yx = nearest(y, x)
+    knn = knn_self(x, 4)
+    return {
+        "chamfer": (lambda z: E.chamfer(z, y, i_xy, i_yx), lambda z: E.chamfer_grad(z, y, i_xy, i_yx)),
+        "normal": (lambda z: E.normal_consistency(z, topo, normals), lambda z: E.normal_consistency_grad(z, topo, normals)),
+        "laplacian": (lambda z: E.laplacian(z, topo, delta_ref), lambda z: E.laplacian_grad(z, topo, delta_ref)),
+        "edge": (lambda z: E.edge_length(z, topo), lambda z: E.edge_length_grad(z, topo)),
+        "potential": (lambda z: E.potential(z, knn), lambda z: E.potential_grad(z, knn)),
+    }
+
+
+@pytest.mark.parametrize("name", ["chamfer", "normal", "laplacian", "edge", "potential"])
+def test_gradient_matches_finite_differences(name):
+    x, topo = _random_mesh()
+    value, grad = _terms(x, topo)[name]
+    assert torch.autograd.gradcheck(lambda z: value(z), (x.clone().requires_grad_(True),), eps=1e-6, atol=1e-5)
+    z = x.clone().requires_grad_(True)
+    (auto,) = torch.autograd.grad(value(z).sum(), z)
+    assert torch.allclose(grad(x), auto, rtol=1e-10, atol=1e-10)
+    # and one explicit central difference on a coordinate, independent of autograd
+    h = 1e-6
+    e = torch.zeros_like(x)
+    e[0, 7, 1] = h
+    fd = (value(x + e) - value(x - e)).item() / (2 * h)
+    assert fd == pytest.approx(grad(x)[0, 7, 1].item(), rel=1e-5, abs=1e-7)
+
+
+def _cdist_chamfer(x, y):
+    d = torch.cdist(x, y) ** 2
+    return d.min(-1).values.sum(-1) + d.min(-2).values.sum(-1)
+
+
+def _cdist_potential(x, k):
+    d = torch.cdist(x, x) ** 2
+    d = d + torch.diag_embed(torch.full(d.shape[:2], float("inf"), dtype=d.dtype))
+    nn_d = torch.topk(d, k, dim=-1, largest=False).values
+    return (1.0 / (1.0 + nn_d)).sum((-1, -2))
+
+
+@pytest.mark.parametrize("n, m", [(17, 33), (512, 700), (4096, 4096)])
+def test_chamfer_fast_path_matches_cdist(n, m):
+    g = torch.Generator().manual_seed(n)
+    x = torch.rand((2, n, 3), generator=g, dtype=torch.float64)
+    y = torch.rand((2, m, 3), generator=g, dtype=torch.float64)
+    _, i_xy = PointIndex(y).query(x)
+    _, i_yx = PointIndex(x).query(y)
+    i_xy, i_yx = i_xy[..., 0], i_yx[..., 0]
+    z = x.clone().requires_grad_(True)
+    ref = _cdist_chamfer(z, y)
+    (ref_grad,) = torch.autograd.grad(ref.sum(), z)
+    assert torch.allclose(E.chamfer(x, y, i_xy, i_yx), ref, rtol=1e-9)
+    assert torch.allclose(E.chamfer_grad(x, y, i_xy, i_yx), ref_grad, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("n", [16, 600, 4096])
+def test_potential_fast_path_matches_cdist(n):
+    g = torch.Generator().manual_seed(n)
+    x = torch.rand((2, n, 3), generator=g, dtype=torch.float64)
+    knn = knn_self(x, 8)
+    z = x.clone().requires_grad_(True)
+    ref = _cdist_potential(z, 8)
+    (ref_grad,) = torch.autograd.grad(ref.sum(), z)
+    assert torch.allclose(E.potential(x, knn), ref, rtol=1e-9)
+    assert torch.allclose(E.potential_grad(x, knn), ref_grad, rtol=1e-7, atol=1e-9)
+
+
+def test_brute_force_path_matches_kdtree(monkeypatch):
+    """The accelerator path (chunked matmul) gives the same neighbours as the KD-tree."""
+    import pipeline.geometry.neighbors as nb
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand((2, 300, 3), generator=g, dtype=torch.float64)
+    y = torch.rand((2, 500, 3), generator=g, dtype=torch.float64)
+    d_tree, i_tree = nb.PointIndex(y).query(x, 3)
+    monkeypatch.setattr(nb, "_use_kdtree", lambda t: False)
+    monkeypatch.setattr(nb, "_CHUNK_ELEMENTS", 10_000)  # force several chunks
+    d_brute, i_brute = nb.PointIndex(y).query(x, 3)
+    assert torch.equal(i_tree, i_brute) and torch.allclose(d_tree, d_brute)
+
+
+def test_knn_self_excludes_self_even_with_duplicates():
+    x = torch.tensor([[[0.0, 0, 0], [0, 0, 0], [1, 0, 0], [3, 0, 0]]])
+    idx = knn_self(x, 2)
+    own = torch.arange(4).view(1, 4, 1)
+    assert not (idx == own).any()
+    assert idx[0, 0, 0] == 1 and idx[0, 1, 0] == 0
