@@ -78,6 +78,7 @@ class NormalizeSection:
     n_points: int = 2048
     sampling: str = "montecarlo"
     max_faces: int = 10000
+    shared: bool = False
 
     def check(self, where: str) -> None:
         _choice(where, "convention", self.convention, NORMALIZATIONS)
@@ -122,7 +123,6 @@ class DDKSection:
     noise_std_start: float = 1e-3
     noise_std_end: float = 0.0
     laplacian_reference: str = "previous"
-    target_points: int = 0
     batch_size: int = 16
 
     def check(self, where: str) -> None:
@@ -135,7 +135,6 @@ class DDKSection:
             _at_least(where, name, getattr(self, name), 0.0)
         _at_least(where, "potential_k", self.potential_k, 1)
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
-        _at_least(where, "target_points", self.target_points, 0)
         _at_least(where, "batch_size", self.batch_size, 1)
 
     @property

@@ -1,0 +1,141 @@
+"""`ddm-pipeline`: the offline half. normalize -> template -> ddk, each rerunnable alone.
+
+    ddm-pipeline precompute data_specs/specs/demo.toml
+    ddm-pipeline ddk SPEC --shard 0/2 &  ddm-pipeline ddk SPEC --shard 1/2
+    ddm-pipeline inspect runs/demo/trajectories.zarr --shape 0 --render strip.png
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(
+    help="DDM offline pipeline: normalize meshes/point clouds, build the template X(T), and write "
+         "equispaced DDK trajectories into a chunked Zarr store that `ddm-train` reads.",
+    no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False,
+)
+console = Console()
+
+SpecArg = Annotated[Path, typer.Argument(help="Experiment spec (TOML), e.g. data_specs/specs/demo.toml.", show_default=False)]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Rebuild even if the output is up to date / discard an output written by another spec.")]
+DeviceOpt = Annotated[str, typer.Option("--device", help="auto (CUDA if visible, else CPU), cpu or cuda.")]
+WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="CPU threads for torch and KD-tree queries (1 is usually fastest here).")]
+
+
+def _load(spec_path: Path):
+    from data_specs import SpecError, load_spec
+
+    try:
+        return load_spec(spec_path)
+    except SpecError as exc:
+        _fail(str(exc))
+
+
+def _fail(message: str) -> None:
+    console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code=2)
+
+
+def _guard(fn, *args, **kwargs):
+    """Run a stage, turning the project's expected errors into a one-line message and exit 2."""
+    from data_specs import SpecError, StoreError
+
+    from .io.meshes import InputError
+    from .stages.normalize import StageError
+
+    try:
+        return fn(*args, **kwargs)
+    except (SpecError, StoreError, InputError, StageError, ValueError) as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def normalize(
+    spec: SpecArg,
+    strict: Annotated[bool, typer.Option("--strict", help="Fail on the first unusable input instead of skipping it.")] = False,
+    force: ForceOpt = False,
+):
+    """Stage 1: load every source with pymeshlab, clean it, centre/scale it and sample points + normals."""
+    from .stages.normalize import run_normalize
+
+    _guard(run_normalize, _load(spec), strict=strict, force=force, console=console)
+
+
+@app.command()
+def template(spec: SpecArg, force: ForceOpt = False, device: DeviceOpt = "auto", workers: WorkersOpt = 1):
+    """Stage 2: build X(T) (average shape, unit sphere, given mesh or Gaussian) and a PNG of it."""
+    from .stages.deform import resolve_device
+    from .stages.template import run_template
+
+    s = _load(spec)
+    _guard(lambda: run_template(s, force=force, console=console, device=str(resolve_device(device)), workers=workers))
+
+
+@app.command()
+def ddk(
+    spec: SpecArg,
+    shard: Annotated[str, typer.Option("--shard", help="I/N: compute only shard I of N (disjoint shapes, same store; run N processes in parallel).")] = "0/1",
+    resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Skip shapes already complete (default) or recompute them.")] = True,
+    limit: Annotated[int, typer.Option("--limit", min=0, help="Compute at most this many shapes (0 = all).")] = 0,
+    device: DeviceOpt = "auto",
+    workers: WorkersOpt = 1,
+    force: ForceOpt = False,
+):
+    """Stage 3: deform the template toward every shape and store every `interval`-th frame."""
+    from .stages.deform import Shard, run_ddk
+
+    s = _load(spec)
+    _guard(lambda: run_ddk(s, Shard.parse(shard), resume=resume, limit=limit, device=device, workers=workers,
+                           force=force, console=console))
+
+
+@app.command()
+def precompute(spec: SpecArg, device: DeviceOpt = "auto", workers: WorkersOpt = 1, force: ForceOpt = False):
+    """All three stages in order (each skips work that is already up to date)."""
+    from .inspect_store import describe, print_description, render_shape_strip
+    from .stages.deform import Shard, resolve_device, run_ddk
+    from .stages.normalize import run_normalize
+    from .stages.template import run_template
+
+    s = _load(spec)
+    _guard(run_normalize, s, force=force, console=console)
+    _guard(lambda: run_template(s, force=force, console=console, device=str(resolve_device(device)), workers=workers))
+    _guard(lambda: run_ddk(s, Shard(), device=device, workers=workers, force=force, console=console))
+    print_description(describe(s.trajectory_store), console)
+    strip = _guard(render_shape_strip, s.trajectory_store, "0", s.output_dir / "ddk_strip.png")
+    console.print(f"precompute done: store {s.trajectory_store}, pictures {s.output_dir / 'template.png'}, {strip}")
+
+
+@app.command()
+def inspect(
+    store: Annotated[Path, typer.Argument(help="A trajectory store (trajectories.zarr).", show_default=False)],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    shape: Annotated[str, typer.Option("--shape", help="Shape id (or index) for --export/--render.")] = "",
+    export: Annotated[Path | None, typer.Option("--export", help="Write every frame of --shape as PLY/OBJ into this folder.")] = None,
+    render: Annotated[Path | None, typer.Option("--render", help="Draw a template-to-shape strip of --shape into this PNG.")] = None,
+):
+    """Summarise a trajectory store (shapes, frames, chunking, size, chamfer); export or render one shape."""
+    from .inspect_store import describe, export_frames, print_description, render_shape_strip
+
+    d = _guard(describe, store)
+    if as_json:
+        sys.stdout.write(json.dumps(d, indent=2) + "\n")
+    else:
+        print_description(d, console)
+    if (export or render) and not shape:
+        shape = "0"
+    if export:
+        files = _guard(export_frames, store, shape, export)
+        console.print(f"exported {len(files)} frames of shape {shape} to {export}")
+    if render:
+        console.print(f"rendered {_guard(render_shape_strip, store, shape, render)}")
+
+
+def main() -> None:  # pragma: no cover
+    app()

@@ -1,0 +1,115 @@
+"""`ddm-pipeline inspect`: describe a trajectory store, export a shape's frames, render a strip."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import zarr
+from rich.console import Console
+from rich.table import Table
+
+from data_specs import validate_store
+
+
+def _disk_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def describe(path: str | Path) -> dict:
+    """Summary of a store as plain JSON-able values."""
+    info = validate_store(path, check_values=False)
+    g = zarr.open_group(str(path), mode="r")
+    frames = g["frames"]
+    raw = sum(int(np.prod(g[name].shape)) * np.dtype(g[name].dtype).itemsize
+              for name in ("frames", "target_points", "target_normals"))
+    disk = _disk_bytes(Path(path))
+    cd = np.asarray(g["final_chamfer"][:])[info.complete]
+    ids = list(g["shape_id"][:])
+    return {
+        "path": str(path), "schema_version": int(g.attrs["schema_version"]), "task": info.task,
+        "shapes": info.n_shapes, "complete": info.n_complete,
+        "incomplete_ids": [ids[i] for i in np.flatnonzero(~info.complete)][:20],
+        "frames": info.n_frames, "steps": info.steps, "interval": info.interval,
+        "vertices": info.n_vertices, "template_faces": int(g["template_faces"].shape[0]),
+        "target_points": info.n_target_points, "frames_chunks": list(frames.chunks),
+        "bytes_on_disk": disk, "bytes_uncompressed": raw, "compression_ratio": raw / max(disk, 1),
+        "bytes_per_shape": disk / max(info.n_complete, 1),
+        "final_chamfer": None if cd.size == 0 else {
+            "min": float(cd.min()), "median": float(np.median(cd)), "mean": float(cd.mean()), "max": float(cd.max())},
+        "spec_sha256": info.spec_sha256, "pipeline_version": g.attrs.get("pipeline_version"),
+        "splits": {name: int((info.split == code).sum()) for name, code in (("train", 0), ("val", 1), ("test", 2))},
+    }
+
+
+def print_description(d: dict, console: Console) -> None:
+    table = Table(title=f"trajectory store {d['path']}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value", overflow="fold")
+    cd = d["final_chamfer"]
+    rows = [
+        ("schema version / task", f"{d['schema_version']} / {d['task']}"),
+        ("shapes (complete)", f"{d['shapes']} ({d['complete']} complete)"),
+        ("splits", ", ".join(f"{k} {v}" for k, v in d["splits"].items())),
+        ("frames K (t = 0..T step i)", f"{d['frames']} (T = {d['steps']}, i = {d['interval']})"),
+        ("vertices V / template faces", f"{d['vertices']} / {d['template_faces']}"),
+        ("target points M", str(d["target_points"])),
+        ("frames chunks", str(tuple(d["frames_chunks"]))),
+        ("bytes on disk", f"{d['bytes_on_disk'] / 2**20:.2f} MiB ({d['bytes_per_shape'] / 2**10:.0f} KiB per complete shape)"),
+        ("compression ratio", f"{d['compression_ratio']:.2f}x"),
+        ("final chamfer (mean-reduced)", "-" if cd is None else
+         f"min {cd['min']:.3g}  median {cd['median']:.3g}  mean {cd['mean']:.3g}  max {cd['max']:.3g}"),
+        ("incomplete shapes", ", ".join(d["incomplete_ids"]) or "none"),
+        ("spec sha256", d["spec_sha256"][:16]),
+        ("written by", str(d["pipeline_version"])),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    console.print(table)
+
+
+def _shape_index(g: zarr.Group, shape: str) -> int:
+    ids = list(g["shape_id"][:])
+    if shape in ids:
+        return ids.index(shape)
+    if shape.isdigit() and int(shape) < len(ids):
+        return int(shape)
+    raise ValueError(f"no shape {shape!r} in the store; shape ids start {ids[:5]} (an index works too)")
+
+
+def export_frames(path: str | Path, shape: str, out_dir: str | Path) -> list[Path]:
+    """Every frame of one shape as PLY (point clouds) or OBJ with normals (meshes)."""
+    from .io.meshes import vertex_normals, write_obj, write_ply_points
+
+    g = zarr.open_group(str(path), mode="r")
+    s = _shape_index(g, shape)
+    if not g["complete"][s]:
+        raise ValueError(f"shape {shape!r} is not complete yet; finish it with `ddm-pipeline ddk SPEC --resume`")
+    frames = np.asarray(g["frames"][s])
+    faces = np.asarray(g["template_faces"][:])
+    times = g.attrs["frame_times"]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for k, t in enumerate(times):
+        name = out_dir / f"{g['shape_id'][s]}_t{t:05d}"
+        if faces.size:
+            written.append(write_obj(name.with_suffix(".obj"), frames[k], faces, vertex_normals(frames[k], faces)))
+        else:
+            written.append(write_ply_points(name.with_suffix(".ply"), frames[k]))
+    return written
+
+
+def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: int = 6) -> Path:
+    """A strip from the template (t = T) to the shape (t = 0), then the target points."""
+    from .render import render_strip
+
+    g = zarr.open_group(str(path), mode="r")
+    s = _shape_index(g, shape)
+    frames = np.asarray(g["frames"][s])
+    times = list(g.attrs["frame_times"])
+    faces = np.asarray(g["template_faces"][:])
+    pick = np.unique(np.linspace(len(times) - 1, 0, min(panels, len(times))).round().astype(int))[::-1]
+    items = [frames[k] for k in pick]
+    titles = [f"t = {times[k]}" for k in pick]
+    return render_strip(items, faces if faces.size else None, png, titles=titles)

@@ -1,0 +1,183 @@
+"""Stage 3, `ddk`: deform the template toward every normalized shape; write trajectories.zarr.
+
+Batches are a fixed function of the shape index (batch b = shapes [b*B, (b+1)*B)), shard I/N
+owns the batches with b % N == I, and a shape's noise depends only on its own seed, so a shape's
+frames are bit-identical however the work is split, interrupted or resumed.
+
+The store is created once, atomically (built under a temporary name and renamed), so several
+shard processes may start together; each then writes only its own shapes, whose chunks no other
+process touches (see data_specs/store.py).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from rich.console import Console
+
+from data_specs import Spec, StoreError, create_store, validate_store, write_shape
+
+from ..geometry.ddk import DDKConfig, DeformationKernel
+from ..geometry.topology import topology_from_faces
+from ..progress import progress_bar
+from ..sources import shape_seed
+from ..version import pipeline_version
+from .normalize import StageError, read_normalized
+from .template import read_template
+
+
+@dataclass(frozen=True)
+class Shard:
+    index: int = 0
+    count: int = 1
+
+    @classmethod
+    def parse(cls, text: str) -> "Shard":
+        try:
+            i, n = (int(p) for p in text.split("/"))
+        except ValueError:
+            raise ValueError(f"--shard must look like I/N (e.g. 0/4), got {text!r}") from None
+        if not (n >= 1 and 0 <= i < n):
+            raise ValueError(f"--shard {text}: need 0 <= I < N")
+        return cls(i, n)
+
+
+@dataclass
+class DeformReport:
+    store: Path
+    computed: int
+    skipped_complete: int
+    seconds: float
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise StageError("--device cuda: no CUDA device is visible to torch (install a CUDA build of torch, or use --device cpu)")
+    if device not in ("cpu", "cuda"):
+        raise StageError(f"--device must be auto, cpu or cuda, got {device!r}")
+    return torch.device(device)
+
+
+def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Group:
+    store = spec.trajectory_store
+    sha = spec.precompute_sha256()
+    if store.exists():
+        try:
+            info = validate_store(store, check_values=False)
+        except StoreError as exc:
+            if not force:
+                raise StageError(f"{exc}\n(use --force to discard it and start again)") from exc
+            info = None
+        if info is not None and info.spec_sha256 == sha:
+            return zarr.open_group(str(store), mode="r+")
+        if not force:
+            raise StageError(
+                f"{store}: written by another spec (spec hash {info.spec_sha256[:12]}, this spec {sha[:12]}); "
+                f"its {info.n_complete} finished shapes would not match. Use another [experiment].output, "
+                f"or --force to discard the store and recompute"
+            )
+        console.print(f"[yellow]ddk --force: discarding {store}")
+        shutil.rmtree(store)
+    norm = read_normalized(spec)
+    tmpl = read_template(spec)
+    tmp = store.with_name(f"{store.name}.creating-{uuid.uuid4().hex[:8]}")
+    create_store(
+        tmp, task=spec.experiment.task, template_vertices=tmpl.vertices, template_faces=tmpl.faces,
+        target_points=np.asarray(norm["points"][:]), target_normals=np.asarray(norm["normals"][:]),
+        shape_id=list(norm["shape_id"][:]), source_path=list(norm["source_path"][:]),
+        source_sha256=list(norm["source_sha256"][:]), split=np.asarray(norm["split"][:]),
+        steps=spec.ddk.steps, interval=spec.ddk.interval, normalization=spec.normalize.convention,
+        spec=spec.to_dict(), spec_sha256=sha, pipeline_version=pipeline_version(),
+    )
+    try:
+        os.rename(tmp, store)  # atomic; fails if a concurrent shard created it first
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not store.exists():
+            raise
+    return zarr.open_group(str(store), mode="r+")
+
+
+def run_ddk(
+    spec: Spec,
+    shard: Shard = Shard(),
+    resume: bool = True,
+    limit: int = 0,
+    device: str = "auto",
+    workers: int = 1,
+    force: bool = False,
+    console: Console | None = None,
+) -> DeformReport:
+    console = console or Console()
+    dev = resolve_device(device)
+    torch.set_num_threads(max(1, workers))
+    group = open_or_create_store(spec, force, console)
+    S = int(group.attrs["n_shapes"])
+    complete = np.asarray(group["complete"][:], dtype=bool)
+    if not resume:
+        complete[:] = False
+    B = spec.ddk.batch_size
+    batches = [b for b in range((S + B - 1) // B) if b % shard.count == shard.index]
+    todo = [(b, [s for s in range(b * B, min(S, (b + 1) * B)) if not complete[s]]) for b in batches]
+    todo = [(b, pending) for b, pending in todo if pending]
+    if limit:
+        kept, total = [], 0
+        for b, pending in todo:
+            if total >= limit:
+                break
+            kept.append((b, pending[: limit - total]))
+            total += len(kept[-1][1])
+        todo = kept
+    n_todo = sum(len(p) for _, p in todo)
+    n_mine = sum(min(S, (b + 1) * B) - b * B for b in batches)
+    console.print(f"ddk: {spec.trajectory_store}: shard {shard.index}/{shard.count} owns {n_mine} of {S} shapes, "
+                  f"{n_mine - n_todo if not limit else 'some'} already complete, {n_todo} to compute on {dev}")
+    t0 = time.perf_counter()
+    kernel = _kernel(group, spec, dev, workers)
+    shape_ids = list(group["shape_id"][:])
+    with progress_bar(console) as bar:
+        task = bar.add_task("ddk", total=n_todo)
+        for b, pending in todo:
+            members = list(range(b * B, min(S, (b + 1) * B)))
+            # The whole batch is recomputed (fixed composition); only pending shapes are written.
+            # With a limit, compute only what is written (trajectories don't depend on the batch).
+            members = pending if limit else members
+            points = _rows(group["target_points"], members)
+            normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 else None
+            seeds = [shape_seed(spec.experiment.seed, shape_ids[m]) for m in members]
+            result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds)
+            frames = result.frames.cpu().numpy()
+            chamfer = result.final_chamfer.cpu().numpy()
+            for row, m in enumerate(members):
+                if m in pending:
+                    write_shape(group, m, frames[row], float(chamfer[row]))
+                    bar.advance(task)
+    seconds = time.perf_counter() - t0
+    console.print(f"ddk: wrote {n_todo} shapes in {seconds:.1f} s -> {spec.trajectory_store}")
+    return DeformReport(spec.trajectory_store, n_todo, n_mine - n_todo, seconds)
+
+
+def _rows(array: zarr.Array, members: list[int]) -> torch.Tensor:
+    """Rows `members` (sorted) of a per-shape array, read as one contiguous slice."""
+    block = np.asarray(array[members[0] : members[-1] + 1])
+    return torch.from_numpy(block[np.asarray(members) - members[0]])
+
+
+def _kernel(group: zarr.Group, spec: Spec, dev: torch.device, workers: int) -> DeformationKernel:
+    template = torch.tensor(np.asarray(group["template_vertices"][:]), device=dev)
+    faces = np.asarray(group["template_faces"][:])
+    cfg = DDKConfig.from_section(spec.ddk, workers=workers)
+    topo = topology_from_faces(faces, template.shape[0]) if cfg.uses_mesh else None
+    if cfg.uses_mesh and faces.size == 0:
+        raise StageError("ddk: lambda_e/lambda_n/lambda_l > 0 need a mesh template; use template.kind = sphere/given or set them to 0")
+    return DeformationKernel(cfg, template, topo)

@@ -1,0 +1,190 @@
+"""Stage 1, `normalize`: load, clean, centre/scale and sample every input into normalized.zarr.
+
+Output (pipeline-internal, may change freely; the trainer never reads it):
+points/normals (S, M, 3) float32, center (S, 3), scale (S,), shape_id/source_path/source_sha256
+(S,) str, split (S,) uint8, and for mesh tasks the cleaned normalized mesh of every shape under
+``meshes/<index>/{vertices,faces}``.  Written to ``<store>.partial`` and renamed when complete,
+so an interrupted run never leaves a half store.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zarr
+from rich.console import Console
+from rich.table import Table
+
+from data_specs import SPLITS, Spec
+
+from ..geometry.normalize import normalize_vertices
+from ..io.meshes import InputError, clean_mesh, decimate, load_mesh, sample_surface
+from ..progress import progress_bar
+from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
+
+
+class StageError(RuntimeError):
+    """A stage cannot run; the message says why and what to do."""
+
+
+@dataclass
+class NormalizeReport:
+    store: Path
+    kept: list[str] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason)
+    cleaned: dict[str, dict[str, int]] = field(default_factory=dict)
+    up_to_date: bool = False
+
+
+def normalize_sha256(spec: Spec) -> str:
+    d = spec.precompute_dict()
+    key = {"task": d["experiment"]["task"], "seed": d["experiment"]["seed"], "source": d["source"], "normalize": d["normalize"],
+           "template_path": spec.template.path if spec.template.kind == "given" else ""}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console: Console | None = None) -> NormalizeReport:
+    console = console or Console()
+    store = spec.normalized_store
+    report = NormalizeReport(store)
+    sha = normalize_sha256(spec)
+    if store.exists() and not force:
+        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+        if attrs.get("spec_sha256") == sha and attrs.get("complete"):
+            report.up_to_date = True
+            report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
+            console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes); --force rebuilds it")
+            return report
+    sources = discover_sources(spec)
+    reference = _shared_frame(spec, sources) if spec.normalize.shared else None
+    rows = []
+    with progress_bar(console) as bar:
+        task = bar.add_task("normalize", total=len(sources))
+        for src in sources:
+            try:
+                rows.append(_normalize_one(spec, src, reference, report))
+                report.kept.append(src.shape_id)
+            except InputError as exc:
+                report.skipped.append((src.path, exc.reason if hasattr(exc, "reason") else str(exc)))
+                if strict:
+                    raise StageError(f"normalize --strict: {exc}") from exc
+            bar.advance(task)
+    _print_summary(console, report, len(sources))
+    if not rows:
+        raise StageError(f"normalize: no usable shape among {len(sources)} inputs of {spec.source.path}; see the table above")
+    _write(store, spec, sha, rows)
+    return report
+
+
+def _shared_frame(spec: Spec, sources: list[Source]) -> tuple[np.ndarray, float]:
+    """One centre and scale for every shape (faces: from the neutral template, else the first shape)."""
+    if spec.template.kind == "given":
+        v, _ = load_mesh(spec.template.path)
+    else:
+        v = sources[0].load().vertices
+    _, center, scale = normalize_vertices(v, spec.normalize.convention)
+    return center, scale
+
+
+def _normalize_one(spec: Spec, src: Source, reference, report: NormalizeReport) -> dict:
+    loaded: Loaded = src.load()
+    n = spec.normalize.n_points
+    seed = shape_seed(spec.experiment.seed, src.shape_id) % (2**32)
+    v, faces = loaded.vertices, loaded.faces
+    if faces is not None:
+        v, faces, cleaned = clean_mesh(v, faces)
+        removed = {k: n for k, n in cleaned.items() if not k.endswith(("_in", "_out")) and n}
+        if removed:
+            report.cleaned[src.path] = removed
+        if len(faces) == 0:
+            raise InputError(src.path, "no faces left after cleaning (degenerate mesh)")
+        if spec.experiment.task == "mesh" and len(faces) > spec.normalize.max_faces:
+            v, faces = decimate(v, faces, spec.normalize.max_faces)
+    elif spec.experiment.task != "pointcloud":
+        raise InputError(src.path, f"a point cloud cannot be a target of a {spec.experiment.task} task", "give meshes")
+    if reference is None:
+        v, center, scale = normalize_vertices(v, spec.normalize.convention)
+    else:
+        center, scale = reference
+        v = (v - center) / scale
+    if faces is not None:
+        points, normals = sample_surface(v, faces, n, seed=seed, method=spec.normalize.sampling)
+        has_normals = True
+    else:
+        points, normals, has_normals = _resample_cloud(src.path, v, loaded.normals, n, seed)
+    split = src.split or hashed_split(src.shape_id, spec.experiment.seed, spec.source.split_fractions)
+    return {
+        "shape_id": src.shape_id, "source_path": src.path, "sha256": loaded.sha256, "split": SPLITS[split],
+        "points": points.astype(np.float32), "normals": normals.astype(np.float32), "has_normals": has_normals,
+        "center": np.asarray(center, np.float64), "scale": float(scale),
+        "vertices": None if faces is None else v.astype(np.float32), "faces": faces,
+    }
+
+
+def _resample_cloud(path: str, v: np.ndarray, normals, n: int, seed: int):
+    if len(v) < n:
+        raise InputError(path, f"has {len(v)} points, the spec asks for normalize.n_points = {n}", "lower n_points or give denser clouds")
+    keep = np.sort(np.random.default_rng(seed).choice(len(v), n, replace=False)) if len(v) > n else np.arange(n)
+    if normals is None:
+        return v[keep], np.zeros((n, 3)), False
+    return v[keep], normals[keep], True
+
+
+def _print_summary(console: Console, report: NormalizeReport, total: int) -> None:
+    table = Table(title=f"normalize: {len(report.kept)} of {total} inputs kept")
+    table.add_column("file", overflow="fold")
+    table.add_column("status")
+    table.add_column("reason / cleaning", overflow="fold")
+    for path, reason in report.skipped:
+        table.add_row(path, "[red]skipped", reason)
+    for path, cleaned in report.cleaned.items():
+        table.add_row(path, "[yellow]cleaned", ", ".join(f"{k}={v}" for k, v in cleaned.items() if v))
+    if report.skipped or report.cleaned:
+        console.print(table)
+    else:
+        console.print(f"normalize: all {total} inputs kept, none needed cleaning")
+
+
+def _write(store: Path, spec: Spec, sha: str, rows: list[dict]) -> None:
+    partial = store.with_name(store.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    store.parent.mkdir(parents=True, exist_ok=True)
+    g = zarr.open_group(str(partial), mode="w")
+    S = len(rows)
+    for name in ("points", "normals"):
+        g.create_array(name, data=np.stack([r[name] for r in rows]), chunks=(1,) + rows[0][name].shape)
+    g.create_array("has_normals", data=np.array([r["has_normals"] for r in rows]))
+    g.create_array("center", data=np.stack([r["center"] for r in rows]))
+    g.create_array("scale", data=np.array([r["scale"] for r in rows]))
+    g.create_array("split", data=np.array([r["split"] for r in rows], np.uint8))
+    for name, key in (("shape_id", "shape_id"), ("source_path", "source_path"), ("source_sha256", "sha256")):
+        arr = g.create_array(name, shape=(S,), dtype=str, chunks=(S,))
+        arr[:] = np.array([r[key] for r in rows], dtype=str)
+    if rows[0]["faces"] is not None:
+        meshes = g.create_group("meshes")
+        for i, r in enumerate(rows):
+            sub = meshes.create_group(str(i))
+            sub.create_array("vertices", data=r["vertices"])
+            sub.create_array("faces", data=np.asarray(r["faces"], np.int32))
+    g.attrs.update({"stage": "normalize", "spec_sha256": sha, "task": spec.experiment.task,
+                    "convention": spec.normalize.convention, "shared": spec.normalize.shared, "complete": True})
+    old = store.with_name(store.name + ".old")
+    if store.exists():
+        store.rename(old)
+    partial.rename(store)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def read_normalized(spec: Spec) -> zarr.Group:
+    store = spec.normalized_store
+    if not store.exists():
+        raise StageError(f"{store}: not found; run `ddm-pipeline normalize {spec.path}` first")
+    g = zarr.open_group(str(store), mode="r")
+    if g.attrs.get("spec_sha256") != normalize_sha256(spec):
+        raise StageError(f"{store}: written for another [source]/[normalize] spec; rerun `ddm-pipeline normalize {spec.path}`")
+    return g

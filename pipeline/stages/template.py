@@ -1,0 +1,125 @@
+"""Stage 2, `template`: build X(T) and write template.zarr, template.ply/.obj and template.png."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from rich.console import Console
+
+from data_specs import SPLITS, Spec
+
+from ..geometry.ddk import DDKConfig
+from ..geometry.template import average_shape, gaussian_points, sphere_mesh
+from ..io.meshes import load_mesh, vertex_normals, write_obj, write_ply_points
+from ..progress import progress_bar
+from .normalize import StageError, normalize_sha256, read_normalized
+
+
+@dataclass(frozen=True)
+class Template:
+    vertices: np.ndarray  # (V, 3) float32, normalized frame
+    faces: np.ndarray  # (F, 3) int32, F = 0 for point-cloud templates
+    kind: str
+
+
+def template_sha256(spec: Spec) -> str:
+    d = spec.precompute_dict()
+    key = {"template": d["template"], "normalize": normalize_sha256(spec),
+           "potential_k": spec.ddk.potential_k}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+def build_template(spec: Spec, console: Console, device: str = "cpu", workers: int = 1) -> Template:
+    t = spec.template
+    if t.kind == "sphere":
+        v, f = sphere_mesh(t.n_vertices)
+        return Template(v.astype(np.float32), f.astype(np.int32), "sphere")
+    if t.kind == "gaussian":
+        return Template(gaussian_points(t.n_vertices, t.gaussian_std, spec.experiment.seed).astype(np.float32),
+                        np.zeros((0, 3), np.int32), "gaussian")
+    if t.kind == "given":
+        v, f = load_mesh(t.path)
+        norm = read_normalized(spec)
+        if spec.normalize.shared:
+            center, scale = np.asarray(norm["center"][0]), float(norm["scale"][0])
+        else:
+            from ..geometry.normalize import normalize_vertices
+
+            _, center, scale = normalize_vertices(v, spec.normalize.convention)
+        return Template(((v - center) / scale).astype(np.float32), f.astype(np.int32), "given")
+    # average: the data-driven shape over the training split
+    norm = read_normalized(spec)
+    split = np.asarray(norm["split"][:])
+    train = np.flatnonzero(split == SPLITS["train"])
+    if train.size == 0:
+        raise StageError(f"template average: {spec.normalized_store} has no training shapes")
+    shapes = torch.tensor(np.asarray(norm["points"][np.sort(train)]), dtype=torch.float32, device=device)
+    init = torch.tensor(gaussian_points(t.n_vertices, t.gaussian_std, spec.experiment.seed), dtype=torch.float32, device=device)
+    cfg = DDKConfig(steps=t.average_steps, interval=t.average_steps, eta=t.average_eta, lambda_c=1.0,
+                    lambda_p=t.average_lambda_p, potential_k=spec.ddk.potential_k, tau=t.average_steps / 2.5,
+                    noise_std_start=0.0, workers=workers)
+    with progress_bar(console, unit="steps") as bar:
+        task = bar.add_task(f"average shape over {train.size} training shapes", total=t.average_steps)
+        x = average_shape(shapes, init, cfg, t.average_steps, t.average_batch, spec.experiment.seed,
+                          progress=lambda j: bar.update(task, completed=j))
+    return Template(x.cpu().numpy().astype(np.float32), np.zeros((0, 3), np.int32), "average")
+
+
+def run_template(spec: Spec, force: bool = False, console: Console | None = None, device: str = "cpu", workers: int = 1) -> Path:
+    console = console or Console()
+    store = spec.template_store
+    sha = template_sha256(spec)
+    if store.exists() and not force:
+        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+        if attrs.get("spec_sha256") == sha and attrs.get("complete"):
+            console.print(f"template: {store} is up to date ({attrs.get('kind')}); --force rebuilds it")
+            return store
+    tmpl = build_template(spec, console, device, workers)
+    if not np.isfinite(tmpl.vertices).all():
+        raise StageError("template: non-finite vertices (the average-shape deformation diverged; lower template.average_eta)")
+    partial = store.with_name(store.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    store.parent.mkdir(parents=True, exist_ok=True)
+    g = zarr.open_group(str(partial), mode="w")
+    g.create_array("vertices", data=tmpl.vertices)
+    faces = tmpl.faces.reshape(-1, 3).astype(np.int32)
+    g.create_array("faces", shape=faces.shape, dtype="int32", chunks=(max(1, len(faces)), 3))
+    if faces.size:
+        g["faces"][:] = faces
+    g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True})
+    if store.exists():
+        shutil.rmtree(store)
+    partial.rename(store)
+    _export(spec, tmpl, console)
+    return store
+
+
+def _export(spec: Spec, tmpl: Template, console: Console) -> None:
+    from ..render import render_meshes, render_points
+
+    out = spec.output_dir
+    png = out / "template.png"
+    if tmpl.faces.size:
+        path = write_obj(out / "template.obj", tmpl.vertices, tmpl.faces, vertex_normals(tmpl.vertices, tmpl.faces))
+        render_meshes([(tmpl.vertices, tmpl.faces)], png, titles=[f"template ({tmpl.kind}, {len(tmpl.vertices)} vertices)"])
+    else:
+        path = write_ply_points(out / "template.ply", tmpl.vertices)
+        render_points([tmpl.vertices], png, titles=[f"template ({tmpl.kind}, {len(tmpl.vertices)} points)"])
+    console.print(f"template: {tmpl.kind}, {len(tmpl.vertices)} vertices -> {spec.template_store}, {path}, {png}")
+
+
+def read_template(spec: Spec) -> Template:
+    store = spec.template_store
+    if not store.exists():
+        raise StageError(f"{store}: not found; run `ddm-pipeline template {spec.path}` first")
+    g = zarr.open_group(str(store), mode="r")
+    if g.attrs.get("spec_sha256") != template_sha256(spec):
+        raise StageError(f"{store}: built for another spec; rerun `ddm-pipeline template {spec.path}`")
+    return Template(np.asarray(g["vertices"][:]), np.asarray(g["faces"][:]), g.attrs["kind"])
