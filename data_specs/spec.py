@@ -13,16 +13,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import sys
+import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib  # type: ignore[no-redef]
 
 TASKS = ("pointcloud", "mesh", "face")
 NORMALIZATIONS = ("unit_bbox", "unit_sphere", "none")

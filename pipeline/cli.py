@@ -38,7 +38,10 @@ def _load(spec_path: Path):
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}")
+    from rich.markup import escape
+
+    # soft_wrap: keep the message one line per line (paths intact, greppable).
+    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)
     raise typer.Exit(code=2)
 
 

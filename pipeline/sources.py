@@ -81,7 +81,8 @@ def _list_files(pattern: str, spec: Spec) -> list[Path]:
         raise InputError(pattern, f"no input files with suffix {', '.join(suffixes)}", f"fix [source].path in {spec.path}")
     # A folder can mix meshes and point clouds of the same shapes (e.g. pottery/meshes + clouds):
     # a point-cloud task prefers the clouds, mesh tasks need meshes.
-    wanted = POINT_SUFFIXES if spec.experiment.task == "pointcloud" else MESH_SUFFIXES
+    # .ply can be either, so it only counts as a point format when nothing else is there.
+    wanted = tuple(x for x in POINT_SUFFIXES if x != ".ply") if spec.experiment.task == "pointcloud" else MESH_SUFFIXES
     preferred = [f for f in files if f.suffix.lower() in wanted]
     return preferred or files
 

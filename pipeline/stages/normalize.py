@@ -69,10 +69,11 @@ def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console
             try:
                 rows.append(_normalize_one(spec, src, reference, report))
                 report.kept.append(src.shape_id)
-            except InputError as exc:
-                report.skipped.append((src.path, exc.reason if hasattr(exc, "reason") else str(exc)))
+            except Exception as exc:  # one bad file must not stop the others; it is reported below
+                reason = exc.reason if isinstance(exc, InputError) else f"{type(exc).__name__}: {exc}"
+                report.skipped.append((src.path, reason))
                 if strict:
-                    raise StageError(f"normalize --strict: {exc}") from exc
+                    raise StageError(f"normalize --strict: {src.path}: {reason}") from exc
             bar.advance(task)
     _print_summary(console, report, len(sources))
     if not rows:

@@ -1,0 +1,134 @@
+"""Bad inputs get a clear message naming the file and the fix, and nothing written is lost."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import zarr
+from typer.testing import CliRunner
+
+from data_specs import SCHEMA_VERSION, SpecError, StoreError, load_spec, mock_trajectory_store, validate_store
+from pipeline.cli import app
+from pipeline.io.meshes import write_obj
+
+runner = CliRunner()
+
+
+def _good_mesh(path: Path, scale: float) -> None:
+    m = trimesh.creation.icosphere(subdivisions=2, radius=scale)
+    write_obj(path, m.vertices, m.faces)
+
+
+@pytest.fixture
+def messy_folder(tmp_path):
+    d = tmp_path / "meshes"
+    d.mkdir()
+    _good_mesh(d / "good_a.obj", 1.0)
+    _good_mesh(d / "good_b.obj", 2.0)
+    (d / "empty.obj").write_bytes(b"")
+    m = trimesh.creation.box()
+    ply = m.export(file_type="ply")
+    (d / "truncated.ply").write_bytes(ply[: len(ply) // 2])
+    (d / "nan.obj").write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 2 3 4\nf 1 3 4\n")
+    (d / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n")
+    (d / "notamesh.stl").write_bytes(b"this is a shopping list, not a mesh\n" * 3)
+    return d
+
+
+def _spec(tmp_path: Path, folder: Path, extra: str = "") -> Path:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f"""
+[experiment]
+task = "pointcloud"
+output = "{tmp_path / 'out'}"
+[source]
+path = "{folder}"
+[normalize]
+n_points = 64
+{extra}
+""")
+    return spec
+
+
+def test_normalize_skips_bad_files_and_names_them(tmp_path, messy_folder):
+    result = runner.invoke(app, ["normalize", str(_spec(tmp_path, messy_folder))])
+    assert result.exit_code == 0, result.output
+    out = " ".join(result.output.split())
+    for name in ("empty.obj", "truncated.ply", "nan.obj", "flat.obj", "notamesh.stl"):
+        assert name in out, f"{name} not reported:\n{result.output}"
+    assert "2 of 7 inputs kept" in out
+    g = zarr.open_group(str(tmp_path / "out" / "normalized.zarr"), mode="r")
+    assert sorted(g["shape_id"][:]) == ["good_a", "good_b"]
+
+
+def test_strict_fails_and_keeps_previous_store(tmp_path, messy_folder):
+    spec = _spec(tmp_path, messy_folder)
+    assert runner.invoke(app, ["normalize", str(spec)]).exit_code == 0
+    store = tmp_path / "out" / "normalized.zarr"
+    before = np.asarray(zarr.open_group(str(store), mode="r")["points"][:])
+    result = runner.invoke(app, ["normalize", str(spec), "--strict", "--force"])
+    assert result.exit_code == 2 and "--strict" in result.output
+    assert np.array_equal(before, np.asarray(zarr.open_group(str(store), mode="r")["points"][:]))
+
+
+def test_nothing_usable_is_an_error(tmp_path):
+    d = tmp_path / "bad"
+    d.mkdir()
+    (d / "empty.obj").write_bytes(b"")
+    result = runner.invoke(app, ["normalize", str(_spec(tmp_path, d))])
+    assert result.exit_code == 2 and "no usable shape" in result.output
+
+
+def test_unknown_spec_field_names_file_section_and_field(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text('[ddk]\nstep = 10\n')
+    with pytest.raises(SpecError, match=r"s\.toml: \[ddk\]\.step: unknown field \(did you mean 'steps'\?\)"):
+        load_spec(spec)
+    result = runner.invoke(app, ["normalize", str(spec)])
+    assert result.exit_code == 2 and "unknown field" in result.output
+
+
+@pytest.mark.parametrize("body, match", [
+    ('[ddk]\nsteps = 100\ninterval = 30\n', r"\[ddk\]\.interval: must divide steps"),
+    ('[experiment]\ntask = "volume"\n', r"\[experiment\]\.task: 'volume' is not one of"),
+    ('[ddk]\neta = "fast"\n', r"\[ddk\]\.eta: expected a number"),
+    ('[cooking]\nx = 1\n', r"unknown section \[cooking\]"),
+    ('[template]\nkind = "given"\n', r"\[template\]\.path: required when kind = 'given'"),
+    ('[ddk\nsteps=1', r"not valid TOML"),
+])
+def test_wrong_spec_values(tmp_path, body, match):
+    spec = tmp_path / "s.toml"
+    spec.write_text(body)
+    with pytest.raises(SpecError, match=match):
+        load_spec(spec)
+
+
+def test_other_schema_version_is_refused(tmp_path):
+    store = tmp_path / "t.zarr"
+    mock_trajectory_store(store)
+    g = zarr.open_group(str(store), mode="r+")
+    g.attrs["schema_version"] = SCHEMA_VERSION + 1
+    with pytest.raises(StoreError, match=rf"schema version {SCHEMA_VERSION + 1}.*--force"):
+        validate_store(store)
+    result = runner.invoke(app, ["inspect", str(store)])
+    assert result.exit_code == 2 and "schema version" in result.output
+    assert np.asarray(zarr.open_group(str(store), mode="r")["complete"][:]).all()  # untouched
+
+
+def test_missing_store_and_non_store(tmp_path):
+    with pytest.raises(StoreError, match="no trajectory store here"):
+        validate_store(tmp_path / "nothing.zarr")
+    (tmp_path / "folder.zarr").mkdir()
+    with pytest.raises(StoreError):
+        validate_store(tmp_path / "folder.zarr")
+
+
+def test_write_shape_refuses_nan(tmp_path):
+    from data_specs import write_shape
+
+    g = mock_trajectory_store(tmp_path / "m.zarr", complete=False)
+    frames = np.full((6, 64, 3), np.nan, np.float32)
+    with pytest.raises(StoreError, match="non-finite"):
+        write_shape(g, 0, frames, 0.0)
+    assert not g["complete"][0]

@@ -1,0 +1,205 @@
+"""The precompute stages end to end on the embedded dataset: store contract, resume, shards, inspect."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import zarr
+from typer.testing import CliRunner
+
+from data_specs import load_spec, validate_store
+from pipeline.cli import app
+from pipeline.io.meshes import sample_surface
+from pipeline.sources import shape_seed
+from pipeline.synthetic import synthetic_shapes
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def write_spec(path: Path, output: Path, count=6, n_points=128, steps=40, interval=10, batch=2, extra="") -> Path:
+    path.write_text(f"""
+[experiment]
+name = "t"
+task = "pointcloud"
+output = "{output}"
+[source]
+path = "synthetic:blobs"
+count = {count}
+[normalize]
+n_points = {n_points}
+[template]
+kind = "average"
+n_vertices = {n_points}
+average_steps = 60
+average_batch = 4
+[ddk]
+steps = {steps}
+interval = {interval}
+batch_size = {batch}
+noise_std_start = 1e-3
+{extra}
+""")
+    return path
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    return result
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("demo")
+    spec = write_spec(tmp / "spec.toml", tmp / "out")
+    result = invoke("precompute", spec, "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    return load_spec(spec)
+
+
+def test_precompute_store_validates_and_converges(demo):
+    info = validate_store(demo.trajectory_store, require_complete=True)
+    assert (info.n_shapes, info.n_frames, info.n_vertices) == (6, 5, 128)
+    g = zarr.open_group(str(demo.trajectory_store), mode="r")
+    final = np.asarray(g["final_chamfer"][:])
+    # Sampling noise floor: chamfer between two independent samplings of the same shape.
+    from scipy.spatial import cKDTree
+
+    shapes = synthetic_shapes("blobs", 6, seed=0)
+    for s, shape in enumerate(shapes):
+        _, center, scale = None, np.asarray(zarr.open_group(str(demo.normalized_store))["center"][s]), float(zarr.open_group(str(demo.normalized_store))["scale"][s])
+        v = (shape.vertices - center) / scale
+        a, _ = sample_surface(v, shape.faces, 128, seed=101)
+        b, _ = sample_surface(v, shape.faces, 128, seed=202)
+        floor = (cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean()
+        assert final[s] < 2 * floor, (s, final[s], floor)
+        assert g["shape_id"][s] == shape.shape_id
+    assert (demo.output_dir / "template.png").stat().st_size > 0
+    assert (demo.output_dir / "ddk_strip.png").stat().st_size > 0
+
+
+def test_rerun_is_up_to_date_and_keeps_store(demo):
+    before = np.asarray(zarr.open_group(str(demo.trajectory_store))["frames"][:])
+    result = invoke("precompute", demo.path, "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    assert "up to date" in result.output and "0 to compute" in result.output
+    assert np.array_equal(before, np.asarray(zarr.open_group(str(demo.trajectory_store))["frames"][:]))
+
+
+def test_other_spec_is_refused_unless_force(demo, tmp_path):
+    text = Path(demo.path).read_text().replace("noise_std_start = 1e-3", "noise_std_start = 2e-3")
+    other = tmp_path / "other.toml"
+    other.write_text(text)
+    before = np.asarray(zarr.open_group(str(demo.trajectory_store))["frames"][0])
+    result = invoke("ddk", other, "--device", "cpu")
+    assert result.exit_code == 2 and "written by another spec" in result.output and "--force" in result.output
+    assert np.array_equal(before, np.asarray(zarr.open_group(str(demo.trajectory_store))["frames"][0]))
+
+
+def test_store_readable_with_zarr_alone(demo):
+    code = f"""
+import sys, zarr, numpy as np
+import data_specs
+info = data_specs.validate_store({str(demo.trajectory_store)!r}, require_complete=True)
+g = zarr.open_group({str(demo.trajectory_store)!r}, mode="r")
+x = np.asarray(g["frames"][0])
+assert x.shape == (info.n_frames, info.n_vertices, 3)
+assert np.array_equal(x[-1], g["template_vertices"][:])
+bad = [m for m in sys.modules if m.split(".")[0] in ("pipeline", "trainer", "torch", "pymeshlab")]
+assert not bad, bad
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+def test_inspect_json_export_render(demo, tmp_path):
+    result = invoke("inspect", demo.trajectory_store, "--json")
+    assert result.exit_code == 0, result.output
+    d = json.loads(result.output[result.output.index("{"):])
+    assert d["shapes"] == 6 and d["complete"] == 6 and d["frames_chunks"] == [1, 5, 128, 3]
+    assert d["bytes_on_disk"] > 0 and d["compression_ratio"] > 0.5
+    result = invoke("inspect", demo.trajectory_store, "--shape", "blobs_0002", "--export", tmp_path / "ex", "--render", tmp_path / "s.png")
+    assert result.exit_code == 0, result.output
+    files = sorted((tmp_path / "ex").glob("*.ply"))
+    assert len(files) == 5
+    cloud = trimesh.load(files[0])
+    g = zarr.open_group(str(demo.trajectory_store))
+    assert np.allclose(np.asarray(cloud.vertices), g["frames"][2, 0], atol=1e-6)
+    from PIL import Image
+
+    assert Image.open(tmp_path / "s.png").size[0] > 100
+    bad = invoke("inspect", demo.trajectory_store, "--shape", "nope", "--export", tmp_path / "x")
+    assert bad.exit_code == 2 and "no shape 'nope'" in bad.output
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "pipeline", *map(str, args)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def _prepared(tmp_path: Path, name: str, count=8) -> Path:
+    spec = write_spec(tmp_path / f"{name}.toml", tmp_path / name, count=count, n_points=256, steps=150, interval=30, batch=1)
+    assert invoke("normalize", spec).exit_code == 0
+    assert invoke("template", spec, "--device", "cpu").exit_code == 0
+    return spec
+
+
+def _frames(spec: Path) -> np.ndarray:
+    g = zarr.open_group(str(load_spec(spec).trajectory_store), mode="r")
+    assert np.asarray(g["complete"][:]).all()
+    return np.asarray(g["frames"][:])
+
+
+def test_killed_run_resumes_to_identical_store(tmp_path):
+    ref = _prepared(tmp_path, "ref")
+    assert invoke("ddk", ref, "--device", "cpu").exit_code == 0
+    spec = _prepared(tmp_path, "killed")
+    store = load_spec(spec).trajectory_store
+    proc = _cli("ddk", spec, "--device", "cpu")
+    deadline = time.time() + 120
+    done = 0
+    while time.time() < deadline:
+        time.sleep(0.2)
+        if store.exists():
+            try:
+                done = int(np.asarray(zarr.open_group(str(store), mode="r")["complete"][:]).sum())
+            except Exception:
+                continue
+            if done >= 2:
+                break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = np.asarray(zarr.open_group(str(store), mode="r")["complete"][:])
+    assert 2 <= partial.sum() < len(partial), "the kill must land mid-run"
+    result = invoke("ddk", spec, "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    assert f"{int(partial.sum())} already complete" in result.output
+    assert np.array_equal(_frames(spec), _frames(ref))
+
+
+def test_two_shards_equal_one_process(tmp_path):
+    ref = _prepared(tmp_path, "one", count=6)
+    assert invoke("ddk", ref, "--device", "cpu").exit_code == 0
+    spec = _prepared(tmp_path, "sharded", count=6)
+    procs = [_cli("ddk", spec, "--device", "cpu", "--shard", f"{i}/2") for i in range(2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert np.array_equal(_frames(spec), _frames(ref))
+    validate_store(load_spec(spec).trajectory_store, require_complete=True)
+
+
+def test_limit_then_rest(tmp_path):
+    spec = _prepared(tmp_path, "limited", count=4)
+    assert invoke("ddk", spec, "--device", "cpu", "--limit", "1").exit_code == 0
+    g = zarr.open_group(str(load_spec(spec).trajectory_store), mode="r")
+    assert np.asarray(g["complete"][:]).sum() == 1
+    assert invoke("ddk", spec, "--device", "cpu").exit_code == 0
+    assert np.asarray(g["complete"][:]).all()
