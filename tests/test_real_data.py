@@ -1,0 +1,66 @@
+"""The shipped specs on the shared real data, at small counts (skipped when the data is absent)."""
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+import zarr
+from rich.console import Console
+
+from conftest import SHARED_DATA, shared_path
+from data_specs import SPECS_DIR, load_spec, validate_store
+from pipeline.stages.deform import run_ddk
+from pipeline.stages.normalize import run_normalize
+from pipeline.stages.template import run_template
+
+QUIET = Console(quiet=True)
+
+
+def _shipped(name: str, tmp_path: Path, **sections):
+    spec = load_spec(SPECS_DIR / name)
+    spec = spec.replace("experiment", output=str(tmp_path / "out"))
+    for section, changes in sections.items():
+        spec = spec.replace(section, **changes)
+    return spec
+
+
+def _run_all(spec):
+    run_normalize(spec, console=QUIET)
+    run_template(spec, console=QUIET, device="cpu")
+    run_ddk(spec, device="cpu", console=QUIET)
+    return validate_store(spec.trajectory_store, require_complete=True)
+
+
+def test_pottery_pointclouds_all_stages(tmp_path):
+    shared_path("pointclouds", "pottery", "train")
+    spec = _shipped("pointcloud_pottery.toml", tmp_path,
+                    source={"path": str(SHARED_DATA / "pointclouds" / "pottery" / "*" / "0[06]0[0-2].npy")},
+                    template={"average_steps": 40}, ddk={"steps": 100, "interval": 20, "batch_size": 3})
+    info = _run_all(spec)
+    assert info.n_shapes == 6 and info.n_vertices == 2048 and info.n_frames == 6
+    g = zarr.open_group(str(spec.trajectory_store), mode="r")
+    paths = list(g["source_path"][:])
+    folder_split = np.array([{"train": 0, "val": 1, "test": 2}[Path(p).parent.name] for p in paths])
+    assert np.array_equal(info.split, folder_split), "split must come from the train/val/test folders"
+    assert set(folder_split) == {0, 1}
+    assert all(p.endswith(".npy") for p in paths)
+    assert np.all(np.asarray(g["final_chamfer"][:]) < 5e-3)
+
+
+def test_shared_meshes_all_stages(tmp_path):
+    shared_path("meshes", "spot.obj")
+    spec = _shipped("mesh_shared.toml", tmp_path,
+                    source={"path": str(SHARED_DATA / "meshes" / "s*.obj")},
+                    normalize={"n_points": 3000}, template={"n_vertices": 600},
+                    ddk={"steps": 200, "interval": 20, "batch_size": 2})
+    info = _run_all(spec)
+    g = zarr.open_group(str(spec.trajectory_store), mode="r")
+    assert sorted(g["shape_id"][:]) == ["spot", "stanford-bunny"]
+    faces = np.asarray(g["template_faces"][:])
+    for s in range(info.n_shapes):
+        mesh = trimesh.Trimesh(np.asarray(g["frames"][s, 0]), faces, process=False)
+        assert mesh.is_watertight and mesh.euler_number == 2
+    assert np.all(np.asarray(g["final_chamfer"][:]) < 0.02)
+    norm = zarr.open_group(str(spec.normalized_store), mode="r")
+    radii = np.linalg.norm(np.asarray(norm["points"][:]), axis=-1)
+    assert radii.max() <= 1.0 + 1e-5, "unit_sphere convention: targets inside the template sphere"
