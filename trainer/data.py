@@ -1,0 +1,150 @@
+"""Streaming training pairs out of trajectory stores (read with zarr through `data_specs` only).
+
+A *unit* of work is one block of frames of one shape: frames [k0-1, k0+Kc) where Kc is the
+store's frame-chunk length, so a unit is one chunk read (plus one frame of the previous chunk)
+and memory stays bounded by the shuffle buffer, whatever the store size.
+
+Every epoch, all units of the split are shuffled with (seed, epoch) — the same order in every
+process — and unit u goes to global worker ``u % (world_size * num_workers)``.  The pairs of a
+worker's units pass through a bounded shuffle buffer.  So over an epoch every (shape, frame)
+pair is yielded exactly once across all ranks and DataLoader workers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from torch.utils.data import IterableDataset, get_worker_info
+
+from data_specs import SPLITS, StoreError, StoreInfo, validate_store
+
+
+@dataclass(frozen=True)
+class Unit:
+    store: int
+    shape: int
+    k_start: int  # first frame index k whose pair (k, k-1) this unit yields (k >= 1)
+    k_stop: int
+
+
+def open_stores(paths: Sequence[str | Path]) -> list[StoreInfo]:
+    """Validate every store and check they can be batched together (same V, M, task)."""
+    infos = [validate_store(p) for p in paths]
+    if not infos:
+        raise StoreError("no trajectory store given (set [train].stores or pass --store)")
+    first = infos[0]
+    for info in infos[1:]:
+        if (info.n_vertices, info.n_target_points, info.task) != (first.n_vertices, first.n_target_points, first.task):
+            raise StoreError(f"{info.path}: V={info.n_vertices}, M={info.n_target_points}, task={info.task} differ from "
+                             f"{first.path}; stores trained together must match")
+    return infos
+
+
+def make_units(infos: Sequence[StoreInfo], split: str | None, chunk_frames: Sequence[int]) -> list[Unit]:
+    """All units of complete shapes of a split (None = every split), in store/shape/frame order."""
+    units = []
+    for i, (info, kc) in enumerate(zip(infos, chunk_frames)):
+        ok = info.complete.copy()
+        if split is not None:
+            ok &= info.split == SPLITS[split]
+        for s in np.flatnonzero(ok):
+            for k0 in range(0, info.n_frames, kc):
+                start, stop = max(k0, 1), min(k0 + kc, info.n_frames)
+                if start < stop:
+                    units.append(Unit(i, int(s), start, stop))
+    return units
+
+
+class TrajectoryPairs(IterableDataset):
+    """Yields dicts of training pairs, one per (shape, frame k >= 1):
+
+    ``x_t`` (V, 3) frame k, ``x_prev`` (V, 3) frame k-1, ``t`` () float t_k / T in (0, 1],
+    ``t_prev`` () float t_{k-1} / T, ``k`` () int64, ``shape`` () int64 (index in its store),
+    ``store`` () int64, ``x_data`` (M, 3) the target points of the shape (for the latent encoder).
+
+    Args:
+        stores: trajectory store paths.
+        split: "train" / "val" / "test" or None for all complete shapes.
+        shuffle_buffer: pairs held for shuffling (memory bound: buffer * V * 24 bytes).
+        seed, epoch: the shuffle order; call `set_epoch` between epochs.
+        rank, world_size: distributed split (defaults read from torch.distributed if initialised).
+    """
+
+    def __init__(self, stores: Sequence[str | Path], split: str | None = "train", shuffle_buffer: int = 256,
+                 seed: int = 0, epoch: int = 0, rank: int | None = None, world_size: int | None = None,
+                 shuffle: bool = True):
+        super().__init__()
+        self.paths = [str(p) for p in stores]
+        self.infos = open_stores(self.paths)
+        self.chunk_frames = [int(zarr.open_group(p, mode="r")["frames"].chunks[1]) for p in self.paths]
+        self.units = make_units(self.infos, split, self.chunk_frames)
+        if not self.units:
+            raise StoreError(f"{self.paths}: no complete shapes in split {split!r}")
+        self.split = split
+        self.shuffle_buffer = max(1, shuffle_buffer)
+        self.seed = seed
+        self.epoch = epoch
+        self.shuffle = shuffle
+        if rank is None or world_size is None:
+            dist = torch.distributed
+            ready = dist.is_available() and dist.is_initialized()
+            rank, world_size = (dist.get_rank(), dist.get_world_size()) if ready else (0, 1)
+        self.rank, self.world_size = rank, world_size
+
+    @property
+    def pairs_per_epoch(self) -> int:
+        return sum(u.k_stop - u.k_start for u in self.units)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _my_units(self) -> tuple[list[Unit], int]:
+        info = get_worker_info()
+        n_workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
+        order = np.arange(len(self.units))
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, self.epoch]).permutation(len(self.units))
+        slot = self.rank * n_workers + worker
+        total = self.world_size * n_workers
+        return [self.units[i] for i in order[slot::total]], slot
+
+    def __iter__(self) -> Iterator[dict]:
+        units, slot = self._my_units()
+        rng = np.random.default_rng([self.seed, self.epoch, 1 + slot])
+        groups = [zarr.open_group(p, mode="r") for p in self.paths]
+        buffer: list[dict] = []
+        for unit in units:
+            for item in self._read(groups, unit):
+                if not self.shuffle:
+                    yield item
+                    continue
+                if len(buffer) < self.shuffle_buffer:
+                    buffer.append(item)
+                    continue
+                j = int(rng.integers(len(buffer)))
+                buffer[j], item = item, buffer[j]
+                yield item
+        if self.shuffle:
+            for j in rng.permutation(len(buffer)):
+                yield buffer[j]
+
+    def _read(self, groups: list[zarr.Group], unit: Unit) -> Iterator[dict]:
+        g = groups[unit.store]
+        info = self.infos[unit.store]
+        frames = np.asarray(g["frames"][unit.shape, unit.k_start - 1 : unit.k_stop])  # (n+1, V, 3)
+        x_data = torch.from_numpy(np.asarray(g["target_points"][unit.shape]))
+        T = float(info.steps)
+        for k in range(unit.k_start, unit.k_stop):
+            row = k - unit.k_start + 1
+            yield {
+                "x_t": torch.from_numpy(frames[row]), "x_prev": torch.from_numpy(frames[row - 1]),
+                "t": torch.tensor(info.frame_times[k] / T, dtype=torch.float32),
+                "t_prev": torch.tensor(info.frame_times[k - 1] / T, dtype=torch.float32),
+                "k": torch.tensor(k), "shape": torch.tensor(unit.shape), "store": torch.tensor(unit.store),
+                "x_data": x_data,
+            }

@@ -1,0 +1,490 @@
+"""The regressor phi(x_t, t[, z]) -> per-vertex offset (DDM, appendix "Point transformer network").
+
+A PointNet++ single-scale-grouping segmentation backbone with:
+
+* a two-layer MLP on the vertex coordinates as the only input (no normals, no faces);
+* a sinusoidal time embedding driving scale-and-shift (FiLM) modulation before the feature
+  layers of the input stem and of every set-abstraction / feature-propagation block;
+* one transformer block over the centroids between two consecutive set-abstraction blocks;
+* a three-layer linear head regressing the offset, its last layer zero-initialised so an
+  untrained model is the identity step x_{t-1} = x_t + 0.
+
+Shape letters: B batch, N points, M centroids, K neighbours per centroid, C channels,
+D latent dimension, E time-embedding dimension.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "SIZES",
+    "CONDITIONINGS",
+    "ModelConfig",
+    "PointTransformerRegressor",
+    "SinusoidalTimeEmbedding",
+    "SetAbstraction",
+    "FeaturePropagation",
+    "TransformerBlock",
+    "FiLM",
+    "farthest_point_sample",
+    "ball_query",
+    "index_points",
+    "three_nn_interpolate",
+    "sinusoidal_embedding",
+    "build_model",
+    "count_parameters",
+]
+
+SIZES = ("tiny", "small", "paper")
+CONDITIONINGS = ("none", "latent")
+
+# Exact distances: the matmul shortcut of cdist has ~1e-3 float32 error, enough to move points
+# across a ball-query radius and to make a centroid's distance to itself non-zero.
+_EXACT_CDIST = "donot_use_mm_for_euclid_dist"
+
+
+# --------------------------------------------------------------------------------------------
+# Point operations
+# --------------------------------------------------------------------------------------------
+
+
+def index_points(points: Tensor, idx: Tensor) -> Tensor:
+    """Gather per-batch rows: points (B, N, C), idx (B, *S) long -> (B, *S, C)."""
+    batch = torch.arange(points.shape[0], device=points.device)
+    batch = batch.view(-1, *([1] * (idx.dim() - 1)))
+    return points[batch, idx]
+
+
+@torch.no_grad()
+def farthest_point_sample(xyz: Tensor, m: int, generator: torch.Generator | None = None) -> Tensor:
+    """Batched farthest point sampling.
+
+    xyz (B, N, 3) -> indices (B, m) long. Starts at index 0 (deterministic) unless a generator
+    is given, in which case the start index of each batch element is drawn from it.
+    """
+    b, n, _ = xyz.shape
+    if not 1 <= m <= n:
+        raise ValueError(f"farthest_point_sample: need 1 <= m <= N, got m={m}, N={n}")
+    device = xyz.device
+    if generator is None:
+        farthest = torch.zeros(b, dtype=torch.long, device=device)
+    else:
+        farthest = torch.randint(n, (b,), generator=generator, device=generator.device).to(device)
+    idx = torch.empty(b, m, dtype=torch.long, device=device)
+    min_dist = torch.full((b, n), float("inf"), dtype=xyz.dtype, device=device)
+    # (B, 3, N) layout: the per-step reduction over 3 coordinates runs along a leading axis,
+    # several times faster on CPU than summing the last axis of (B, N, 3).
+    xyz_t = xyz.transpose(1, 2).contiguous()
+    for i in range(m):
+        idx[:, i] = farthest
+        centre = xyz_t.gather(2, farthest.view(b, 1, 1).expand(b, 3, 1))  # (B, 3, 1)
+        min_dist = torch.minimum(min_dist, (xyz_t - centre).square().sum(1))
+        farthest = min_dist.argmax(-1)
+    return idx
+
+
+@torch.no_grad()
+def ball_query(radius: float, k: int, xyz: Tensor, centers: Tensor) -> Tensor:
+    """Neighbours of each centre within `radius`.
+
+    xyz (B, N, 3), centers (B, M, 3) -> indices (B, M, k) long. Returns the (up to) k nearest
+    points within the radius, nearest first; missing slots repeat the first (nearest) one. A
+    centre with no point within the radius gets its nearest point in every slot.
+    """
+    dist = torch.cdist(centers, xyz, compute_mode=_EXACT_CDIST)  # (B, M, N)
+    kk = min(k, xyz.shape[1])
+    # The k nearest points within the radius are the k nearest overall minus those outside it.
+    vals, idx = dist.topk(kk, dim=-1, largest=False)  # ascending distance
+    nearest = idx[..., :1]
+    idx = torch.where(vals > radius, nearest, idx)
+    if kk < k:
+        idx = torch.cat([idx, nearest.expand(*nearest.shape[:-1], k - kk)], dim=-1)
+    return idx
+
+
+def _smallest_k(dist: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """k smallest entries of the last axis, ascending; overwrites `dist`. (*, M) -> 2 x (*, k).
+
+    For very small k, k rounds of min are about twice as fast as topk on CPU.
+    """
+    vals, idx = [], []
+    for _ in range(k):
+        v, i = dist.min(-1, keepdim=True)
+        vals.append(v)
+        idx.append(i)
+        dist.scatter_(-1, i, float("inf"))
+    return torch.cat(vals, -1), torch.cat(idx, -1)
+
+
+def three_nn_interpolate(xyz_dense: Tensor, xyz_sparse: Tensor, feats_sparse: Tensor) -> Tensor:
+    """Inverse-squared-distance interpolation from the 3 nearest sparse points.
+
+    xyz_dense (B, N, 3), xyz_sparse (B, M, 3), feats_sparse (B, M, C) -> (B, N, C).
+    """
+    with torch.no_grad():
+        dist = torch.cdist(xyz_dense, xyz_sparse, compute_mode=_EXACT_CDIST)  # (B, N, M)
+        d, idx = _smallest_k(dist, min(3, xyz_sparse.shape[1]))
+        w = 1.0 / (d * d + 1e-8)
+        w = w / w.sum(-1, keepdim=True)
+    return (index_points(feats_sparse, idx) * w.unsqueeze(-1)).sum(-2)
+
+
+# --------------------------------------------------------------------------------------------
+# Time embedding and modulation
+# --------------------------------------------------------------------------------------------
+
+
+def sinusoidal_embedding(t: Tensor, dim: int, scale: float = 1000.0, max_period: float = 10000.0) -> Tensor:
+    """DDPM sinusoidal features of t (B,) in [0, 1] -> (B, dim); t is scaled by `scale` first."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=t.dtype) / half)
+    args = (t * scale).unsqueeze(-1) * freqs
+    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """t (B,) in [0, 1] (normalised diffusion time t/T) -> embedding (B, dim)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"time embedding dim must be even, got {dim}")
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim))
+
+    def forward(self, t: Tensor) -> Tensor:
+        return self.mlp(sinusoidal_embedding(t, self.dim))
+
+
+class FiLM(nn.Module):
+    """Scale-and-shift modulation: h (B, *, C), cond (B, Cc) -> h * (1 + scale) + shift."""
+
+    def __init__(self, cond_dim: int, channels: int):
+        super().__init__()
+        self.proj = nn.Linear(cond_dim, 2 * channels)
+
+    def forward(self, h: Tensor, cond: Tensor) -> Tensor:
+        scale, shift = self.proj(cond).chunk(2, dim=-1)
+        shape = (cond.shape[0],) + (1,) * (h.dim() - 2) + (h.shape[-1],)
+        return h * (1 + scale.view(shape)) + shift.view(shape)
+
+
+class ModulatedMLP(nn.Module):
+    """Shared per-point MLP, Linear -> LayerNorm -> [FiLM on the first layer] -> SiLU.
+
+    h (B, *, C_in), cond (B, Cc) -> (B, *, widths[-1]).
+    """
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...], cond_dim: int):
+        super().__init__()
+        dims = (in_channels, *widths)
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.norms = nn.ModuleList(nn.LayerNorm(c) for c in widths)
+        self.film = FiLM(cond_dim, widths[0])
+        self.act = nn.SiLU()
+
+    def forward(self, h: Tensor, cond: Tensor) -> Tensor:
+        for i, (linear, norm) in enumerate(zip(self.linears, self.norms)):
+            h = norm(linear(h))
+            if i == 0:
+                h = self.film(h, cond)
+            h = self.act(h)
+        return h
+
+
+# --------------------------------------------------------------------------------------------
+# PointNet++ blocks and the transformer block
+# --------------------------------------------------------------------------------------------
+
+
+class SetAbstraction(nn.Module):
+    """Single-scale grouping: FPS + ball query + shared MLP on [relative xyz, feats] + max-pool.
+
+    xyz (B, N, 3), feats (B, N, C), cond (B, Cc) -> centroids (B, M, 3), feats (B, M, C_out),
+    with M = min(npoint, N).
+    """
+
+    def __init__(self, npoint: int, radius: float, nsample: int, in_channels: int,
+                 widths: tuple[int, ...], cond_dim: int):
+        super().__init__()
+        self.npoint, self.radius, self.nsample = npoint, radius, nsample
+        self.mlp = ModulatedMLP(in_channels + 3, widths, cond_dim)
+
+    def forward(self, xyz: Tensor, feats: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        m = min(self.npoint, xyz.shape[1])
+        centroids = index_points(xyz, farthest_point_sample(xyz.detach(), m))
+        group = ball_query(self.radius, self.nsample, xyz.detach(), centroids.detach())  # (B, M, K)
+        # Offsets in radius units keep the first layer's input O(1) at every level.
+        rel = (index_points(xyz, group) - centroids.unsqueeze(2)) / self.radius
+        h = torch.cat([rel, index_points(feats, group)], dim=-1)  # (B, M, K, 3 + C)
+        return centroids, self.mlp(h, cond).amax(dim=2)
+
+
+class FeaturePropagation(nn.Module):
+    """3-NN interpolation of coarse features onto the denser level, concat skip, shared MLP.
+
+    xyz_dense (B, N, 3), xyz_sparse (B, M, 3), feats_dense (B, N, C_skip),
+    feats_sparse (B, M, C), cond (B, Cc) -> (B, N, C_out).
+    """
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...], cond_dim: int):
+        super().__init__()
+        self.mlp = ModulatedMLP(in_channels, widths, cond_dim)
+
+    def forward(self, xyz_dense: Tensor, xyz_sparse: Tensor, feats_dense: Tensor,
+                feats_sparse: Tensor, cond: Tensor) -> Tensor:
+        interp = three_nn_interpolate(xyz_dense.detach(), xyz_sparse.detach(), feats_sparse)
+        return self.mlp(torch.cat([interp, feats_dense], dim=-1), cond)
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LayerNorm self-attention + MLP with residuals over centroid tokens.
+
+    xyz (B, M, 3), feats (B, M, C) -> (B, M, C). A learned positional encoding of the centroid
+    coordinates is added to the tokens first.
+    """
+
+    def __init__(self, channels: int, n_heads: int, mlp_ratio: int = 2):
+        super().__init__()
+        self.pos = nn.Sequential(nn.Linear(3, channels), nn.SiLU(), nn.Linear(channels, channels))
+        self.norm1 = nn.LayerNorm(channels)
+        self.attn = nn.MultiheadAttention(channels, n_heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(channels)
+        self.mlp = nn.Sequential(
+            nn.Linear(channels, mlp_ratio * channels), nn.SiLU(), nn.Linear(mlp_ratio * channels, channels)
+        )
+
+    def forward(self, xyz: Tensor, feats: Tensor) -> Tensor:
+        h = feats + self.pos(xyz)
+        q = self.norm1(h)
+        h = h + self.attn(q, q, q, need_weights=False)[0]
+        return h + self.mlp(self.norm2(h))
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+_PRESETS: dict[str, dict] = {
+    # Sized for CPU training: >= 30 samples/s of 2048 points on 2 cores (forward+backward+AdamW).
+    "tiny": dict(
+        in_channels=32, time_dim=64, head_hidden=64,
+        sa_npoint=(128, 32), sa_radius=(0.2, 0.4), sa_nsample=(16, 16),
+        sa_mlps=((32, 32, 64), (64, 64, 128)), fp_mlps=((128, 64), (64,)),
+        transformer_level=0, n_heads=2, transformer_mlp_ratio=2,
+    ),
+    # Half the paper's channels (about a quarter of its weights) and a quarter of its centroids.
+    "small": dict(
+        in_channels=32, time_dim=64, head_hidden=64,
+        sa_npoint=(256, 64, 16, 8), sa_radius=(0.1, 0.2, 0.4, 0.8), sa_nsample=(32, 32, 32, 32),
+        sa_mlps=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128, 256)),
+        fp_mlps=((128, 128), (128, 128), (128, 64), (64, 64, 64)),
+        transformer_level=2, n_heads=4, transformer_mlp_ratio=2,
+    ),
+    # PointNet++ SSG segmentation widths (Qi et al. 2017), as the paper keeps them.
+    "paper": dict(
+        in_channels=32, time_dim=128, head_hidden=128,
+        sa_npoint=(1024, 256, 64, 16), sa_radius=(0.1, 0.2, 0.4, 0.8), sa_nsample=(32, 32, 32, 32),
+        sa_mlps=((32, 32, 64), (64, 64, 128), (128, 128, 256), (256, 256, 512)),
+        fp_mlps=((256, 256), (256, 256), (256, 128), (128, 128, 128)),
+        transformer_level=2, n_heads=4, transformer_mlp_ratio=2,
+    ),
+}
+
+
+def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of PointTransformerRegressor; build one with `ModelConfig.from_size`.
+
+    sa_* give one entry per set-abstraction level (finest first); fp_mlps one entry per
+    feature-propagation block (coarsest first, the last one lands on the input points). The
+    transformer sits after SA level `transformer_level`, before SA level `transformer_level + 1`.
+    Radii are in the units of the input coordinates (unit-box normalised shapes).
+    """
+
+    size: str = "tiny"
+    conditioning: str = "none"
+    latent_dim: int = 64
+    in_channels: int = 32
+    time_dim: int = 64
+    head_hidden: int = 64
+    sa_npoint: tuple[int, ...] = (128, 32)
+    sa_radius: tuple[float, ...] = (0.2, 0.4)
+    sa_nsample: tuple[int, ...] = (16, 16)
+    sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128))
+    fp_mlps: tuple[tuple[int, ...], ...] = ((128, 64), (64,))
+    transformer_level: int = 0
+    n_heads: int = 2
+    transformer_mlp_ratio: int = 2
+
+    def __post_init__(self) -> None:
+        _check_choice("size", self.size, SIZES)
+        _check_choice("conditioning", self.conditioning, CONDITIONINGS)
+        levels = len(self.sa_npoint)
+        if levels < 2:
+            raise ValueError("need at least 2 set-abstraction levels (the transformer sits between two)")
+        for name in ("sa_radius", "sa_nsample", "sa_mlps", "fp_mlps"):
+            if len(getattr(self, name)) != levels:
+                raise ValueError(f"{name} needs {levels} entries (one per SA level), got {len(getattr(self, name))}")
+        if any(len(w) == 0 for w in (*self.sa_mlps, *self.fp_mlps)):
+            raise ValueError("every SA/FP MLP needs at least one layer")
+        if not 0 <= self.transformer_level <= levels - 2:
+            raise ValueError(f"transformer_level must be in [0, {levels - 2}], got {self.transformer_level}")
+        width = self.sa_mlps[self.transformer_level][-1]
+        if width % self.n_heads:
+            raise ValueError(f"transformer width {width} is not divisible by n_heads={self.n_heads}")
+        if self.time_dim % 2:
+            raise ValueError(f"time_dim must be even, got {self.time_dim}")
+        if self.latent_dim < 1:
+            raise ValueError(f"latent_dim must be positive, got {self.latent_dim}")
+
+    @classmethod
+    def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64) -> "ModelConfig":
+        """Preset widths for size in SIZES ("tiny" | "small" | "paper")."""
+        _check_choice("size", size, SIZES)
+        return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, **_PRESETS[size])
+
+    @property
+    def cond_dim(self) -> int:
+        """Width of the conditioning vector fed to every FiLM: E (+ D with latent conditioning)."""
+        return self.time_dim + (self.latent_dim if self.conditioning == "latent" else 0)
+
+    def to_dict(self) -> dict:
+        """JSON-friendly dict (tuples become lists)."""
+        return _lists(asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        """Inverse of `to_dict`; unknown keys raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
+        return cls(**{k: _tuples(v) for k, v in d.items()})
+
+
+def _lists(v):
+    if isinstance(v, dict):
+        return {k: _lists(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_lists(x) for x in v]
+    return v
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+# --------------------------------------------------------------------------------------------
+# The regressor
+# --------------------------------------------------------------------------------------------
+
+
+class PointTransformerRegressor(nn.Module):
+    """phi(x_t, t[, z]) -> per-vertex offset.
+
+    forward(x (B, N, 3), t (B,) in [0, 1], z (B, D) | None) -> offset (B, N, 3), same dtype as x.
+    Works for any N >= 1 (the number of centroids is clipped to the points available).
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        c0, cond = config.in_channels, config.cond_dim
+        self.time_embed = SinusoidalTimeEmbedding(config.time_dim)
+        self.cond_act = nn.SiLU()
+        self.input_mlp = nn.Sequential(nn.Linear(3, c0), nn.SiLU(), nn.Linear(c0, c0))
+        self.input_norm = nn.LayerNorm(c0)
+        self.input_film = FiLM(cond, c0)
+
+        level_channels = [c0]
+        self.sa = nn.ModuleList()
+        for npoint, radius, nsample, widths in zip(
+            config.sa_npoint, config.sa_radius, config.sa_nsample, config.sa_mlps
+        ):
+            self.sa.append(SetAbstraction(npoint, radius, nsample, level_channels[-1], widths, cond))
+            level_channels.append(widths[-1])
+
+        self.transformer = TransformerBlock(
+            level_channels[config.transformer_level + 1], config.n_heads, config.transformer_mlp_ratio
+        )
+
+        self.fp = nn.ModuleList()
+        coarse = level_channels[-1]
+        for j, widths in enumerate(config.fp_mlps):
+            skip = level_channels[len(config.sa_mlps) - 1 - j]
+            self.fp.append(FeaturePropagation(coarse + skip, widths, cond))
+            coarse = widths[-1]
+
+        h = config.head_hidden
+        self.head = nn.Sequential(
+            nn.Linear(coarse, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, 3)
+        )
+        # Zero last layer: the untrained model predicts no offset, i.e. the identity step.
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    def _condition(self, t: Tensor, z: Tensor | None) -> Tensor:
+        """t (B,), z (B, D) | None -> conditioning vector (B, cond_dim)."""
+        cond = self.cond_act(self.time_embed(t))
+        return cond if z is None else torch.cat([cond, z], dim=-1)
+
+    def _check_inputs(self, x: Tensor, t: Tensor, z: Tensor | None) -> Tensor:
+        """Validate shapes; returns t broadcast to (B,)."""
+        if x.dim() != 3 or x.shape[-1] != 3:
+            raise ValueError(f"x must be (B, N, 3), got {tuple(x.shape)}")
+        b = x.shape[0]
+        t = torch.as_tensor(t, device=x.device)
+        if t.dim() == 0:
+            t = t.expand(b)
+        if t.shape != (b,):
+            raise ValueError(f"t must be (B,) = ({b},), got {tuple(t.shape)}")
+        if self.config.conditioning == "none":
+            if z is not None:
+                raise ValueError("this model has conditioning='none'; z must be None")
+        elif z is None or z.shape != (b, self.config.latent_dim):
+            got = None if z is None else tuple(z.shape)
+            raise ValueError(f"conditioning='latent' needs z of shape ({b}, {self.config.latent_dim}), got {got}")
+        return t
+
+    def forward(self, x: Tensor, t: Tensor, z: Tensor | None = None) -> Tensor:
+        """x (B, N, 3), t (B,) in [0, 1], z (B, D) | None -> offset (B, N, 3)."""
+        t = self._check_inputs(x, t, z)
+        dtype = self.head[-1].weight.dtype
+        xyz = x.to(dtype)
+        cond = self._condition(t.to(dtype), None if z is None else z.to(dtype))
+
+        feats = self.input_film(self.input_norm(self.input_mlp(xyz)), cond)
+        xyzs, level_feats = [xyz], [feats]
+        for level, sa in enumerate(self.sa):
+            centroids, feats = sa(xyzs[-1], level_feats[-1], cond)
+            if level == self.config.transformer_level:
+                feats = self.transformer(centroids, feats)
+            xyzs.append(centroids)
+            level_feats.append(feats)
+
+        h = level_feats[-1]
+        for j, fp in enumerate(self.fp):
+            dense = len(self.sa) - 1 - j
+            h = fp(xyzs[dense], xyzs[dense + 1], level_feats[dense], h, cond)
+        return self.head(h).to(x.dtype)
+
+
+def build_model(config: ModelConfig) -> PointTransformerRegressor:
+    """The regressor for `config`."""
+    return PointTransformerRegressor(config)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable scalars in `model`."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

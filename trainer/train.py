@@ -1,0 +1,273 @@
+"""`ddm-train fit`: imitation learning (paper Algorithm 2), one loop read top to bottom.
+
+    ddm-train fit data_specs/specs/demo.toml --max-steps 600
+    torchrun --nproc_per_node 2 -m trainer fit SPEC        # DDP: gloo on CPU, nccl on CUDA
+
+DDK loss: ``| x_in + phi(x_in, t) - x_{t-1} |^2`` with ``x_in = x_t + eps``, eps ~ N(0, beta I),
+averaged over points and batch (+ kl_weight * KL in latent mode).  GDK loss (the baseline):
+DDPM epsilon-prediction on the target points.  AdamW + cosine schedule.  Checkpoints hold
+model, optimizer, scheduler, RNG states and the data-stream position (epoch, batches consumed),
+so that `--resume` continues exactly where an interrupted run stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from rich.console import Console
+from torch.utils.data import DataLoader
+
+from data_specs import TrainSection
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .data import TrajectoryPairs
+from .gdk import GaussianSchedule
+from .model import ModelConfig
+from .network import DDMNetwork
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """The resolved [train] options (spec values with command-line overrides)."""
+
+    stores: tuple[str, ...]
+    output: str
+    kernel: str = "ddk"
+    model_size: str = "tiny"
+    conditioning: str = "none"
+    latent_dim: int = 64
+    kl_weight: float = 1e-3
+    prior: str = "normal"
+    batch_size: int = 32
+    max_steps: int = 100_000
+    lr: float = 2e-4
+    weight_decay: float = 1e-6
+    beta: float = 0.05
+    checkpoint_every: int = 1000
+    log_every: int = 10
+    shuffle_buffer: int = 256
+    workers: int = 0
+    seed: int = 0
+    device: str = "auto"
+    resume: bool = False
+    gdk_steps: int = 100
+
+    @classmethod
+    def from_section(cls, section: TrainSection, stores, output, **overrides) -> "FitOptions":
+        base = {f.name: getattr(section, f.name) for f in dataclasses.fields(section) if f.name in
+                {g.name for g in dataclasses.fields(cls)} and f.name not in ("stores", "output")}
+        base.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(stores=tuple(str(s) for s in stores), output=str(output), **base)
+
+    @property
+    def checkpoint(self) -> Path:
+        return Path(self.output) / "checkpoint.pt"
+
+
+@dataclass
+class FitResult:
+    checkpoint: Path
+    final_loss: float
+    metrics: Path
+    steps: int
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda: torch sees no CUDA device (install a CUDA build of torch, or use --device cpu)")
+        return torch.device("cuda", local_rank)
+    if name != "cpu":
+        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
+    return torch.device("cpu")
+
+
+def _distributed(device_name: str) -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, 0
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    dist = torch.distributed
+    if not dist.is_initialized():
+        use_nccl = device_name != "cpu" and torch.cuda.is_available()
+        dist.init_process_group(backend="nccl" if use_nccl else "gloo")
+    return dist.get_rank(), dist.get_world_size(), local
+
+
+def build_network(opts: FitOptions) -> DDMNetwork:
+    return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim), opts.prior)
+
+
+def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
+    console = console or Console()
+    rank, world, local = _distributed(opts.device)
+    device = resolve_device(opts.device, local)
+    is_main = rank == 0
+    out = Path(opts.output)
+    out.mkdir(parents=True, exist_ok=True)
+
+    dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
+                              rank=rank, world_size=world)
+    torch.manual_seed(opts.seed)  # same initial weights on every rank
+    net = build_network(opts).to(device)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=opts.max_steps)
+    noise_rng = torch.Generator().manual_seed(opts.seed * 1009 + rank + 1)
+    schedule = GaussianSchedule(steps=opts.gdk_steps)
+    step, epoch, skip = 0, 0, 0
+    if opts.resume and opts.checkpoint.exists():
+        ckpt = load_checkpoint(opts.checkpoint, expect_model=net.config.to_dict(), expect_kernel=opts.kernel)
+        net.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        torch.set_rng_state(ckpt["rng"])
+        noise_rng.set_state(ckpt["noise_rng"][rank] if isinstance(ckpt["noise_rng"], list) else ckpt["noise_rng"])
+        step, epoch, skip = ckpt["step"], ckpt["epoch"], ckpt["batches_in_epoch"]
+        if is_main:
+            console.print(f"fit: resuming {opts.checkpoint} at step {step} (epoch {epoch}, batch {skip})")
+    model = net
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
+
+    loader_kwargs = dict(batch_size=opts.batch_size, num_workers=opts.workers, pin_memory=device.type == "cuda")
+    dataset.set_epoch(epoch)
+    batches = iter(DataLoader(dataset, **loader_kwargs))
+    for _ in range(skip):  # replay the stream position of the checkpoint (same seeds -> same batches)
+        next(batches)
+    batches_in_epoch = skip
+
+    metrics_path = out / "metrics.jsonl"
+    if is_main and not (opts.resume and metrics_path.exists()):
+        metrics_path.write_text("")
+    meta = _store_meta(opts.stores)
+    if is_main:
+        console.print(f"fit: {opts.kernel} {opts.model_size}/{opts.conditioning} on {dataset.pairs_per_epoch} training pairs "
+                      f"per epoch ({', '.join(opts.stores)}), device {device}, world {world}, batch {opts.batch_size}")
+    window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
+    last_loss = float("nan")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(TextColumn("[bold]fit"), BarColumn(), MofNCompleteColumn(),
+                        TextColumn("loss {task.fields[loss]}  {task.fields[rate]} samples/s"), TimeRemainingColumn(),
+                        console=console, disable=not is_main)
+    with progress:
+        task = progress.add_task("fit", total=opts.max_steps, completed=step, loss="-", rate="-")
+        net.train()
+        while step < opts.max_steps:
+            try:
+                batch = next(batches)
+            except StopIteration:
+                epoch += 1
+                dataset.set_epoch(epoch)
+                batches = iter(DataLoader(dataset, **loader_kwargs))
+                batches_in_epoch = 0
+                continue
+            batches_in_epoch += 1
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            loss, recon, kl, identity = _loss(model, net, batch, opts, noise_rng, schedule)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            window_loss += float(recon)
+            window_id += float(identity)
+            window_n += 1
+            last_loss = float(loss.detach())
+            if step % opts.log_every == 0 or step == opts.max_steps:
+                dt = time.perf_counter() - t_window
+                rate = window_n * opts.batch_size * world / max(dt, 1e-9)
+                record = {"step": step, "epoch": epoch, "loss": window_loss / window_n, "identity_loss": window_id / window_n,
+                          "kl": float(kl), "lr": scheduler.get_last_lr()[0], "samples_per_s": rate}
+                if is_main:
+                    with metrics_path.open("a") as f:
+                        f.write(json.dumps(record) + "\n")
+                progress.update(task, completed=step, loss=f"{record['loss']:.3e}", rate=f"{rate:.0f}")
+                window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
+            if step % opts.checkpoint_every == 0 or step == opts.max_steps:
+                noise_states = _gather_noise_states(noise_rng, world)
+                if is_main:
+                    save_checkpoint(opts.checkpoint, {
+                        **meta, "model_config": net.config.to_dict(), "prior": opts.prior, "kernel": opts.kernel,
+                        "train": dataclasses.asdict(opts), "gdk_steps": opts.gdk_steps,
+                        "model": net.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                        "step": step, "epoch": epoch, "batches_in_epoch": batches_in_epoch,
+                        "rng": torch.get_rng_state(), "noise_rng": noise_states,
+                    })
+    if is_main:
+        from .plots import plot_loss_curve
+
+        png = plot_loss_curve(metrics_path, out / "loss.png")
+        console.print(f"fit: {step} steps, last loss {last_loss:.4g}; checkpoint {opts.checkpoint}, log {metrics_path}, curve {png}")
+    return FitResult(opts.checkpoint, last_loss, metrics_path, step)
+
+
+def _loss(model, net: DDMNetwork, batch: dict, opts: FitOptions, noise_rng: torch.Generator, schedule: GaussianSchedule):
+    x_t, x_prev, x_data = batch["x_t"], batch["x_prev"], batch["x_data"]
+    identity = ((x_t - x_prev) ** 2).sum(-1).mean().detach()
+    if opts.kernel == "ddk":
+        eps = torch.randn(x_t.shape, generator=noise_rng).to(x_t.device) * opts.beta**0.5
+        x_in = x_t + eps
+        offset, kl = model(x_in, batch["t"], x_data)
+        recon = ((x_in + offset - x_prev) ** 2).sum(-1).mean()
+    else:
+        t_index = torch.randint(0, schedule.steps, (x_data.shape[0],), generator=noise_rng).to(x_data.device)
+        eps = torch.randn(x_data.shape, generator=noise_rng).to(x_data.device)
+        x_noisy = schedule.noised(x_data, t_index, eps)
+        eps_pred, kl = model(x_noisy, (t_index.float() + 1) / schedule.steps, x_data)
+        recon = ((eps_pred - eps) ** 2).sum(-1).mean()
+    kl_mean = kl.mean()
+    return recon + opts.kl_weight * kl_mean, recon.detach(), kl_mean.detach(), identity
+
+
+def _gather_noise_states(noise_rng: torch.Generator, world: int):
+    state = noise_rng.get_state()
+    if world <= 1:
+        return state
+    states = [None] * world
+    torch.distributed.all_gather_object(states, state)
+    return states
+
+
+def _store_meta(stores) -> dict:
+    g = zarr.open_group(str(stores[0]), mode="r")
+    attrs = dict(g.attrs)
+    return {
+        "template_vertices": torch.from_numpy(np.asarray(g["template_vertices"][:])),
+        "template_faces": torch.from_numpy(np.asarray(g["template_faces"][:])),
+        "frame_times": list(attrs["frame_times"]), "steps": int(attrs["steps"]), "task": attrs["task"],
+        "store_specs": {str(s): dict(zarr.open_group(str(s), mode="r").attrs)["spec_sha256"] for s in stores},
+        "n_target_points": int(attrs["n_target_points"]),
+    }
+
+
+@torch.no_grad()
+def evaluate_pairs(net: DDMNetwork, stores, split: str | None = None, beta: float = 0.0, limit: int = 512,
+                   seed: int = 0) -> dict[str, float]:
+    """Mean DDK loss of the model and of the identity step (x_{t-1} = x_t) on up to `limit` pairs."""
+    data = TrajectoryPairs(stores, split=split, shuffle=False)
+    gen = torch.Generator().manual_seed(seed)
+    model_sum = id_sum = 0.0
+    n = 0
+    net.eval()
+    for batch in DataLoader(data, batch_size=32):
+        x_t, x_prev = batch["x_t"], batch["x_prev"]
+        x_in = x_t + torch.randn(x_t.shape, generator=gen) * beta**0.5
+        z = net.encode(batch["x_data"], sample=False)[0] if net.latent else None
+        pred = net.step(x_in, batch["t"], z)
+        model_sum += float(((pred - x_prev) ** 2).sum(-1).mean(-1).sum())
+        id_sum += float(((x_t - x_prev) ** 2).sum(-1).mean(-1).sum())
+        n += x_t.shape[0]
+        if n >= limit:
+            break
+    return {"model": model_sum / n, "identity": id_sum / n, "pairs": n}
