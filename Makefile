@@ -11,6 +11,7 @@ BIN := $(VENV)/bin
 # .venv first and this step leaves it alone.
 TORCH_VERSION ?= 2.13.0
 SPEC ?= data_specs/specs/demo.toml
+DEMO_OUT := runs/demo
 STAMP := $(VENV)/.installed
 
 .PHONY: venv test demo precompute normalize template ddk train sample evaluate inspect bench clean
@@ -26,8 +27,13 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# The main job on the embedded dataset: precompute, train, sample, evaluate, pictures.
 demo: $(STAMP)
-	$(BIN)/python -m pipeline demo $(SPEC)
+	$(BIN)/ddm-pipeline precompute data_specs/specs/demo.toml
+	$(BIN)/ddm-train fit data_specs/specs/demo.toml --resume
+	$(BIN)/ddm-train sample $(DEMO_OUT)/train/checkpoint.pt --n 16 --output $(DEMO_OUT)/samples
+	$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split all --output $(DEMO_OUT)/metrics.json
+	@echo "demo outputs in $(DEMO_OUT)/: trajectories.zarr, template.png, ddk_strip.png, train/loss.png, samples/samples.png, samples/shapes/, metrics.json"
 
 precompute: $(STAMP)
 	$(BIN)/ddm-pipeline precompute $(SPEC)
@@ -46,6 +52,9 @@ inspect: $(STAMP)
 
 train: $(STAMP)
 	$(BIN)/ddm-train fit $(SPEC)
+
+sample: $(STAMP)
+	$(BIN)/ddm-train sample $(CHECKPOINT)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

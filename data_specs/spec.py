@@ -115,7 +115,7 @@ class DDKSection:
     lambda_p: float = 0.01
     potential_k: int = 8
     relaxation_steps: float = 0.0
-    noise_std_start: float = 1e-3
+    noise_std_start: float = 1e-4
     noise_std_end: float = 0.0
     laplacian_reference: str = "previous"
     batch_size: int = 16

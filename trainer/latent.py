@@ -33,21 +33,20 @@ _LOG_2PI = math.log(2 * math.pi)
 class PointNetEncoder(nn.Module):
     """PointNet posterior encoder: x (B, N, 3) -> (mu, logvar), each (B, D).
 
-    Shared per-point MLP 3 -> 128 -> 128 -> 256 -> 512, max-pool over points, then two MLP
-    heads 512 -> 256 -> 128 -> D. No batch norm, so one shape's code never depends on the
+    Shared per-point MLP 3 -> 128 -> 128 -> 256 -> 512 (`widths`), max-pool over points, then two
+    MLP heads 512 -> 256 -> 128 -> D. No batch norm, so one shape's code never depends on the
     other shapes in its batch (and train/eval behave the same).
     """
 
-    def __init__(self, latent_dim: int):
+    def __init__(self, latent_dim: int, widths: tuple[int, ...] = (3, 128, 128, 256, 512)):
         super().__init__()
         self.latent_dim = latent_dim
-        widths = (3, 128, 128, 256, 512)
         layers: list[nn.Module] = []
         for a, b in zip(widths[:-1], widths[1:]):
             layers += [nn.Linear(a, b), nn.ReLU()]
         self.point_mlp = nn.Sequential(*layers[:-1])  # no activation before the max-pool
-        self.mu_head = _head(512, latent_dim)
-        self.logvar_head = _head(512, latent_dim)
+        self.mu_head = _head(widths[-1], latent_dim)
+        self.logvar_head = _head(widths[-1], latent_dim)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         g = self.point_mlp(x).amax(dim=1)  # (B, 512)

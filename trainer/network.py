@@ -22,9 +22,14 @@ class DDMNetwork(nn.Module):
         self.config = config
         self.prior_kind = prior
         self.regressor = build_model(config)
+        # phi predicts the offset in units of the data's typical step (set by `fit` from the
+        # store), so its output and the loss are O(1) whatever the shape scale and interval.
+        self.register_buffer("offset_scale", torch.tensor(1.0))
         self.latent = config.conditioning == "latent"
         if self.latent:
-            self.encoder = PointNetEncoder(config.latent_dim)
+            # The tiny size is for CPUs: a narrower encoder (the full one costs as much as phi).
+            widths = (3, 64, 128, 256) if config.size == "tiny" else (3, 128, 128, 256, 512)
+            self.encoder = PointNetEncoder(config.latent_dim, widths)
             self.prior = build_prior(prior, config.latent_dim)
 
     def encode(self, x_data: Tensor, generator: torch.Generator | None = None, sample: bool = True) -> tuple[Tensor, Tensor]:
@@ -39,12 +44,12 @@ class DDMNetwork(nn.Module):
     def forward(self, x: Tensor, t: Tensor, x_data: Tensor | None = None,
                 generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
         if not self.latent:
-            return self.regressor(x, t), x.new_zeros(x.shape[0])
+            return self.offset_scale * self.regressor(x, t), x.new_zeros(x.shape[0])
         if x_data is None:
             raise ValueError("latent conditioning needs x_data (the target shape) during training")
         z, kl = self.encode(x_data, generator)
-        return self.regressor(x, t, z), kl
+        return self.offset_scale * self.regressor(x, t, z), kl
 
     def step(self, x: Tensor, t: Tensor, z: Tensor | None = None) -> Tensor:
         """One reverse step at inference: x + phi(x, t[, z])."""
-        return x + self.regressor(x, t, z)
+        return x + self.offset_scale * self.regressor(x, t, z)

@@ -59,6 +59,7 @@ class FitOptions:
     device: str = "auto"
     resume: bool = False
     gdk_steps: int = 100
+    stop_at: int = 0  # stop (with a checkpoint) after this many steps; the schedule still spans max_steps
 
     @classmethod
     def from_section(cls, section: TrainSection, stores, output, **overrides) -> "FitOptions":
@@ -135,6 +136,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         step, epoch, skip = ckpt["step"], ckpt["epoch"], ckpt["batches_in_epoch"]
         if is_main:
             console.print(f"fit: resuming {opts.checkpoint} at step {step} (epoch {epoch}, batch {skip})")
+    else:
+        net.offset_scale.fill_(_step_scale(dataset) if opts.kernel == "ddk" else 1.0)
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
@@ -163,7 +166,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     with progress:
         task = progress.add_task("fit", total=opts.max_steps, completed=step, loss="-", rate="-")
         net.train()
-        while step < opts.max_steps:
+        end = min(opts.max_steps, opts.stop_at) if opts.stop_at > 0 else opts.max_steps
+        while step < end:
             try:
                 batch = next(batches)
             except StopIteration:
@@ -194,7 +198,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                         f.write(json.dumps(record) + "\n")
                 progress.update(task, completed=step, loss=f"{record['loss']:.3e}", rate=f"{rate:.0f}")
                 window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
-            if step % opts.checkpoint_every == 0 or step == opts.max_steps:
+            if step % opts.checkpoint_every == 0 or step == end:
                 noise_states = _gather_noise_states(noise_rng, world)
                 if is_main:
                     save_checkpoint(opts.checkpoint, {
@@ -204,6 +208,15 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                         "step": step, "epoch": epoch, "batches_in_epoch": batches_in_epoch,
                         "rng": torch.get_rng_state(), "noise_rng": noise_states,
                     })
+    digest = _weights_digest(net)
+    if world > 1:
+        digests = [None] * world
+        torch.distributed.all_gather_object(digests, digest)
+        if is_main:
+            agree = len(set(digests)) == 1
+            console.print(f"fit: {'all' if agree else 'NOT all'} {world} ranks agree on weights (sha256 {digest[:16]})")
+            if not agree:
+                raise RuntimeError(f"DDP ranks diverged: weight digests {digests}")
     if is_main:
         from .plots import plot_loss_curve
 
@@ -214,12 +227,13 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
 
 def _loss(model, net: DDMNetwork, batch: dict, opts: FitOptions, noise_rng: torch.Generator, schedule: GaussianSchedule):
     x_t, x_prev, x_data = batch["x_t"], batch["x_prev"], batch["x_data"]
-    identity = ((x_t - x_prev) ** 2).sum(-1).mean().detach()
+    s2 = net.offset_scale**2  # losses in units of the typical squared step (identity ~ 3)
+    identity = (((x_t - x_prev) ** 2).sum(-1).mean() / s2).detach()
     if opts.kernel == "ddk":
         eps = torch.randn(x_t.shape, generator=noise_rng).to(x_t.device) * opts.beta**0.5
         x_in = x_t + eps
         offset, kl = model(x_in, batch["t"], x_data)
-        recon = ((x_in + offset - x_prev) ** 2).sum(-1).mean()
+        recon = ((x_in + offset - x_prev) ** 2).sum(-1).mean() / s2
     else:
         t_index = torch.randint(0, schedule.steps, (x_data.shape[0],), generator=noise_rng).to(x_data.device)
         eps = torch.randn(x_data.shape, generator=noise_rng).to(x_data.device)
@@ -228,6 +242,27 @@ def _loss(model, net: DDMNetwork, batch: dict, opts: FitOptions, noise_rng: torc
         recon = ((eps_pred - eps) ** 2).sum(-1).mean()
     kl_mean = kl.mean()
     return recon + opts.kl_weight * kl_mean, recon.detach(), kl_mean.detach(), identity
+
+
+def _step_scale(dataset: TrajectoryPairs, pairs: int = 256) -> float:
+    """RMS per-coordinate displacement between consecutive frames over the first `pairs` pairs."""
+    total, count = 0.0, 0
+    for item in dataset:
+        total += float(((item["x_t"] - item["x_prev"]) ** 2).mean())
+        count += 1
+        if count >= pairs:
+            break
+    return max((total / count) ** 0.5, 1e-8)
+
+
+def _weights_digest(net: torch.nn.Module) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, tensor in sorted(net.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def _gather_noise_states(noise_rng: torch.Generator, world: int):

@@ -49,7 +49,7 @@ class DDKConfig:
     lambda_p: float = 0.01
     potential_k: int = 8
     tau: float = 200.0
-    noise_std_start: float = 1e-3
+    noise_std_start: float = 1e-4
     noise_std_end: float = 0.0
     laplacian_reference: str = "previous"
     workers: int = 1

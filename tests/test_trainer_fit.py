@@ -1,0 +1,138 @@
+"""Fit, resume, DDP and sampling on small stores (CPU, tiny model)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+from typer.testing import CliRunner
+
+from data_specs import mock_trajectory_store
+from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from trainer.cli import app
+from trainer.sample import load_network, sample
+from trainer.train import FitOptions, evaluate_pairs, fit
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("mock") / "s.zarr"
+    mock_trajectory_store(path, n_shapes=8, steps=10, interval=2, n_points=256)
+    return path
+
+
+def _opts(store, out, **kw):
+    base = dict(stores=(str(store),), output=str(out), batch_size=8, max_steps=60, lr=1e-3, beta=1e-6,
+                log_every=10, checkpoint_every=20, device="cpu")
+    base.update(kw)
+    return FitOptions(**base)
+
+
+@pytest.fixture(scope="module")
+def trained(store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit")
+    result = fit(_opts(store, out))
+    return result, out
+
+
+def chamfer(a, b):
+    return (cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean()
+
+
+def test_fit_beats_identity_and_writes_outputs(trained, store):
+    result, out = trained
+    net, _ = load_network(result.checkpoint, torch.device("cpu"))
+    scores = evaluate_pairs(net, [store], split="train")
+    assert scores["model"] < 0.85 * scores["identity"], scores
+    assert (out / "loss.png").stat().st_size > 0
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 6
+
+
+def test_sampling_lands_closer_to_training_shapes_than_template(trained, store):
+    import zarr
+
+    result, _ = trained
+    g = zarr.open_group(str(store), mode="r")
+    targets = np.asarray(g["target_points"][:])
+    template = np.asarray(g["template_vertices"][:])
+    out = sample(result.checkpoint, n=4, seed=0)
+    assert out.samples.shape == (4, 256, 3) and len(out.times) == 6
+    nearest = lambda x: min(chamfer(x, t) for t in targets)  # noqa: E731
+    assert np.mean([nearest(s) for s in out.samples]) < nearest(template)
+
+
+def test_resume_equals_uninterrupted(store, tmp_path):
+    straight = fit(_opts(store, tmp_path / "a", max_steps=40, checkpoint_every=10))
+    fit(_opts(store, tmp_path / "b", max_steps=40, checkpoint_every=10, stop_at=20))
+    resumed = fit(_opts(store, tmp_path / "b", max_steps=40, checkpoint_every=10, resume=True))
+    assert resumed.steps == 40
+    a = torch.load(straight.checkpoint, weights_only=False)["model"]
+    b = torch.load(resumed.checkpoint, weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_other_model_size_or_schema_is_refused(trained, store, tmp_path):
+    result, out = trained
+    with pytest.raises(CheckpointError, match=r"model differs.*size 'tiny', requested 'small'"):
+        fit(_opts(store, out, model_size="small", resume=True))
+    ckpt = torch.load(result.checkpoint, weights_only=False)
+    ckpt.pop("format")
+    ckpt["schema_version"] = 99
+    bad = tmp_path / "old.pt"
+    save_checkpoint(bad, ckpt)
+    payload = torch.load(bad, weights_only=False)
+    payload["schema_version"] = 99
+    torch.save(payload, bad)
+    with pytest.raises(CheckpointError, match="schema version 99"):
+        load_checkpoint(bad)
+    cli = runner.invoke(app, ["sample", str(bad)])
+    assert cli.exit_code == 2 and "schema version 99" in cli.output
+
+
+def test_sample_cli_writes_files(trained, tmp_path):
+    result, _ = trained
+    cli = runner.invoke(app, ["sample", str(result.checkpoint), "--n", "3", "--trajectory", "--output", str(tmp_path / "s"),
+                              "--device", "cpu"])
+    assert cli.exit_code == 0, cli.output
+    assert np.load(tmp_path / "s" / "samples.npy").shape == (3, 256, 3)
+    assert np.load(tmp_path / "s" / "trajectory.npy").shape == (3, 6, 256, 3)
+    assert len(list((tmp_path / "s" / "shapes").glob("*.ply"))) == 3
+    from PIL import Image
+
+    assert Image.open(tmp_path / "s" / "samples.png").size[0] > 100
+
+
+def test_gdk_baseline_is_one_flag(store, tmp_path):
+    result = fit(_opts(store, tmp_path / "g", kernel="gdk", max_steps=4, gdk_steps=10))
+    out = sample(result.checkpoint, n=2, seed=0)
+    assert out.samples.shape == (2, 256, 3) and np.isfinite(out.samples).all()
+    assert len(out.times) == 11  # 10 ancestral steps
+
+
+def test_latent_mode_trains_and_samples_from_prior(store, tmp_path):
+    result = fit(_opts(store, tmp_path / "z", conditioning="latent", prior="flow", max_steps=4))
+    out = sample(result.checkpoint, n=3, seed=1)
+    other = sample(result.checkpoint, n=3, seed=2)
+    assert out.samples.shape == (3, 256, 3) and not np.array_equal(out.samples, other.samples)
+
+
+def test_torchrun_two_ranks_agree(store, tmp_path):
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f'[train]\nstores = ["{store}"]\nbatch_size = 4\nmax_steps = 6\nlog_every = 2\n'
+                    f'checkpoint_every = 6\nlr = 1e-3\noutput = "{tmp_path / "ddp"}"\n')
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "trainer", "fit", str(spec), "--device", "cpu"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    text = " ".join((out.stdout + out.stderr).split())
+    assert "all 2 ranks agree on weights" in text
+    assert (tmp_path / "ddp" / "checkpoint.pt").exists()

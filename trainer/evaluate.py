@@ -1,0 +1,71 @@
+"""`ddm-train evaluate`: load sample/reference clouds from files or a store, run the PointFlow metrics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+
+from data_specs import SPLITS, validate_store
+
+POINT_FILES = (".npy", ".ply", ".pts", ".txt", ".xyz")
+
+
+def load_clouds(path: str | Path, split: str = "all") -> np.ndarray:
+    """(S, N, 3) float32 clouds from an .npy array, a folder of point files, or a trajectory store.
+
+    From a store, the target points of the complete shapes of `split` (train/val/test/all) are used.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: not found")
+    if path.suffix == ".zarr" or (path / "zarr.json").exists():
+        import zarr
+
+        info = validate_store(path)
+        keep = info.complete.copy()
+        if split != "all":
+            if split not in SPLITS:
+                raise ValueError(f"--split must be train, val, test or all, got {split!r}")
+            keep &= info.split == SPLITS[split]
+        if not keep.any():
+            raise ValueError(f"{path}: no complete shapes in split {split!r}")
+        g = zarr.open_group(str(path), mode="r")
+        return np.asarray(g["target_points"][:])[keep].astype(np.float32)
+    if path.is_dir():
+        files = sorted(f for f in path.iterdir() if f.suffix.lower() in POINT_FILES)
+        if not files:
+            raise ValueError(f"{path}: no point files ({', '.join(POINT_FILES)})")
+        clouds = [_read_points(f) for f in files]
+        sizes = {len(c) for c in clouds}
+        if len(sizes) != 1:
+            raise ValueError(f"{path}: clouds have different point counts {sorted(sizes)}; resample them to one size")
+        return np.stack(clouds).astype(np.float32)
+    arr = np.load(path) if path.suffix == ".npy" else None
+    if arr is None or arr.ndim != 3 or arr.shape[-1] != 3:
+        raise ValueError(f"{path}: expected an .npy array of shape (S, N, 3), got {None if arr is None else arr.shape}")
+    return arr.astype(np.float32)
+
+
+def _read_points(f: Path) -> np.ndarray:
+    if f.suffix == ".npy":
+        return np.load(f)[:, :3]
+    if f.suffix == ".ply":
+        import trimesh
+
+        return np.asarray(trimesh.load(f, process=False).vertices)
+    return np.loadtxt(f)[:, :3]
+
+
+def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: str = "shape_bbox", emd: str = "approx",
+                   jsd_mode: str = "self", console: Console | None = None) -> dict:
+    from .metrics import compute_all_metrics, format_table
+
+    console = console or Console()
+    if samples.shape[1] != references.shape[1]:
+        raise ValueError(f"samples have {samples.shape[1]} points, references {references.shape[1]}; "
+                         "the protocol compares clouds of one size")
+    result = compute_all_metrics(samples, references, normalization=normalization, emd=emd, jsd_mode=jsd_mode)
+    console.print(format_table(result))
+    return result
