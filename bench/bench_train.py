@@ -1,0 +1,96 @@
+"""Training samples/s for the tiny and paper sizes (1 and 2 threads), sampling seconds per shape
+for 10 steps, DDK (10 steps) vs GDK (100 steps) sampling time at equal network, peak memory."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+QUICK = os.environ.get("DDM_BENCH_QUICK") == "1"
+
+
+def run_case(size: str, threads: int) -> dict:
+    import resource
+
+    import torch
+
+    from trainer.model import ModelConfig
+    from trainer.network import DDMNetwork
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    B, N = (4, 2048) if size == "paper" else (8, 2048)
+    net = DDMNetwork(ModelConfig.from_size(size))
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    x = torch.randn(B, N, 3) * 0.3
+    t = torch.rand(B)
+    steps = 2 if (QUICK or size == "paper") else 5
+
+    def one():
+        off, _ = net(x, t)
+        loss = (off - 0.01).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    one()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        one()
+    train_rate = steps * B / (time.perf_counter() - t0)
+    with torch.no_grad():
+        net.eval()
+        xs = torch.randn(16, N, 3) * 0.3
+        t0 = time.perf_counter()
+        for k in range(10):
+            xs = net.step(xs, torch.full((16,), 1 - k / 10))
+        ddk = (time.perf_counter() - t0) / 16
+        from trainer.gdk import GaussianSchedule
+
+        schedule = GaussianSchedule(steps=100)
+        xg = torch.randn(4, N, 3)
+        t0 = time.perf_counter()
+        for ti in range(99, -1, -1):
+            eps = net.regressor(xg, torch.full((4,), (ti + 1) / 100))
+            xg = schedule.reverse_step(xg, ti, eps, torch.randn_like(xg))
+        gdk = (time.perf_counter() - t0) / 4
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"train_rate": train_rate, "sample_s_per_shape_10": ddk, "gdk_s_per_shape_100": gdk, "peak_mib": peak}
+
+
+def _sub(size: str, threads: int) -> dict:
+    out = subprocess.run([sys.executable, "-m", "bench.bench_train", "--case", size, str(threads)],
+                         check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run() -> list[dict]:
+    rows = []
+    tiny1 = None
+    for size in ("tiny", "paper"):
+        for threads in (1, 2):
+            r = _sub(size, threads)
+            tiny1 = tiny1 or r
+            rows.append({
+                "name": f"train step, {size}, 2048 points, {threads} thread(s)", "baseline_s": 1 / tiny1["train_rate"],
+                "ours_s": 1 / r["train_rate"], "ratio": r["train_rate"] / tiny1["train_rate"],
+                "note": (f"{r['train_rate']:.1f} samples/s (baseline: tiny, 1 thread); sampling 10 steps "
+                         f"{r['sample_s_per_shape_10']:.3f} s/shape; peak RSS {r['peak_mib']:.0f} MiB"),
+            })
+    # DDK samples in 10 network evaluations, GDK (DPM3D) in 100: the ratio at equal network.
+    ddk, gdk = tiny1["sample_s_per_shape_10"], tiny1["gdk_s_per_shape_100"]
+    rows.append({"name": "sampling per shape, DDK 10 steps vs GDK 100 steps (tiny, 1 thread)", "baseline_s": gdk,
+                 "ours_s": ddk, "ratio": gdk / ddk, "note": "same network; DDK batch 16, GDK batch 4"})
+    return rows
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "--case":
+        print(json.dumps(run_case(sys.argv[2], int(sys.argv[3]))))
+    else:
+        from bench.__main__ import print_rows
+
+        print_rows(run())
