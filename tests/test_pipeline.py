@@ -57,8 +57,14 @@ def invoke(*args):
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
+    """The shipped demo spec (what `make precompute` runs), written to a temporary output."""
+    from data_specs import SPECS_DIR
+
     tmp = tmp_path_factory.mktemp("demo")
-    spec = write_spec(tmp / "spec.toml", tmp / "out")
+    text = (SPECS_DIR / "demo.toml").read_text().replace('output = "runs/demo"', f'output = "{tmp / "out"}"')
+    assert str(tmp / "out") in text
+    spec = tmp / "demo.toml"
+    spec.write_text(text)
     result = invoke("precompute", spec, "--device", "cpu")
     assert result.exit_code == 0, result.output
     return load_spec(spec)
@@ -66,18 +72,18 @@ def demo(tmp_path_factory):
 
 def test_precompute_store_validates_and_converges(demo):
     info = validate_store(demo.trajectory_store, require_complete=True)
-    assert (info.n_shapes, info.n_frames, info.n_vertices) == (6, 5, 128)
+    S, N = demo.source.count, demo.normalize.n_points
+    assert (info.n_shapes, info.n_frames, info.n_vertices) == (S, demo.ddk.n_frames, N)
     g = zarr.open_group(str(demo.trajectory_store), mode="r")
     final = np.asarray(g["final_chamfer"][:])
     # Sampling noise floor: chamfer between two independent samplings of the same shape.
     from scipy.spatial import cKDTree
 
-    shapes = synthetic_shapes("blobs", 6, seed=0)
-    for s, shape in enumerate(shapes):
-        _, center, scale = None, np.asarray(zarr.open_group(str(demo.normalized_store))["center"][s]), float(zarr.open_group(str(demo.normalized_store))["scale"][s])
-        v = (shape.vertices - center) / scale
-        a, _ = sample_surface(v, shape.faces, 128, seed=101)
-        b, _ = sample_surface(v, shape.faces, 128, seed=202)
+    norm = zarr.open_group(str(demo.normalized_store), mode="r")
+    for s, shape in enumerate(synthetic_shapes("blobs", S, seed=0)):
+        v = (shape.vertices - np.asarray(norm["center"][s])) / float(norm["scale"][s])
+        a, _ = sample_surface(v, shape.faces, N, seed=101)
+        b, _ = sample_surface(v, shape.faces, N, seed=202)
         floor = (cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean()
         assert final[s] < 2 * floor, (s, final[s], floor)
         assert g["shape_id"][s] == shape.shape_id
@@ -94,7 +100,8 @@ def test_rerun_is_up_to_date_and_keeps_store(demo):
 
 
 def test_other_spec_is_refused_unless_force(demo, tmp_path):
-    text = Path(demo.path).read_text().replace("noise_std_start = 1e-3", "noise_std_start = 2e-3")
+    text = Path(demo.path).read_text().replace("[ddk]", "[ddk]\nnoise_std_end = 1e-5")
+    assert "noise_std_end" in text
     other = tmp_path / "other.toml"
     other.write_text(text)
     before = np.asarray(zarr.open_group(str(demo.trajectory_store))["frames"][0])
@@ -124,12 +131,13 @@ def test_inspect_json_export_render(demo, tmp_path):
     result = invoke("inspect", demo.trajectory_store, "--json")
     assert result.exit_code == 0, result.output
     d = json.loads(result.output[result.output.index("{"):])
-    assert d["shapes"] == 6 and d["complete"] == 6 and d["frames_chunks"] == [1, 5, 128, 3]
+    K, N = demo.ddk.n_frames, demo.normalize.n_points
+    assert d["shapes"] == d["complete"] == demo.source.count and d["frames_chunks"] == [1, K, N, 3]
     assert d["bytes_on_disk"] > 0 and d["compression_ratio"] > 0.5
     result = invoke("inspect", demo.trajectory_store, "--shape", "blobs_0002", "--export", tmp_path / "ex", "--render", tmp_path / "s.png")
     assert result.exit_code == 0, result.output
     files = sorted((tmp_path / "ex").glob("*.ply"))
-    assert len(files) == 5
+    assert len(files) == K
     cloud = trimesh.load(files[0])
     g = zarr.open_group(str(demo.trajectory_store))
     assert np.allclose(np.asarray(cloud.vertices), g["frames"][2, 0], atol=1e-6)

@@ -64,3 +64,19 @@ def test_shared_meshes_all_stages(tmp_path):
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     radii = np.linalg.norm(np.asarray(norm["points"][:]), axis=-1)
     assert radii.max() <= 1.0 + 1e-5, "unit_sphere convention: targets inside the template sphere"
+
+
+def test_face_spec_every_step_is_a_frame(tmp_path):
+    shared_path("faces", "neutral.obj")
+    spec = _shipped("face_ict.toml", tmp_path, source={"path": str(SHARED_DATA / "faces" / "jaw*.obj")},
+                    template={"path": str(SHARED_DATA / "faces" / "neutral.obj")},
+                    ddk={"steps": 12, "interval": 1, "relaxation_steps": 3.0, "batch_size": 2})
+    info = _run_all(spec)
+    assert info.n_frames == 13 and info.n_vertices == 6706 and info.task == "face"
+    g = zarr.open_group(str(spec.trajectory_store), mode="r")
+    assert "neutral" not in list(g["shape_id"][:]), "the template is not one of its own targets"
+    # one shared frame: the normalized neutral keeps its proportions (face ~ 0.75 wide, 1 tall)
+    template = np.asarray(g["template_vertices"][:])
+    extent = template.max(0) - template.min(0)
+    assert extent.max() == np.float32(1.0) or abs(extent.max() - 1.0) < 1e-5
+    assert np.all(np.asarray(g["final_chamfer"][:]) < 1e-3)
