@@ -140,5 +140,21 @@ def inspect(
         console.print(f"rendered {_guard(render_shape_strip, store, shape, render)}")
 
 
+@app.command()
+def quality(
+    spec: SpecArg,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the per-shape reports as JSON.")] = False,
+):
+    """Mesh quality of the DDK final frames: manifoldness, Euler, flips, self-intersections,
+    triangle shape, chamfer/normal fit, and per-vertex error where the targets share the topology."""
+    from .quality_report import print_quality, store_quality
+
+    rows = _guard(store_quality, _load(spec))
+    if as_json:
+        sys.stdout.write(json.dumps(rows, indent=2) + "\n")
+    else:
+        print_quality(rows, console)
+
+
 def main() -> None:  # pragma: no cover
     app()

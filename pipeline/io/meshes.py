@@ -509,3 +509,10 @@ def _nv(meshset: pymeshlab.MeshSet) -> int:
 
 def _nf(meshset: pymeshlab.MeshSet) -> int:
     return int(meshset.current_mesh().face_number())
+
+
+def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Number of faces that intersect another face of the same mesh (pymeshlab's per-face test)."""
+    meshset = _meshset(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    meshset.compute_selection_by_self_intersections_per_face()
+    return int(meshset.current_mesh().selected_face_number())

@@ -1,0 +1,78 @@
+"""Mesh quality of DDK outputs and samples: topology kept, flips, self-intersections, triangle shape,
+fit to the target, and (for faces, whose topology matches the targets) per-vertex error."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .io.meshes import mesh_topology, self_intersecting_faces
+
+
+def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F, 3) unit face normals (zero for degenerate faces)."""
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def flipped_fraction(v: np.ndarray, f: np.ndarray, v_ref: np.ndarray) -> float:
+    """Fraction of faces whose normal points against the same face's normal in v_ref."""
+    return float((np.sum(face_normals(v, f) * face_normals(v_ref, f), axis=1) < 0).mean())
+
+
+def triangle_quality(v: np.ndarray, f: np.ndarray) -> dict[str, float]:
+    """Minimum angles (degrees) and aspect ratios (circumradius / (2 inradius); 1 = equilateral)."""
+    a = np.linalg.norm(v[f[:, 1]] - v[f[:, 2]], axis=1)
+    b = np.linalg.norm(v[f[:, 0]] - v[f[:, 2]], axis=1)
+    c = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)
+    cos = np.clip(np.stack([(b**2 + c**2 - a**2) / (2 * b * c), (a**2 + c**2 - b**2) / (2 * a * c),
+                            (a**2 + b**2 - c**2) / (2 * a * b)]), -1, 1)
+    min_angle = np.degrees(np.arccos(cos)).min(0)
+    s = (a + b + c) / 2
+    area = np.sqrt(np.maximum(s * (s - a) * (s - b) * (s - c), 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        aspect = (a * b * c / (4 * area)) / (2 * area / s)
+    aspect = np.where(np.isfinite(aspect), aspect, np.inf)
+    return {"min_angle_min": float(min_angle.min()), "min_angle_p5": float(np.percentile(min_angle, 5)),
+            "min_angle_mean": float(min_angle.mean()), "aspect_mean": float(np.mean(aspect[np.isfinite(aspect)])),
+            "aspect_p95": float(np.percentile(aspect, 95)), "aspect_max": float(aspect.max())}
+
+
+def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_points: np.ndarray | None = None,
+                 target_normals: np.ndarray | None = None, true_vertices: np.ndarray | None = None,
+                 region: np.ndarray | None = None) -> dict:
+    """Quality report of one mesh output v (V, 3) with the template's faces f and vertices template.
+
+    With target_points/normals: chamfer (mean-reduced, both directions) and normal consistency
+    (mean |cos| between face normals and the normals of the nearest target points).  With
+    true_vertices (same topology): per-vertex error (mean, p95, in the data's units), also on
+    the vertex subset `region` (e.g. the mouth), and the mean true displacement for reference.
+    """
+    topo = mesh_topology(v, f)
+    ref = mesh_topology(template, f)
+    out = {
+        "edge_manifold": topo["is_edge_manifold"], "watertight": topo["is_watertight"],
+        "euler": topo["euler_number"], "euler_unchanged": topo["euler_number"] == ref["euler_number"],
+        "flipped_fraction": flipped_fraction(v, f, template),
+        "self_intersecting_faces": self_intersecting_faces(v, f),
+        **triangle_quality(v, f),
+    }
+    if target_points is not None:
+        d_vt, _ = cKDTree(target_points).query(v)
+        d_tv, _ = cKDTree(v).query(target_points)
+        out["chamfer"] = float((d_vt**2).mean() + (d_tv**2).mean())
+        if target_normals is not None:
+            centers = v[f].mean(1)
+            _, idx = cKDTree(target_points).query(centers)
+            out["normal_consistency"] = float(np.abs(np.sum(face_normals(v, f) * target_normals[idx], axis=1)).mean())
+    if true_vertices is not None:
+        err = np.linalg.norm(v - true_vertices, axis=1)
+        moved = np.linalg.norm(true_vertices - template, axis=1)
+        out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
+                    "true_displacement_mean": float(moved.mean()),
+                    "error_to_displacement": float(err.mean() / max(moved.mean(), 1e-12))})
+        if region is not None and len(region):
+            out.update({"region_error_mean": float(err[region].mean()),
+                        "region_error_p95": float(np.percentile(err[region], 95))})
+    return out

@@ -1,0 +1,75 @@
+"""`ddm-pipeline quality`: `pipeline.quality.mesh_quality` over every final frame of a store."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import zarr
+from rich.console import Console
+from rich.table import Table
+
+from data_specs import Spec, validate_store
+
+from .quality import mesh_quality
+from .stages.normalize import StageError
+
+# Multi-PIE 68-landmark convention: points 48-67 outline the mouth.
+MOUTH_LANDMARKS = range(48, 68)
+
+
+def mouth_region(template: np.ndarray, source_dir: Path, radius: float = 0.08) -> np.ndarray | None:
+    """Template vertices within `radius` (normalised units) of a mouth landmark of face_meta.json."""
+    meta = source_dir / "face_meta.json"
+    if not meta.is_file():
+        return None
+    data = json.loads(meta.read_text())
+    ids = next((v for k, v in data.items() if "landmark" in k.lower() and isinstance(v, list)), None)
+    if not ids or len(ids) < 68:
+        return None
+    mouth = template[[ids[i] for i in MOUTH_LANDMARKS]]
+    d = np.linalg.norm(template[:, None] - mouth[None], axis=-1).min(1)
+    return np.flatnonzero(d < radius)
+
+
+def store_quality(spec: Spec) -> list[dict]:
+    info = validate_store(spec.trajectory_store)
+    g = zarr.open_group(str(spec.trajectory_store), mode="r")
+    faces = np.asarray(g["template_faces"][:])
+    if faces.size == 0:
+        raise StageError(f"{spec.trajectory_store}: a point-cloud store has no mesh to assess")
+    template = np.asarray(g["template_vertices"][:], np.float64)
+    norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
+    ids = list(g["shape_id"][:])
+    src_paths = list(g["source_path"][:])
+    region = mouth_region(template, Path(src_paths[0]).parent) if spec.experiment.task == "face" else None
+    rows = []
+    for s in np.flatnonzero(info.complete):
+        v = np.asarray(g["frames"][s, 0], np.float64)
+        true = None
+        if norm is not None and "meshes" in norm and spec.experiment.task == "face":
+            tv = np.asarray(norm["meshes"][str(s)]["vertices"][:], np.float64)
+            true = tv if tv.shape == v.shape else None
+        q = mesh_quality(v, faces, template, np.asarray(g["target_points"][s]), np.asarray(g["target_normals"][s]),
+                         true_vertices=true, region=region)
+        rows.append({"shape_id": ids[s], **q})
+    return rows
+
+
+def print_quality(rows: list[dict], console: Console) -> None:
+    cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction", "self_intersecting_faces",
+            "min_angle_p5", "aspect_p95", "chamfer", "normal_consistency", "error_to_displacement", "region_error_mean"]
+    cols = [c for c in cols if any(c in r for r in rows)]
+    table = Table(title="mesh quality of the DDK final frames (t = 0)")
+    for c in cols:
+        table.add_column(c.replace("_", " "), overflow="fold")
+    for r in rows:
+        table.add_row(*[_fmt(r.get(c)) for c in cols])
+    console.print(table)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
