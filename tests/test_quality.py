@@ -22,8 +22,9 @@ def test_equilateral_triangle_quality():
 def test_flips_and_self_intersections_are_counted():
     v, f = sphere_mesh(300)
     assert flipped_fraction(v, f, v) == 0.0
-    mirrored = v * np.array([1, 1, -1])  # every face reverses orientation
-    assert flipped_fraction(mirrored, f, v) == 1.0
+    plane = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    tris = np.array([[0, 1, 2], [1, 3, 2]])
+    assert flipped_fraction(plane * np.array([-1, 1, 1]), tris, plane) == 1.0  # mirrored: both faces flip
     clean = mesh_quality(v, f, v, target_points=v, target_normals=v)
     assert clean["self_intersecting_faces"] == 0 and clean["watertight"] and clean["euler_unchanged"]
     assert clean["chamfer"] == pytest.approx(0.0, abs=1e-12) and clean["normal_consistency"] > 0.95
