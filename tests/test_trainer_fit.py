@@ -136,3 +136,12 @@ def test_torchrun_two_ranks_agree(store, tmp_path):
     text = " ".join((out.stdout + out.stderr).split())
     assert "all 2 ranks agree on weights" in text
     assert (tmp_path / "ddp" / "checkpoint.pt").exists()
+
+
+def test_bad_override_is_a_clear_error(store, tmp_path):
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f'[train]\nstores = ["{store}"]\noutput = "{tmp_path / "o"}"\n')
+    cli = runner.invoke(app, ["fit", str(spec), "--model-size", "huge", "--device", "cpu"])
+    assert cli.exit_code == 2 and "model_size: 'huge' is not one of" in cli.output
+    cli = runner.invoke(app, ["fit", str(spec), "--store", str(tmp_path / "missing.zarr"), "--device", "cpu"])
+    assert cli.exit_code == 2 and "no trajectory store here" in cli.output

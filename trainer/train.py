@@ -35,27 +35,9 @@ from .network import DDMNetwork
 
 
 @dataclass(frozen=True)
-class FitOptions:
-    """The resolved [train] options (spec values with command-line overrides)."""
+class FitOptions(TrainSection):
+    """The resolved [train] options: the spec's section, command-line overrides, and run settings."""
 
-    stores: tuple[str, ...]
-    output: str
-    kernel: str = "ddk"
-    model_size: str = "tiny"
-    conditioning: str = "none"
-    latent_dim: int = 64
-    kl_weight: float = 1e-3
-    prior: str = "normal"
-    batch_size: int = 32
-    max_steps: int = 100_000
-    lr: float = 2e-4
-    weight_decay: float = 1e-6
-    beta: float = 0.05
-    checkpoint_every: int = 1000
-    log_every: int = 10
-    shuffle_buffer: int = 256
-    workers: int = 0
-    seed: int = 0
     device: str = "auto"
     resume: bool = False
     gdk_steps: int = 100
@@ -63,10 +45,11 @@ class FitOptions:
 
     @classmethod
     def from_section(cls, section: TrainSection, stores, output, **overrides) -> "FitOptions":
-        base = {f.name: getattr(section, f.name) for f in dataclasses.fields(section) if f.name in
-                {g.name for g in dataclasses.fields(cls)} and f.name not in ("stores", "output")}
-        base.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(stores=tuple(str(s) for s in stores), output=str(output), **base)
+        values = {**dataclasses.asdict(section), "stores": tuple(str(s) for s in stores), "output": str(output)}
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        opts = cls(**values)
+        opts.check("command-line options / [train]")  # the same validation as the spec's own
+        return opts
 
     @property
     def checkpoint(self) -> Path:
