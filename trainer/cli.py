@@ -58,6 +58,7 @@ def fit(
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of weights, data order and noise.")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from OUTPUT/checkpoint.pt if present.")] = False,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch (1 is usually fastest on a small, shared CPU).")] = 1,
     stop_at: Annotated[int, typer.Option("--stop-at", min=0, help="Stop after this many steps (checkpointed; --resume continues). The schedule still spans --max-steps.")] = 0,
 ):
     """Fit the regressor phi(x_t + eps, t) -> x_{t-1} on the equispaced DDK frames (paper Alg. 2)."""
@@ -70,7 +71,7 @@ def fit(
     opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, kernel=kernel, model_size=model_size,
                   conditioning=conditioning, prior=prior, max_steps=max_steps, batch_size=batch_size, lr=lr, beta=beta,
                   checkpoint_every=checkpoint_every, workers=workers, seed=seed, device=device, resume=resume,
-                  stop_at=stop_at)
+                  stop_at=stop_at, threads=threads)
     _guard(run_fit, opts, console)
 
 

@@ -42,6 +42,7 @@ class FitOptions(TrainSection):
     resume: bool = False
     gdk_steps: int = 100
     stop_at: int = 0  # stop (with a checkpoint) after this many steps; the schedule still spans max_steps
+    threads: int = 1  # CPU threads for torch (2 were rarely faster here, and much slower under load)
 
     @classmethod
     def from_section(cls, section: TrainSection, stores, output, **overrides) -> "FitOptions":
@@ -96,6 +97,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     console = console or Console()
     rank, world, local = _distributed(opts.device)
     device = resolve_device(opts.device, local)
+    if device.type == "cpu" and opts.threads > 0:
+        torch.set_num_threads(opts.threads)
     is_main = rank == 0
     out = Path(opts.output)
     out.mkdir(parents=True, exist_ok=True)
