@@ -39,7 +39,10 @@ def main(argv: list[str]) -> None:
             print(f"skipping bench_{name}: {exc}", file=sys.stderr)
             continue
         t0 = time.perf_counter()
-        rows.extend(module.run())
+        try:
+            rows.extend(module.run())
+        except Exception as exc:  # one broken benchmark must not hide the others' figures
+            rows.append({"name": f"bench_{name}", "note": f"FAILED: {type(exc).__name__}: {exc}"})
         print(f"bench_{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     print_rows(rows)
 

@@ -47,7 +47,7 @@ kind = "sphere"
 n_vertices = 5000
 [ddk]
 steps = {steps}
-interval = {steps // 40}
+interval = {50 if steps % 50 == 0 else steps // 10}
 lambda_e = 0.8
 lambda_n = 0.01
 lambda_l = 0.15

@@ -41,6 +41,9 @@ def run_case(size: str, threads: int) -> dict:
     for _ in range(steps):
         one()
     train_rate = steps * B / (time.perf_counter() - t0)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if size != "tiny":  # sampling is timed on the tiny model only (the paper size takes minutes here)
+        return {"train_rate": train_rate, "peak_mib": peak}
     with torch.no_grad():
         net.eval()
         xs = torch.randn(16, N, 3) * 0.3
@@ -57,7 +60,6 @@ def run_case(size: str, threads: int) -> dict:
             eps = net.regressor(xg, torch.full((4,), (ti + 1) / 100))
             xg = schedule.reverse_step(xg, ti, eps, torch.randn_like(xg))
         gdk = (time.perf_counter() - t0) / 4
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"train_rate": train_rate, "sample_s_per_shape_10": ddk, "gdk_s_per_shape_100": gdk, "peak_mib": peak}
 
 
@@ -77,8 +79,9 @@ def run() -> list[dict]:
             rows.append({
                 "name": f"train step, {size}, 2048 points, {threads} thread(s)", "baseline_s": 1 / tiny1["train_rate"],
                 "ours_s": 1 / r["train_rate"], "ratio": r["train_rate"] / tiny1["train_rate"],
-                "note": (f"{r['train_rate']:.1f} samples/s (baseline: tiny, 1 thread); sampling 10 steps "
-                         f"{r['sample_s_per_shape_10']:.3f} s/shape; peak RSS {r['peak_mib']:.0f} MiB"),
+                "note": (f"{r['train_rate']:.1f} samples/s (baseline: tiny, 1 thread); "
+                         + (f"sampling 10 steps {r['sample_s_per_shape_10']:.3f} s/shape; " if "sample_s_per_shape_10" in r else "")
+                         + f"peak RSS {r['peak_mib']:.0f} MiB"),
             })
     # DDK samples in 10 network evaluations, GDK (DPM3D) in 100: the ratio at equal network.
     ddk, gdk = tiny1["sample_s_per_shape_10"], tiny1["gdk_s_per_shape_100"]
