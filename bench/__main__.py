@@ -44,7 +44,7 @@ def main(argv: list[str]) -> None:
         except Exception as exc:  # one broken benchmark must not hide the others' figures
             rows.append({"name": f"bench_{name}", "note": f"FAILED: {type(exc).__name__}: {exc}"})
         print(f"bench_{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    print_rows(rows)
+        print_rows(rows)  # the table so far: a long run shows its figures as they come
 
 
 if __name__ == "__main__":
