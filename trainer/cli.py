@@ -86,6 +86,7 @@ def sample(
     condition: Annotated[Optional[Path], typer.Option("--condition", help=".npy (n, M, 3) shapes to reconstruct through the encoder (latent models).")] = None,
     beta: Annotated[float, typer.Option("--beta", help="Sampling noise variance (-1 = the training beta).")] = -1.0,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
 ):
     """Generate shapes from the template (paper Alg. 3): samples.npy, PLY/OBJ files and a PNG grid."""
     import numpy as np
@@ -93,7 +94,11 @@ def sample(
     from .sample import sample as run_sample, write_samples
     from .train import resolve_device
 
+    import torch
+
     dev = _guard(resolve_device, device)
+    if dev.type == "cpu":
+        torch.set_num_threads(threads)
     cond = np.load(condition) if condition else None
     if cond is not None:
         n = len(cond)

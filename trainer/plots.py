@@ -19,10 +19,10 @@ def plot_loss_curve(metrics_jsonl: str | Path, png: str | Path, label: str = "")
     if rows:
         steps = [r["step"] for r in rows]
         ax.plot(steps, [r["loss"] for r in rows], label=f"{label} loss".strip())
-        ax.plot(steps, [r["identity_loss"] for r in rows], "--", label="identity step x_{t-1} = x_t")
+        ax.plot(steps, [r["identity_loss"] for r in rows], "--", label="identity step x_{t-1} = x_t (noise-free input)")
         ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("mean squared error per point")
+    ax.set_ylabel("squared error per point / step scale^2")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
