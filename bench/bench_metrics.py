@@ -1,0 +1,172 @@
+"""Generation metrics (trainer.metrics) against the rate of the peers' code, same run.
+
+1. CD metric set (MMD, COV, 1-NNA, JSD) for 100 samples x 100 references of 2048 points: ours
+   (KD-trees, the symmetric (S+R)^2 matrix) timed in full; the baseline is a naive per-pair
+   torch Chamfer (cdist 2048 x 2048 + min, one pair at a time, as PointFlow/DPM3D's CPU path),
+   timed on 20 pairs and extrapolated to the S*R + S*S + R*R = 30,000 pairs their code evaluates.
+2. EMD metric set with the certified approximation: timed on a subsample (10 x 10 shapes, all
+   190 pairs of the union) and extrapolated to 100 x 100 (19,900 pairs); the baseline is the
+   exact assignment (PointFlow's CPU EMD is linear_sum_assignment) per pair, extrapolated to
+   30,000 pairs. The note gives the measured relative error against exact on a few pairs.
+3. One EMD pair at 2048 points: emd_exact vs emd_approx (per pair, pooled), random clouds.
+
+DDM_BENCH_QUICK=1 shrinks every size (a smoke run of a minute or so).
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import torch
+
+from trainer import metrics as M
+
+QUICK = os.environ.get("DDM_BENCH_QUICK") == "1"
+
+
+def _shapes(n: int, points: int, kind: str, seed: int) -> np.ndarray:
+    """Synthetic shape sets: ellipsoid or box surfaces with random proportions."""
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, points, 3))
+    for s in range(n):
+        half = rng.uniform(0.4, 1.0, size=3)
+        if kind == "ellipsoid":
+            d = rng.normal(size=(points, 3))
+            out[s] = d / np.linalg.norm(d, axis=1, keepdims=True) * half
+        else:
+            areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]]).repeat(2)
+            face = rng.choice(6, size=points, p=areas / areas.sum())
+            p = rng.uniform(-1, 1, size=(points, 3)) * half
+            axis = face // 2
+            p[np.arange(points), axis] = np.where(face % 2 == 0, 1.0, -1.0) * half[axis]
+            out[s] = p
+    return out
+
+
+def _mixed(n: int, points: int, seed: int) -> np.ndarray:
+    half = n // 2
+    return np.concatenate([_shapes(half, points, "ellipsoid", seed),
+                           _shapes(n - half, points, "box", seed + 1)])
+
+
+def _naive_torch_chamfer_rate(clouds: np.ndarray, pairs: int) -> tuple[float, int]:
+    """Seconds per pair of the peers' naive path (best of the default and one thread)."""
+    X = torch.as_tensor(clouds, dtype=torch.float32)
+    best, best_threads = float("inf"), 1
+    default = torch.get_num_threads()
+    for threads in sorted({1, default}):
+        torch.set_num_threads(threads)
+        d = torch.cdist(X[0], X[1])  # warm-up
+        t0 = time.perf_counter()
+        for p in range(pairs):
+            d = torch.cdist(X[p % len(X)], X[(p + 1) % len(X)]).square()
+            float(d.min(0).values.mean() + d.min(1).values.mean())
+        rate = (time.perf_counter() - t0) / pairs
+        if rate < best:
+            best, best_threads = rate, threads
+    torch.set_num_threads(default)
+    return best, best_threads
+
+
+def bench_cd_set() -> dict:
+    S = R = 20 if QUICK else 100
+    N = 1024 if QUICK else 2048
+    samples, refs = _mixed(S, N, seed=1), _mixed(R, N, seed=11)
+    t0 = time.perf_counter()
+    Xn, Yn = M.normalize_clouds(samples), M.normalize_clouds(refs)
+    D = M.pairwise_chamfer(np.concatenate([Xn, Yn]))
+    ss, rr, sr = D[:S, :S], D[S:, S:], D[:S, S:]
+    vals = (M.mmd(sr), M.coverage(sr), M.one_nn_accuracy(ss, rr, sr))
+    t_cd = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    M.jsd_between_point_cloud_sets(Xn, Yn)
+    t_jsd = time.perf_counter() - t1
+    ours = t_cd + t_jsd
+    timed = 20
+    rate, threads = _naive_torch_chamfer_rate(Xn, timed)
+    peer_pairs = S * R + S * S + R * R
+    baseline = rate * peer_pairs + t_jsd
+    return {
+        "name": f"CD metric set (MMD/COV/1-NNA + JSD), {S}x{R} shapes, {N} points",
+        "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
+        "note": (f"ours measured in full: CD matrix {t_cd:.1f} s ({(S + R) ** 2} directional KD-tree "
+                 f"queries) + JSD {t_jsd:.2f} s; baseline EXTRAPOLATED: naive torch cdist+min "
+                 f"{rate * 1e3:.1f} ms/pair ({threads} thread(s), timed on {timed} pairs) x "
+                 f"{peer_pairs} pairs (S*R + S*S + R*R, as PointFlow's code evaluates; "
+                 f"(S+R)^2 = {(S + R) ** 2} would be {(S + R) ** 2 / peer_pairs:.2f}x more) + the "
+                 f"same JSD; MMD-CD={vals[0]:.2e}, COV={vals[1]:.2f}, 1-NNA={vals[2]:.2f}"),
+    }
+
+
+def bench_emd_set() -> dict:
+    s_sub = 3 if QUICK else 10
+    N = 512 if QUICK else 2048
+    S_full = 20 if QUICK else 100
+    samples, refs = _mixed(s_sub, N, seed=2), _mixed(s_sub, N, seed=12)
+    both = np.concatenate([M.normalize_clouds(samples), M.normalize_clouds(refs)])
+    n_pairs = len(both) * (len(both) - 1) // 2
+    t0 = time.perf_counter()
+    D, bound = M.pairwise_emd(both, return_bound=True)
+    ss, rr, sr = D[:s_sub, :s_sub], D[s_sub:, s_sub:], D[:s_sub, s_sub:]
+    M.mmd(sr), M.coverage(sr), M.one_nn_accuracy(ss, rr, sr)
+    t_sub = time.perf_counter() - t0
+    full_pairs = 2 * S_full * (2 * S_full - 1) // 2
+    ours = t_sub / n_pairs * full_pairs
+    # Exact per pair on a few pairs of the same matrix: the baseline rate and the error check.
+    iu = np.triu_indices(len(both), k=1)
+    pick = np.linspace(0, n_pairs - 1, 3 if QUICK else 4).astype(int)
+    errs, t_ex = [], 0.0
+    for p in pick:
+        i, j = iu[0][p], iu[1][p]
+        t1 = time.perf_counter()
+        e = M.emd_exact(both[i], both[j])
+        t_ex += time.perf_counter() - t1
+        errs.append((D[i, j] - e) / e)
+    rate = t_ex / len(pick)
+    peer_pairs = 3 * S_full * S_full
+    baseline = rate * peer_pairs
+    return {
+        "name": f"EMD metric set (MMD/COV/1-NNA), {S_full}x{S_full} shapes, {N} points",
+        "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
+        "note": (f"BOTH EXTRAPOLATED: ours = emd_approx on {s_sub}x{s_sub} shapes ({n_pairs} pairs, "
+                 f"{t_sub:.0f} s, {t_sub / n_pairs * 1e3:.0f} ms/pair) x {full_pairs} pairs (symmetric "
+                 f"(S+R)^2/2); baseline = exact assignment {rate:.2f} s/pair (on {len(pick)} pairs) x "
+                 f"{peer_pairs} pairs (S*R + S*S + R*R); measured rel. error vs exact on those pairs: "
+                 f"max {max(errs):.1e}, certified bound over all {n_pairs} pairs <= {bound:.1e}"),
+    }
+
+
+def bench_emd_pair() -> dict:
+    N = 512 if QUICK else 2048
+    P = 8 if QUICK else 16
+    n_exact = 2 if QUICK else 3
+    g = torch.Generator().manual_seed(5)
+    a, b = torch.rand(P, N, 3, generator=g), torch.rand(P, N, 3, generator=g)
+    t0 = time.perf_counter()
+    res = M.emd_approx(a, b)
+    ours = (time.perf_counter() - t0) / P
+    t0 = time.perf_counter()
+    exact = [M.emd_exact(a[p], b[p]) for p in range(n_exact)]
+    base = (time.perf_counter() - t0) / n_exact
+    err = max((res.emd[p].item() - e) / e for p, e in enumerate(exact))
+    return {
+        "name": f"EMD of one pair, {N} random points (uniform cube)",
+        "baseline_s": base, "ours_s": ours, "ratio": base / ours,
+        "note": (f"baseline emd_exact (linear_sum_assignment) on {n_exact} pairs; ours emd_approx "
+                 f"per pair when {P} pairs are solved together (one thread); rel. error vs exact max "
+                 f"{err:.1e}, certified <= {res.rel_error_bound.max().item():.1e}"),
+    }
+
+
+def run() -> list[dict]:
+    return [bench_cd_set(), bench_emd_set(), bench_emd_pair()]
+
+
+if __name__ == "__main__":
+    rows = run()
+    width = max(len(r["name"]) for r in rows)
+    print(f"{'benchmark':<{width}}  {'baseline s':>10}  {'ours s':>9}  {'ratio':>7}")
+    for r in rows:
+        print(f"{r['name']:<{width}}  {r['baseline_s']:>10.4g}  {r['ours_s']:>9.4g}  {r['ratio']:>6.1f}x")
+        print(f"    {r['note']}")
