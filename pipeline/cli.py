@@ -50,7 +50,7 @@ def _guard(fn, *args, **kwargs):
     from data_specs import SpecError, StoreError
 
     from .io.meshes import InputError
-    from .stages.normalize import StageError
+    from .stages.interim import StageError
 
     try:
         return fn(*args, **kwargs)

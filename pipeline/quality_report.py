@@ -13,7 +13,7 @@ from rich.table import Table
 from data_specs import Spec, validate_store
 
 from .quality import mesh_quality
-from .stages.normalize import StageError
+from .stages.interim import StageError
 
 # Multi-PIE 68-landmark convention: points 48-67 outline the mouth.
 MOUTH_LANDMARKS = range(48, 68)

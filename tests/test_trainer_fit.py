@@ -145,3 +145,11 @@ def test_bad_override_is_a_clear_error(store, tmp_path):
     assert cli.exit_code == 2 and "model_size: 'huge' is not one of" in cli.output
     cli = runner.invoke(app, ["fit", str(spec), "--store", str(tmp_path / "missing.zarr"), "--device", "cpu"])
     assert cli.exit_code == 2 and "no trajectory store here" in cli.output
+
+
+def test_score_cli_compares_with_identity(trained, store):
+    result, _ = trained
+    cli = runner.invoke(app, ["score", str(result.checkpoint), str(store), "--split", "all"])
+    assert cli.exit_code == 0, cli.output
+    ratio = float(cli.output.split("ratio")[1].split()[0])
+    assert ratio < 0.85

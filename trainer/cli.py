@@ -133,5 +133,25 @@ def evaluate(
         console.print(f"evaluate: wrote {output}")
 
 
+@app.command()
+def score(
+    checkpoint: Annotated[Path, typer.Argument(help="checkpoint.pt written by `ddm-train fit`.", show_default=False)],
+    store: Annotated[list[Path], typer.Argument(help="Trajectory store(s) to score on.", show_default=False)],
+    split: Annotated[str, typer.Option("--split", help="train, val, test or all.")] = "train",
+    limit: Annotated[int, typer.Option("--limit", min=1, help="At most this many pairs.")] = 512,
+):
+    """Mean squared error of one reverse step, model vs the identity step (x_{t-1} = x_t), noise-free."""
+    import torch
+
+    from .sample import load_network
+    from .train import evaluate_pairs
+
+    torch.set_num_threads(1)
+    net, _ = _guard(load_network, checkpoint, torch.device("cpu"))
+    r = _guard(evaluate_pairs, net, store, split=None if split == "all" else split, limit=limit)
+    console.print(f"score on {r['pairs']} {split} pairs: model {r['model']:.4g}, identity {r['identity']:.4g}, "
+                  f"ratio {r['model'] / r['identity']:.3f}")
+
+
 def main() -> None:  # pragma: no cover
     app()

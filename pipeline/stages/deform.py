@@ -30,7 +30,8 @@ from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
 from ..sources import shape_seed
 from ..version import pipeline_version
-from .normalize import StageError, read_normalized
+from .interim import StageError
+from .normalize import read_normalized
 from .template import read_template
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,10 +25,7 @@ from ..geometry.normalize import normalize_vertices
 from ..io.meshes import InputError, clean_mesh, decimate, load_mesh, sample_surface
 from ..progress import progress_bar
 from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
-
-
-class StageError(RuntimeError):
-    """A stage cannot run; the message says why and what to do."""
+from .interim import StageError, is_up_to_date, open_checked, partial_path, publish
 
 
 @dataclass
@@ -53,13 +49,11 @@ def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console
     store = spec.normalized_store
     report = NormalizeReport(store)
     sha = normalize_sha256(spec)
-    if store.exists() and not force:
-        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
-        if attrs.get("spec_sha256") == sha and attrs.get("complete"):
-            report.up_to_date = True
-            report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
-            console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes); --force rebuilds it")
-            return report
+    if not force and is_up_to_date(store, sha):
+        report.up_to_date = True
+        report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
+        console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes); --force rebuilds it")
+        return report
     sources = discover_sources(spec)
     reference = _shared_frame(spec, sources) if spec.normalize.shared else None
     rows = []
@@ -152,9 +146,7 @@ def _print_summary(console: Console, report: NormalizeReport, total: int) -> Non
 
 
 def _write(store: Path, spec: Spec, sha: str, rows: list[dict]) -> None:
-    partial = store.with_name(store.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    store.parent.mkdir(parents=True, exist_ok=True)
+    partial = partial_path(store)
     g = zarr.open_group(str(partial), mode="w")
     S = len(rows)
     for name in ("points", "normals"):
@@ -174,18 +166,8 @@ def _write(store: Path, spec: Spec, sha: str, rows: list[dict]) -> None:
             sub.create_array("faces", data=np.asarray(r["faces"], np.int32))
     g.attrs.update({"stage": "normalize", "spec_sha256": sha, "task": spec.experiment.task,
                     "convention": spec.normalize.convention, "shared": spec.normalize.shared, "complete": True})
-    old = store.with_name(store.name + ".old")
-    if store.exists():
-        store.rename(old)
-    partial.rename(store)
-    shutil.rmtree(old, ignore_errors=True)
+    publish(partial, store)
 
 
 def read_normalized(spec: Spec) -> zarr.Group:
-    store = spec.normalized_store
-    if not store.exists():
-        raise StageError(f"{store}: not found; run `ddm-pipeline normalize {spec.path}` first")
-    g = zarr.open_group(str(store), mode="r")
-    if g.attrs.get("spec_sha256") != normalize_sha256(spec):
-        raise StageError(f"{store}: written for another [source]/[normalize] spec; rerun `ddm-pipeline normalize {spec.path}`")
-    return g
+    return open_checked(spec.normalized_store, normalize_sha256(spec), f"ddm-pipeline normalize {spec.path}")

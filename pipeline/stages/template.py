@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +18,8 @@ from ..geometry.ddk import DDKConfig
 from ..geometry.template import average_shape, gaussian_points, sphere_mesh
 from ..io.meshes import load_mesh, vertex_normals, write_obj, write_ply_points
 from ..progress import progress_bar
-from .normalize import StageError, normalize_sha256, read_normalized
+from .interim import StageError, is_up_to_date, open_checked, partial_path, publish
+from .normalize import normalize_sha256, read_normalized
 
 
 @dataclass(frozen=True)
@@ -76,17 +76,13 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     console = console or Console()
     store = spec.template_store
     sha = template_sha256(spec)
-    if store.exists() and not force:
-        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
-        if attrs.get("spec_sha256") == sha and attrs.get("complete"):
-            console.print(f"template: {store} is up to date ({attrs.get('kind')}); --force rebuilds it")
-            return store
+    if not force and is_up_to_date(store, sha):
+        console.print(f"template: {store} is up to date; --force rebuilds it")
+        return store
     tmpl = build_template(spec, console, device, workers)
     if not np.isfinite(tmpl.vertices).all():
         raise StageError("template: non-finite vertices (the average-shape deformation diverged; lower template.average_eta)")
-    partial = store.with_name(store.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    store.parent.mkdir(parents=True, exist_ok=True)
+    partial = partial_path(store)
     g = zarr.open_group(str(partial), mode="w")
     g.create_array("vertices", data=tmpl.vertices)
     faces = tmpl.faces.reshape(-1, 3).astype(np.int32)
@@ -94,9 +90,7 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     if faces.size:
         g["faces"][:] = faces
     g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True})
-    if store.exists():
-        shutil.rmtree(store)
-    partial.rename(store)
+    publish(partial, store)
     _export(spec, tmpl, console)
     return store
 
@@ -116,10 +110,5 @@ def _export(spec: Spec, tmpl: Template, console: Console) -> None:
 
 
 def read_template(spec: Spec) -> Template:
-    store = spec.template_store
-    if not store.exists():
-        raise StageError(f"{store}: not found; run `ddm-pipeline template {spec.path}` first")
-    g = zarr.open_group(str(store), mode="r")
-    if g.attrs.get("spec_sha256") != template_sha256(spec):
-        raise StageError(f"{store}: built for another spec; rerun `ddm-pipeline template {spec.path}`")
+    g = open_checked(spec.template_store, template_sha256(spec), f"ddm-pipeline template {spec.path}")
     return Template(np.asarray(g["vertices"][:]), np.asarray(g["faces"][:]), g.attrs["kind"])
