@@ -113,11 +113,11 @@ class DeformationKernel:
     def gradient(self, x: torch.Tensor, targets: Targets) -> tuple[torch.Tensor, torch.Tensor]:
         """Gradient of the normalised DDK loss at x (B, V, 3), and the mean-reduced chamfer (B,)."""
         c = self.config
-        _, idx_xy = targets.index.query(x, 1)
+        d2_xy, idx_xy = targets.index.query(x, 1)
         idx_xy = idx_xy[..., 0].to(x.device)
         # One KD-tree over x answers both the reverse chamfer and the potential's kNN.
         x_index = PointIndex(x, c.workers)
-        _, idx_yx = x_index.query(targets.points, 1)
+        d2_yx, idx_yx = x_index.query(targets.points, 1)
         idx_yx = idx_yx[..., 0].to(x.device)
         grad = c.lambda_c * E.chamfer_grad(x, targets.points, idx_xy, idx_yx)
         if c.lambda_p > 0:
@@ -127,18 +127,16 @@ class DeformationKernel:
         if topo is not None:
             if c.lambda_e > 0:
                 grad += c.lambda_e * E.edge_length_grad(x, topo)
-            if c.lambda_l > 0:
-                # With the previous state as reference the term and its gradient vanish at x itself:
-                # an explicit step sees no Laplacian force (documented in data_specs/README.md).
-                ref = self._delta_template if c.laplacian_reference == "template" else E.laplacian_coordinates(x, topo)
-                grad += c.lambda_l * E.laplacian_grad(x, topo, ref.expand_as(x))
+            # With the previous state as reference the Laplacian term and its gradient vanish exactly
+            # at x itself, so an explicit step sees no Laplacian force (data_specs/README.md).
+            if c.lambda_l > 0 and c.laplacian_reference == "template":
+                grad += c.lambda_l * E.laplacian_grad(x, topo, self._delta_template.expand_as(x))
             if c.lambda_n > 0:
                 if targets.normals is None:
                     raise ValueError("DDK: lambda_n > 0 needs target normals")
                 grad += c.lambda_n * E.normal_consistency_grad(x, topo, E.gather_points(targets.normals, idx_xy))
-        d2_xy = ((x - E.gather_points(targets.points, idx_xy)) ** 2).sum(-1)
-        d2_yx = ((targets.points - E.gather_points(x, idx_yx)) ** 2).sum(-1)
-        return grad / c.tau, E.chamfer_mean(d2_xy, d2_yx)
+        # The queries already returned the squared distances of the assignments.
+        return grad / c.tau, E.chamfer_mean(d2_xy[..., 0], d2_yx[..., 0])
 
     def step(self, x: torch.Tensor, targets: Targets, j: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
         """x_{j+1} = x_j - eta * grad L(x_j) + N(0, sigma_j^2 I); one generator per shape."""
