@@ -24,6 +24,7 @@ NORMALIZATIONS = ("unit_bbox", "unit_sphere", "none")
 SAMPLINGS = ("montecarlo", "poisson")
 TEMPLATE_KINDS = ("average", "sphere", "given", "gaussian")
 LAPLACIAN_REFERENCES = ("previous", "template")
+DDK_SOLVERS = ("gradient", "arap")
 MODEL_SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")
 PRIORS = ("normal", "flow")
@@ -118,6 +119,11 @@ class DDKSection:
     noise_std_start: float = 1e-4
     noise_std_end: float = 0.0
     laplacian_reference: str = "previous"
+    solver: str = "gradient"
+    arap_weight_start: float = 100.0
+    arap_weight_end: float = 1.0
+    point_to_plane: float = 0.5
+    reverse_weight: float = 0.1
     batch_size: int = 16
 
     def check(self, where: str) -> None:
@@ -130,6 +136,20 @@ class DDKSection:
             _at_least(where, name, getattr(self, name), 0.0)
         _at_least(where, "potential_k", self.potential_k, 1)
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
+        _choice(where, "solver", self.solver, DDK_SOLVERS)
+        _positive(where, "arap_weight_start", self.arap_weight_start)
+        _positive(where, "arap_weight_end", self.arap_weight_end)
+        _at_least(where, "reverse_weight", self.reverse_weight, 0.0)
+        if not 0.0 <= self.point_to_plane <= 1.0:
+            raise SpecError(f"{where}.point_to_plane: must lie in [0, 1], got {self.point_to_plane}")
+        if self.solver == "arap":
+            if self.eta > 1.0:
+                raise SpecError(f"{where}.eta: with solver = 'arap' eta is the fraction of the way to the "
+                                f"step's minimiser and must be <= 1, got {self.eta}")
+            unused = [n for n in ("lambda_e", "lambda_n", "lambda_l", "lambda_p") if getattr(self, n) > 0]
+            if unused:
+                raise SpecError(f"{where}.{unused[0]}: solver = 'arap' replaces the edge, normal, Laplacian and "
+                                f"potential terms by the ARAP term; set {', '.join(unused)} to 0 or use solver = 'gradient'")
         _at_least(where, "batch_size", self.batch_size, 1)
 
     @property

@@ -15,6 +15,13 @@ its gap per step, independent of V: the deformation converges geometrically with
 steps (gap after T steps ~ exp(-5 eta)) and stays gradual, because an interval of i steps closes
 at most ``1 - (1 - 2 eta / tau)^i`` of the remaining gap (0.39 for the paper's 500 steps / 50).
 
+Face kernel (``solver = "arap"``): the paper's plain gradient step lets vertices slide along the
+target surface (see :mod:`pipeline.geometry.arap`).  There each step moves x a fraction eta
+toward the minimiser of the chamfer's quadratic model plus an as-rigid-as-possible term against
+the template, whose weight falls geometrically from ``arap_weight_start`` to ``arap_weight_end``
+(stiff first: the large coherent motions, then the detail).  A preconditioned (Gauss-Newton)
+step on the same kind of loss; the noise is added as in the gradient kernel.
+
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
 
@@ -31,6 +38,7 @@ from dataclasses import dataclass
 import torch
 
 from . import energies as E
+from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
 from .neighbors import PointIndex, drop_self
 from .topology import MeshTopology
 
@@ -52,6 +60,11 @@ class DDKConfig:
     noise_std_start: float = 1e-4
     noise_std_end: float = 0.0
     laplacian_reference: str = "previous"
+    solver: str = "gradient"
+    arap_weight_start: float = 100.0
+    arap_weight_end: float = 1.0
+    point_to_plane: float = 0.5
+    reverse_weight: float = 0.1
     workers: int = 1
 
     @classmethod
@@ -61,12 +74,19 @@ class DDKConfig:
             steps=ddk.steps, interval=ddk.interval, eta=ddk.eta, lambda_c=ddk.lambda_c, lambda_e=ddk.lambda_e,
             lambda_n=ddk.lambda_n, lambda_l=ddk.lambda_l, lambda_p=ddk.lambda_p, potential_k=ddk.potential_k,
             tau=ddk.tau, noise_std_start=ddk.noise_std_start, noise_std_end=ddk.noise_std_end,
-            laplacian_reference=ddk.laplacian_reference, workers=workers,
+            laplacian_reference=ddk.laplacian_reference, solver=ddk.solver,
+            arap_weight_start=ddk.arap_weight_start, arap_weight_end=ddk.arap_weight_end,
+            point_to_plane=ddk.point_to_plane, reverse_weight=ddk.reverse_weight, workers=workers,
         )
 
     @property
     def uses_mesh(self) -> bool:
-        return self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0
+        return self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
+
+    def arap_weight(self, j: int) -> float:
+        """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
+        frac = j / max(self.steps - 1, 1)
+        return self.arap_weight_start * (self.arap_weight_end / self.arap_weight_start) ** frac
 
     def noise_std(self, j: int) -> float:
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
@@ -95,11 +115,16 @@ class DeformationKernel:
     def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None):
         if config.uses_mesh and topology is None:
             raise ValueError("DDK: lambda_e/lambda_n/lambda_l need a mesh template (faces); set them to 0 for point clouds")
+        if config.solver not in ("gradient", "arap"):
+            raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
         if config.laplacian_reference not in ("previous", "template"):
             raise ValueError(f"DDK: laplacian_reference must be 'previous' or 'template', got {config.laplacian_reference!r}")
         self.config = config
         self.template = template  # (V, 3)
         self.topology = topology.to(template.device, template.dtype) if topology is not None else None
+        self._adjacency = (
+            adjacency_matrix(self.topology, template.dtype) if config.solver == "arap" else None
+        )
         self._delta_template = (
             E.laplacian_coordinates(template.unsqueeze(0), self.topology) if self.topology is not None else None
         )
@@ -138,10 +163,36 @@ class DeformationKernel:
         # The queries already returned the squared distances of the assignments.
         return grad / c.tau, E.chamfer_mean(d2_xy[..., 0], d2_yx[..., 0])
 
-    def step(self, x: torch.Tensor, targets: Targets, j: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
-        """x_{j+1} = x_j - eta * grad L(x_j) + N(0, sigma_j^2 I); one generator per shape."""
-        grad, _ = self.gradient(x, targets)
-        x = x - self.config.eta * grad
+    def arap_target(self, x: torch.Tensor, targets: Targets, j: int, warm: torch.Tensor | None = None) -> torch.Tensor:
+        """Minimiser (B, V, 3) of the chamfer anchors plus the ARAP term of step j (solver 'arap').
+
+        warm: a start for the linear solve (the previous step's minimiser; default x).
+        """
+        c, topo = self.config, self.topology
+        _, idx_xy = targets.index.query(x, 1)
+        _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1)
+        q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy[..., 0].to(x.device),
+                               idx_yx[..., 0].to(x.device), c.point_to_plane, c.reverse_weight)
+        w = c.lambda_c * w
+        lam = c.arap_weight(j)
+        rotations = one_ring_rotations(x, self.template, topo, self._adjacency)
+        rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
+        return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
+
+    def step(self, x: torch.Tensor, targets: Targets, j: int, generators: Sequence[torch.Generator],
+             state: dict | None = None) -> torch.Tensor:
+        """x_{j+1} = x_j - eta * grad L(x_j) + N(0, sigma_j^2 I); one generator per shape.
+
+        With solver 'arap': x_{j+1} = x_j + eta (x*_j - x_j) + noise, x*_j from :meth:`arap_target`;
+        `state` (a dict kept across the steps of one run) carries x*_j to warm-start the next solve.
+        """
+        if self.config.solver == "arap":
+            state = {} if state is None else state
+            state["x_star"] = self.arap_target(x, targets, j, state.get("x_star"))
+            x = x + self.config.eta * (state["x_star"] - x)
+        else:
+            grad, _ = self.gradient(x, targets)
+            x = x - self.config.eta * grad
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)
@@ -169,8 +220,9 @@ class DeformationKernel:
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         x = self.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
         kept = [x]
+        state: dict = {}
         for j in range(c.steps):
-            x = self.step(x, targets, j, generators)
+            x = self.step(x, targets, j, generators, state)
             if (j + 1) % c.interval == 0:
                 kept.append(x)
             if progress is not None:
