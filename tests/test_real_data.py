@@ -56,14 +56,30 @@ def test_shared_meshes_all_stages(tmp_path):
     info = _run_all(spec)
     g = zarr.open_group(str(spec.trajectory_store), mode="r")
     assert sorted(g["shape_id"][:]) == ["spot", "stanford-bunny"]
-    faces = np.asarray(g["template_faces"][:])
-    for s in range(info.n_shapes):
-        mesh = trimesh.Trimesh(np.asarray(g["frames"][s, 0]), faces, process=False)
-        assert mesh.is_watertight and mesh.euler_number == 2
-    assert np.all(np.asarray(g["final_chamfer"][:]) < 0.02)
+    _assert_valid_meshes(g, info, chamfer_below=0.02)
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     radii = np.linalg.norm(np.asarray(norm["points"][:]), axis=-1)
     assert radii.max() <= 1.0 + 1e-5, "unit_sphere convention: targets inside the template sphere"
+
+
+def _assert_valid_meshes(g, info, chamfer_below: float) -> None:
+    """Every final frame: edge-manifold, watertight, Euler unchanged, < 1% flipped faces, close to its target."""
+    from pipeline.quality import mesh_quality
+
+    faces = np.asarray(g["template_faces"][:])
+    template = np.asarray(g["template_vertices"][:])
+    for s in range(info.n_shapes):
+        q = mesh_quality(np.asarray(g["frames"][s, 0]), faces, template, np.asarray(g["target_points"][s]))
+        assert q["edge_manifold"] and q["watertight"] and q["euler_unchanged"], (s, q)
+        assert q["flipped_fraction"] < 0.01, (s, q["flipped_fraction"])
+        assert q["chamfer"] < chamfer_below, (s, q["chamfer"])
+
+
+def test_synthetic_meshes_stay_valid(tmp_path):
+    spec = _shipped("mesh_demo.toml", tmp_path, source={"count": 2}, normalize={"n_points": 2000},
+                    ddk={"steps": 200, "interval": 20, "batch_size": 2})
+    info = _run_all(spec)
+    _assert_valid_meshes(zarr.open_group(str(spec.trajectory_store), mode="r"), info, chamfer_below=0.01)
 
 
 def test_face_spec_every_step_is_a_frame(tmp_path):
