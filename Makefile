@@ -3,6 +3,7 @@
 #   make demo        the main job on the embedded synthetic dataset (no downloads)
 #   make precompute  SPEC=...  normalize -> template -> DDK trajectories
 #   make train       SPEC=...  fit the regressor on the spec's trajectory store
+#   make eval        EVAL_SPEC=... (or SPEC=...)  DDK vs the GDK baseline: train both, sample, metrics -> report/
 #   make bench       speed/memory benchmarks, printed as ratios to a baseline measured in the same run
 PY ?= python3
 VENV ?= .venv
@@ -11,10 +12,14 @@ BIN := $(VENV)/bin
 # .venv first and this step leaves it alone.
 TORCH_VERSION ?= 2.13.0
 SPEC ?= data_specs/specs/demo.toml
+# `make eval SPEC=x.toml` works too; REPORT_ARGS passes options to `ddm-train report` (see its --help).
+EVAL_SPEC ?= $(if $(filter command line,$(origin SPEC)),$(SPEC),data_specs/specs/eval_cpu.toml)
+REPORT ?= report
+REPORT_ARGS ?=
 DEMO_OUT := runs/demo
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo precompute normalize template ddk train sample evaluate inspect bench clean
+.PHONY: venv test demo precompute normalize template ddk train sample evaluate eval inspect bench clean
 
 venv: $(STAMP)
 
@@ -55,6 +60,11 @@ train: $(STAMP)
 
 sample: $(STAMP)
 	$(BIN)/ddm-train sample $(CHECKPOINT)
+
+# Precompute is resumable and skips an up-to-date store, so this only builds what is missing.
+eval: $(STAMP)
+	$(BIN)/ddm-pipeline precompute $(EVAL_SPEC)
+	$(BIN)/ddm-train report $(EVAL_SPEC) --output $(REPORT) $(REPORT_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -11,7 +11,7 @@ import importlib
 import sys
 import time
 
-MODULES = ("ddk", "pipeline", "train", "metrics")
+MODULES = ("ddk", "pipeline", "train", "metrics", "mesh")
 
 
 def print_rows(rows: list[dict]) -> None:

@@ -8,12 +8,20 @@
    190 pairs of the union) and extrapolated to 100 x 100 (19,900 pairs); the baseline is the
    exact assignment (PointFlow's CPU EMD is linear_sum_assignment) per pair, extrapolated to
    30,000 pairs. The note gives the measured relative error against exact on a few pairs.
-3. One EMD pair at 2048 points: emd_exact vs emd_approx (per pair, pooled), random clouds.
+3. EMD metric set at a point subsample (``--emd-points N``, N = 256, 512, 1024): the same 10 x 10
+   shapes with N of their 2048 points drawn per cloud, the approximation timed over all 190
+   pairs and the exact assignment on 8 (the row reports the faster, the note both), extrapolated
+   to 100 x 100; the baseline is row 2 (all 2048 points). The note gives the error
+   the subsample costs against all 2048 points on those 190 pairs: per-pair relative error of
+   EMD, the change of MMD/COV/1-NNA-EMD of the 10 x 10 set, and how many nearest neighbours
+   stay the same, so that a user can pick the N that fits a time budget (30 min in issue 5).
+4. One EMD pair at 2048 points: emd_exact vs emd_approx (per pair, pooled), random clouds.
 
 DDM_BENCH_QUICK=1 shrinks every size (a smoke run of a minute or so).
 """
 from __future__ import annotations
 
+import functools
 import os
 import time
 
@@ -99,18 +107,34 @@ def bench_cd_set() -> dict:
     }
 
 
-def bench_emd_set() -> dict:
-    s_sub = 3 if QUICK else 10
-    N = 512 if QUICK else 2048
-    S_full = 20 if QUICK else 100
-    samples, refs = _mixed(s_sub, N, seed=2), _mixed(s_sub, N, seed=12)
+S_SUB = 3 if QUICK else 10  # shapes per set of the timed EMD sub-grid
+N_EMD = 512 if QUICK else 2048
+S_FULL = 20 if QUICK else 100  # shapes per set of the extrapolated EMD set
+SUBSAMPLES = (128, 256) if QUICK else (256, 512, 1024)
+
+
+def _emd_set_metrics(D: np.ndarray, s: int) -> tuple[float, float, float]:
+    ss, rr, sr = D[:s, :s], D[s:, s:], D[:s, s:]
+    return M.mmd(sr), M.coverage(sr), M.one_nn_accuracy(ss, rr, sr)
+
+
+@functools.lru_cache(maxsize=1)
+def _emd_subgrid() -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The union of S_SUB samples and S_SUB references at N_EMD points (normalised), its EMD
+    matrix with the certified approximation, the certified bound and the seconds it took
+    (matrix and metric set); shared by the full-size and the subsample rows."""
+    samples, refs = _mixed(S_SUB, N_EMD, seed=2), _mixed(S_SUB, N_EMD, seed=12)
     both = np.concatenate([M.normalize_clouds(samples), M.normalize_clouds(refs)])
-    n_pairs = len(both) * (len(both) - 1) // 2
     t0 = time.perf_counter()
     D, bound = M.pairwise_emd(both, return_bound=True)
-    ss, rr, sr = D[:s_sub, :s_sub], D[s_sub:, s_sub:], D[:s_sub, s_sub:]
-    M.mmd(sr), M.coverage(sr), M.one_nn_accuracy(ss, rr, sr)
-    t_sub = time.perf_counter() - t0
+    _emd_set_metrics(D, S_SUB)
+    return both, D, bound, time.perf_counter() - t0
+
+
+def bench_emd_set() -> dict:
+    s_sub, N, S_full = S_SUB, N_EMD, S_FULL
+    both, D, bound, t_sub = _emd_subgrid()
+    n_pairs = len(both) * (len(both) - 1) // 2
     full_pairs = 2 * S_full * (2 * S_full - 1) // 2
     ours = t_sub / n_pairs * full_pairs
     # Exact per pair on a few pairs of the same matrix: the baseline rate and the error check.
@@ -137,6 +161,46 @@ def bench_emd_set() -> dict:
     }
 
 
+def bench_emd_subsample(n: int) -> dict:
+    both, D, _, t_full = _emd_subgrid()
+    n_pairs = len(both) * (len(both) - 1) // 2
+    full_pairs = 2 * S_FULL * (2 * S_FULL - 1) // 2
+    sub = M.subsample_points(both, n, seed=0)
+    t0 = time.perf_counter()
+    Dn, bound = M.pairwise_emd(sub, return_bound=True)
+    _emd_set_metrics(Dn, S_SUB)
+    t_sub = time.perf_counter() - t0
+    iu = np.triu_indices(len(both), k=1)
+    rel = (Dn[iu] - D[iu]) / D[iu]
+    # exact assignment is the faster solver below ~1000 points on a CPU: time it on a few pairs
+    pick = np.linspace(0, n_pairs - 1, 4 if QUICK else 8).astype(int)
+    t1 = time.perf_counter()
+    for p in pick:
+        M.emd_exact(sub[iu[0][p]], sub[iu[1][p]])
+    exact_rate = (time.perf_counter() - t1) / len(pick)
+    full_vals, sub_vals = _emd_set_metrics(D, S_SUB), _emd_set_metrics(Dn, S_SUB)
+    off = ~np.eye(len(both), dtype=bool)
+    nn_full = np.where(off, D, np.inf).argmin(1)
+    nn_sub = np.where(off, Dn, np.inf).argmin(1)
+    baseline = t_full / n_pairs * full_pairs
+    approx_s, exact_s = t_sub / n_pairs * full_pairs, exact_rate * full_pairs
+    ours, solver = (approx_s, "approx") if approx_s <= exact_s else (exact_s, "exact")
+    return {
+        "name": f"EMD metric set at --emd-points {n} --emd {solver}, {S_FULL}x{S_FULL} shapes of {N_EMD} points",
+        "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
+        "note": (f"BOTH EXTRAPOLATED from the same {S_SUB}x{S_SUB} shapes ({n_pairs} pairs) x {full_pairs} pairs: "
+                 f"ours = the faster solver on a seeded {n}-point subsample per cloud: --emd approx "
+                 f"{t_sub / n_pairs * 1e3:.0f} ms/pair ({approx_s / 60:.1f} min for the set), --emd exact "
+                 f"{exact_rate * 1e3:.0f} ms/pair on {len(pick)} pairs ({exact_s / 60:.1f} min); baseline = row 2 "
+                 f"(all {N_EMD} points, approx). Error (of the approx subsample EMD) vs all {N_EMD} points on those "
+                 f"{n_pairs} pairs: EMD relative error mean {np.mean(rel):+.1%} (|.| mean {np.mean(np.abs(rel)):.1%}, "
+                 f"max {np.max(np.abs(rel)):.1%}); MMD-EMD {sub_vals[0]:.4f} vs {full_vals[0]:.4f} "
+                 f"({sub_vals[0] / full_vals[0] - 1:+.1%}), COV-EMD {sub_vals[1]:.2f} vs {full_vals[1]:.2f}, "
+                 f"1-NNA-EMD {sub_vals[2]:.2f} vs {full_vals[2]:.2f}; nearest neighbour unchanged for "
+                 f"{int((nn_full == nn_sub).sum())}/{len(both)} clouds; certified approximation bound <= {bound:.1e}"),
+    }
+
+
 def bench_emd_pair() -> dict:
     N = 512 if QUICK else 2048
     P = 8 if QUICK else 16
@@ -160,7 +224,7 @@ def bench_emd_pair() -> dict:
 
 
 def run() -> list[dict]:
-    return [bench_cd_set(), bench_emd_set(), bench_emd_pair()]
+    return [bench_cd_set(), bench_emd_set(), *(bench_emd_subsample(n) for n in SUBSAMPLES), bench_emd_pair()]
 
 
 if __name__ == "__main__":

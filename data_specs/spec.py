@@ -262,8 +262,18 @@ class Spec:
         return {k: d[k] for k in ("experiment", "source", "normalize", "template", "ddk")}
 
     def precompute_sha256(self) -> str:
+        """Identity of the trajectories a spec produces (what a store records and is checked against).
+
+        Fields added after the first stores were written leave the hash unchanged while they keep
+        their default, so those stores stay valid (see `FIELDS_ADDED_LATER`).
+        """
         d = self.precompute_dict()
         d["experiment"] = {k: v for k, v in d["experiment"].items() if k != "output"}
+        for section, names in FIELDS_ADDED_LATER.items():
+            default = SECTIONS[section]()
+            for name in names:
+                if d[section].get(name) == getattr(default, name):
+                    d[section].pop(name, None)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def replace(self, section: str, **changes: Any) -> "Spec":
@@ -278,6 +288,12 @@ class Spec:
             if f.name != "path":
                 getattr(self, f.name).check(f"{where}: [{f.name}]")
 
+
+# Precompute fields introduced after stores of schema 1 existed, whose defaults reproduce the old
+# behaviour; a new such field goes here, so that adding it does not orphan every store.
+FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
+    "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight"),
+}
 
 SECTIONS: dict[str, type] = {
     "experiment": ExperimentSection,

@@ -137,3 +137,23 @@ def test_bad_arap_fields_are_named(tmp_path, ddk, field):
     section, name = field.split(".")
     with pytest.raises(SpecError, match=rf"\[{section}\]\.{name}"):
         load_spec(_face_spec(tmp_path, ddk))
+
+
+def test_new_ddk_fields_at_their_defaults_keep_the_spec_hash(tmp_path):
+    """Stores written before the face kernel existed stay valid for specs that do not use it."""
+    import dataclasses
+    import hashlib
+    import json
+
+    from data_specs import SPECS_DIR
+    from data_specs.spec import FIELDS_ADDED_LATER
+
+    spec = load_spec(SPECS_DIR / "demo.toml")
+    d = spec.precompute_dict()
+    d["experiment"] = {k: v for k, v in d["experiment"].items() if k != "output"}
+    for name in FIELDS_ADDED_LATER["ddk"]:
+        del d["ddk"][name]
+    old = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+    assert spec.precompute_sha256() == old
+    changed = dataclasses.replace(spec, ddk=dataclasses.replace(spec.ddk, point_to_plane=0.9))
+    assert changed.precompute_sha256() != old

@@ -2,7 +2,9 @@
 
     ddm-train fit data_specs/specs/demo.toml --max-steps 600
     ddm-train sample runs/demo/train/checkpoint.pt --n 16
+    ddm-train sample runs/mesh_demo/train/checkpoint.pt --n 4 --animate   # OBJ sequence + GIF per sample
     ddm-train evaluate runs/demo/train/samples/samples.npy runs/demo/trajectories.zarr
+    ddm-train report data_specs/specs/eval_cpu.toml
 """
 
 from __future__ import annotations
@@ -42,9 +44,9 @@ def _guard(fn, *args, **kwargs):
 
 @app.command()
 def fit(
-    spec: Annotated[Path, typer.Argument(help="Experiment spec (TOML); its [train] section gives the defaults.", show_default=False)],
-    store: Annotated[Optional[list[Path]], typer.Option("--store", help="Trajectory store(s) to train on (repeatable); default: [train].stores or the spec's own store.")] = None,
-    output: Annotated[Optional[Path], typer.Option("--output", help="Folder for checkpoint.pt, metrics.jsonl, loss.png (default: [train].output or OUTPUT/train).")] = None,
+    spec: Annotated[Path, typer.Argument(help="Experiment spec (TOML); its \\[train] section gives the defaults.", show_default=False)],
+    store: Annotated[Optional[list[Path]], typer.Option("--store", help="Trajectory store(s) to train on (repeatable); default: \\[train].stores or the spec's own store.")] = None,
+    output: Annotated[Optional[Path], typer.Option("--output", help="Folder for checkpoint.pt, metrics.jsonl, loss.png (default: \\[train].output or OUTPUT/train).")] = None,
     kernel: Annotated[Optional[str], typer.Option("--kernel", help="ddk (the paper) or gdk (Gaussian DDPM baseline, same network).")] = None,
     model_size: Annotated[Optional[str], typer.Option("--model-size", help="tiny (CPU minutes), small, or paper (PointNet++ widths).")] = None,
     conditioning: Annotated[Optional[str], typer.Option("--conditioning", help="none (Alg. 3 as written) or latent (PointNet encoder + prior).")] = None,
@@ -87,8 +89,12 @@ def sample(
     beta: Annotated[float, typer.Option("--beta", help="Sampling noise variance (-1 = the training beta).")] = -1.0,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
+    animate: Annotated[bool, typer.Option("--animate", help="Also write animation/sample_XXXX/: frame_XXXX.obj per step (meshes) and animation.gif coloured by per-step displacement, plus animation.mp4 when imageio-ffmpeg is installed (implies --trajectory).")] = False,
+    animate_n: Annotated[int, typer.Option("--animate-n", min=1, help="With --animate: animate the first N samples.")] = 4,
+    animate_frames: Annotated[int, typer.Option("--animate-frames", min=0, help="With --animate: at most this many GIF frames, evenly spaced (0 = every step; the OBJ sequence always has every step).")] = 0,
+    view: Annotated[Optional[str], typer.Option("--view", help="With --animate: camera 'ELEVATION,AZIMUTH' in degrees (azimuth 0 looks from +z); default by task (faces: 5,20; else 20,30).")] = None,
 ):
-    """Generate shapes from the template (paper Alg. 3): samples.npy, PLY/OBJ files and a PNG grid."""
+    """Generate shapes from the template (paper Alg. 3): samples.npy, PLY/OBJ files and a PNG grid; --animate adds animations."""
     import numpy as np
 
     from .sample import sample as run_sample, write_samples
@@ -96,6 +102,8 @@ def sample(
 
     import torch
 
+    camera = _guard(_parse_view, view) if view else None
+    trajectory = trajectory or animate
     dev = _guard(resolve_device, device)
     if dev.type == "cpu":
         torch.set_num_threads(threads)
@@ -109,6 +117,29 @@ def sample(
     console.print(f"sample: {n} shapes x {result.samples.shape[1]} vertices in {result.seconds:.2f} s "
                   f"({n / max(result.seconds, 1e-9):.1f} shapes/s, {len(result.times) - 1} steps) -> "
                   f"{files['samples']}, {files['shapes']}/, {files['grid']}")
+    if animate:
+        _animate(result, out, min(animate_n, n), animate_frames, camera)
+
+
+def _parse_view(text: str) -> tuple[float, float]:
+    try:
+        elevation, azimuth = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--view: expected 'ELEVATION,AZIMUTH' in degrees, e.g. 20,30; got {text!r}") from None
+    return elevation, azimuth
+
+
+def _animate(result, out: Path, count: int, max_frames: int, view) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .sample import write_animations
+
+    with Progress(TextColumn("[bold]animate"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console) as progress:
+        task = progress.add_task("animate", total=count)
+        folders = write_animations(result, out, count, max_frames, view, progress=lambda: progress.advance(task))
+    what = "frame_XXXX.obj + animation.gif" if result.faces.size else "animation.gif"
+    console.print(f"animate: {len(folders)} sample(s), {len(result.times)} frames each ({what}) -> {out / 'animation'}/")
 
 
 @app.command()
@@ -119,6 +150,8 @@ def evaluate(
     normalization: Annotated[str, typer.Option("--normalization", help="shape_bbox (paper Table 1), shape_unit, global or none.")] = "shape_bbox",
     emd: Annotated[str, typer.Option("--emd", help="approx (batched Sinkhorn), exact (assignment) or none.")] = "approx",
     jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self (grid on the normalised clouds) or dpm3d (DPM3D's compatibility grid).")] = "self",
+    emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points; CD and JSD always use all). `python -m bench metrics` gives the error and time per N.")] = 0,
+    emd_seed: Annotated[int, typer.Option("--emd-seed", help="Seed of the --emd-points subsample.")] = 0,
     output: Annotated[Optional[Path], typer.Option("--output", help="Write the JSON result here.")] = None,
 ):
     """PointFlow-protocol metrics: MMD, COV, 1-NNA (CD and EMD) and JSD."""
@@ -126,11 +159,49 @@ def evaluate(
 
     S = _guard(load_clouds, samples)
     R = _guard(load_clouds, reference, split=split)
-    result = _guard(run_evaluation, S, R, normalization=normalization, emd=emd, jsd_mode=jsd_mode, console=console)
+    result = _guard(run_evaluation, S, R, normalization=normalization, emd=emd, jsd_mode=jsd_mode, console=console,
+                    emd_points=emd_points, emd_seed=emd_seed)
     if output:
         output.parent.mkdir(parents=True, exist_ok=True)
         output.write_text(json.dumps(result, indent=2))
         console.print(f"evaluate: wrote {output}")
+
+
+@app.command()
+def report(
+    spec: Annotated[Path, typer.Argument(help="Experiment spec (TOML) whose trajectory store exists (`make precompute SPEC=...`); its \\[train] section is the shared budget.", show_default=False)],
+    output: Annotated[Path, typer.Option("--output", help="Report folder: metrics.json, report.md, samples_ddk.png, samples_gdk.png, reference.png, loss.png, and the two models under ddk/ and gdk/.")] = Path("report"),
+    split: Annotated[str, typer.Option("--split", help="Reference shapes: the store's train, val or test split; as many shapes are sampled.")] = "test",
+    model_size: Annotated[Optional[str], typer.Option("--model-size", help="Override \\[train].model_size for both kernels: tiny, small or paper.")] = None,
+    max_steps: Annotated[Optional[int], typer.Option("--max-steps", min=1, help="Override \\[train].max_steps for both kernels (paper: 100000).")] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Override \\[train].batch_size for both kernels (paper: 32).")] = None,
+    lr: Annotated[Optional[float], typer.Option("--lr", help="Override \\[train].lr for both kernels.")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Override \\[train].seed (weights, data order, noise) for both kernels.")] = None,
+    checkpoint_every: Annotated[Optional[int], typer.Option("--checkpoint-every", min=1, help="Override \\[train].checkpoint_every: how much a killed run can lose.")] = None,
+    log_every: Annotated[Optional[int], typer.Option("--log-every", min=1, help="Override \\[train].log_every (points of the loss curves).")] = None,
+    gdk_steps: Annotated[int, typer.Option("--gdk-steps", min=1, help="DDPM steps of the GDK baseline (DPM3D: 100), trained and sampled.")] = 100,
+    sample_steps: Annotated[Optional[int], typer.Option("--sample-steps", min=0, help="DDK reverse steps (default \\[sample].steps; 0 = every trained frame).")] = None,
+    sample_seed: Annotated[Optional[int], typer.Option("--sample-seed", help="Seed of the sampling noise and latent draws (default \\[sample].seed).")] = None,
+    normalization: Annotated[str, typer.Option("--normalization", help="Before the metrics: shape_bbox (paper Table 1), shape_unit, global or none.")] = "shape_bbox",
+    emd: Annotated[str, typer.Option("--emd", help="approx (certified batched auction), exact (assignment) or none.")] = "approx",
+    emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points).")] = 0,
+    jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self or dpm3d (DPM3D's compatibility grid).")] = "self",
+    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda (training and sampling; metrics run on the CPU).")] = "auto",
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
+):
+    """DDK vs the GDK baseline at one budget: train both, sample as many shapes as the reference split, compare.
+
+    Rerunning reuses what is done (checkpoints via fit --resume, samples, metrics), so a killed
+    report continues instead of retraining.
+    """
+    from .report import ReportOptions, budget_overrides, run_report
+
+    overrides = _guard(budget_overrides, model_size=model_size, max_steps=max_steps, batch_size=batch_size, lr=lr,
+                       seed=seed, checkpoint_every=checkpoint_every, log_every=log_every)
+    opts = ReportOptions(output=output, split=split, train_overrides=overrides, gdk_steps=gdk_steps,
+                         sample_steps=sample_steps, sample_seed=sample_seed, normalization=normalization, emd=emd,
+                         emd_points=emd_points, jsd_mode=jsd_mode, device=device, threads=threads)
+    _guard(run_report, spec, opts, console)
 
 
 @app.command()

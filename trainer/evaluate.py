@@ -59,13 +59,21 @@ def _read_points(f: Path) -> np.ndarray:
 
 
 def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: str = "shape_bbox", emd: str = "approx",
-                   jsd_mode: str = "self", console: Console | None = None) -> dict:
+                   jsd_mode: str = "self", console: Console | None = None, emd_points: int = 0, emd_seed: int = 0,
+                   progress=None, label: str = "ours", quiet: bool = False) -> dict:
+    """Metrics of samples (S, N, 3) against references (R, N, 3); prints the table unless quiet.
+
+    emd_points > 0: EMD on a seeded random subsample of that many points per cloud (recorded in
+    the result's protocol); progress: None or a rich Progress that gets one task per matrix.
+    """
     from .metrics import compute_all_metrics, format_table
 
     console = console or Console()
     if samples.shape[1] != references.shape[1]:
         raise ValueError(f"samples have {samples.shape[1]} points, references {references.shape[1]}; "
                          "the protocol compares clouds of one size")
-    result = compute_all_metrics(samples, references, normalization=normalization, emd=emd, jsd_mode=jsd_mode)
-    console.print(format_table(result))
+    result = compute_all_metrics(samples, references, normalization=normalization, emd=emd, jsd_mode=jsd_mode,
+                                 emd_points=emd_points, emd_seed=emd_seed, progress=progress)
+    if not quiet:
+        console.print(format_table(result, label=label))
     return result

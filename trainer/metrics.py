@@ -47,6 +47,7 @@ __all__ = [
     "emd_exact",
     "emd_approx",
     "pairwise_emd",
+    "subsample_points",
     "normalize_clouds",
     "mmd",
     "coverage",
@@ -54,6 +55,7 @@ __all__ = [
     "jsd_between_point_cloud_sets",
     "compute_all_metrics",
     "format_table",
+    "PAPER_SCALES",
 ]
 
 NORMALIZATIONS = ("shape_bbox", "shape_unit", "global", "none")
@@ -559,6 +561,17 @@ def pairwise_emd(A: Any, B: Any | None = None, exact: bool = False, batch: int =
     return (D, worst) if return_bound else D
 
 
+def subsample_points(X: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """A seeded random subset of ``n`` points of every cloud of X (S, N, 3), drawn without
+    replacement and independently per cloud; X itself when n is 0 or at least N."""
+    S, N, _ = X.shape
+    if n <= 0 or n >= N:
+        return X
+    rng = np.random.default_rng(seed)
+    idx = np.argsort(rng.random((S, N)), axis=1)[:, :n]
+    return np.take_along_axis(X, idx[..., None], axis=1)
+
+
 # ----------------------------------------------------------------------------- normalisation
 
 
@@ -724,7 +737,8 @@ def jsd_between_point_cloud_sets(samples: Any, refs: Any, resolution: int = 28,
 def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbox",
                         emd: str = "approx", jsd_mode: str = "self", progress: Progress = None,
                         jsd_resolution: int = 28, emd_tol: float = EMD_APPROX_TOL,
-                        emd_device: str | torch.device | None = None) -> dict:
+                        emd_device: str | torch.device | None = None, emd_points: int = 0,
+                        emd_seed: int = 0) -> dict:
     """All PointFlow-protocol metrics of generated ``samples`` (S, N, 3) against ``refs`` (R, N, 3).
 
     normalization: see :func:`normalize_clouds` (``global`` uses both sets jointly).
@@ -732,6 +746,10 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
         (assignment per pair: ~0.5-2 s per 2048-point pair on a CPU, but faster than "approx"
         below ~1000 points there) or "none" (EMD metrics NaN). The EMD matrix has
         (S + R)(S + R - 1) / 2 pairs: about 20,000 for 100 x 100 shapes, hours on a CPU.
+    emd_points: compute EMD on a seeded random subsample of this many points per cloud (drawn
+        independently for every cloud, after normalisation, with ``emd_seed``); 0 or at least N
+        means all points. CD and JSD always use all points. ``bench/bench_metrics.py`` measures
+        the error this costs against all 2048 points and the time it saves.
     jsd_mode: see :func:`jsd_between_point_cloud_sets`.
     Returns raw values: ``MMD-CD`` (squared length), ``COV-CD``, ``1-NNA-CD`` (fractions),
     ``MMD-EMD`` (length), ``COV-EMD``, ``1-NNA-EMD``, ``JSD`` (bits), plus ``protocol``, a dict
@@ -741,6 +759,8 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
         raise ValueError(f"unknown emd {emd!r}; allowed: approx, exact, none")
     if jsd_mode not in JSD_MODES:
         raise ValueError(f"unknown jsd mode {jsd_mode!r}; allowed: {', '.join(JSD_MODES)}")
+    if emd_points < 0:
+        raise ValueError(f"emd_points must be >= 0 (0 = all points), got {emd_points}")
     X = _np_clouds(samples, "samples")
     Y = _np_clouds(refs, "refs")
     if X.shape[1:] != Y.shape[1:]:
@@ -760,8 +780,8 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
     if emd == "none":
         out["MMD-EMD"] = out["COV-EMD"] = out["1-NNA-EMD"] = float("nan")
     else:
-        D, bound = pairwise_emd(both, exact=emd == "exact", tol=emd_tol, progress=progress,
-                                device=emd_device, return_bound=True)
+        D, bound = pairwise_emd(subsample_points(both, emd_points, emd_seed), exact=emd == "exact", tol=emd_tol,
+                                progress=progress, device=emd_device, return_bound=True)
         ss, rr, sr = split(D)
         out["MMD-EMD"], out["COV-EMD"], out["1-NNA-EMD"] = mmd(sr), coverage(sr), one_nn_accuracy(ss, rr, sr)
     out["JSD"] = jsd_between_point_cloud_sets(Xn, Yn, resolution=jsd_resolution, mode=jsd_mode)
@@ -776,6 +796,8 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
         "emd_exact": emd == "exact",
         "emd_declared_rel_error_bound": 0.0 if emd == "exact" else (emd_tol if emd == "approx" else None),
         "emd_certified_rel_error_max": bound if emd != "none" else None,
+        "emd_points": int(min(emd_points, X.shape[1]) if emd_points > 0 else X.shape[1]),
+        "emd_subsample_seed": emd_seed if 0 < emd_points < X.shape[1] else None,
         "jsd_mode": jsd_mode,
         "jsd_resolution": jsd_resolution,
         "jsd_count": "points",
@@ -788,6 +810,7 @@ _TABLE = (("MMD-CD", "MMD-CD (x10^3)", 1e3), ("COV-CD", "COV-CD (%)", 100.0),
           ("1-NNA-CD", "1-NNA-CD (%)", 100.0), ("MMD-EMD", "MMD-EMD (x10)", 10.0),
           ("COV-EMD", "COV-EMD (%)", 100.0), ("1-NNA-EMD", "1-NNA-EMD (%)", 100.0),
           ("JSD", "JSD (x10^2)", 100.0))
+PAPER_SCALES = _TABLE  # (result key, column header, factor to the papers' scale) per metric
 
 
 def format_table(result: dict, label: str = "ours") -> str:
@@ -806,6 +829,8 @@ def format_table(result: dict, label: str = "ours") -> str:
         emd_note = proto["emd"]
         if proto["emd"] == "approx":
             emd_note += f" (certified rel. error <= {proto['emd_certified_rel_error_max']:.1e})"
+        if proto["emd"] != "none" and proto.get("emd_points") and proto["emd_points"] < proto["n_points"]:
+            emd_note += f" on a {proto['emd_points']}-point subsample per cloud"
         lines.append("")
         lines.append(f"{proto['name']} protocol: {proto['n_samples']} samples x "
                      f"{proto['n_references']} references x {proto['n_points']} points, "

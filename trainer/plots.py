@@ -57,3 +57,30 @@ def plot_sample_grid(samples: np.ndarray, png: str | Path, faces: np.ndarray | N
     fig.savefig(png)
     plt.close(fig)
     return Path(png)
+
+
+def plot_loss_curves(curves: dict[str, str | Path], png: str | Path, titles: dict[str, str] | None = None) -> Path:
+    """One panel per run: training loss against steps (log scale) from each metrics.jsonl.
+
+    curves: label -> metrics.jsonl written by `fit`. Panels, not one axis, because the DDK loss
+    (squared error per point / step scale^2) and the GDK loss (epsilon MSE) are different units;
+    the identity-step baseline is drawn for DDK runs, where it is the meaningful reference.
+    """
+    fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 3.5), dpi=100, squeeze=False)
+    for ax, (label, path) in zip(axes[0], curves.items()):
+        rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+        if rows:
+            steps = [r["step"] for r in rows]
+            marker = "o" if len(rows) < 20 else None  # a short run's few points stay visible
+            ax.plot(steps, [r["loss"] for r in rows], marker=marker, label=f"{label} loss")
+            if label.lower().startswith("ddk"):
+                ax.plot(steps, [r["identity_loss"] for r in rows], "--", marker=marker, label="identity step x_{t-1} = x_t")
+            ax.set_yscale("log")
+        ax.set_title((titles or {}).get(label, label), fontsize=9)
+        ax.set_xlabel("step")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return Path(png)

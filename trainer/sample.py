@@ -26,6 +26,7 @@ class SampleResult:
     times: list[int]  # diffusion times visited, template time first
     seconds: float
     faces: np.ndarray  # (F, 3), empty for point clouds
+    task: str = ""  # the store's task: "pointcloud", "mesh" or "face"
 
 
 def load_network(checkpoint: str | Path, device: torch.device) -> tuple[DDMNetwork, dict]:
@@ -91,7 +92,30 @@ def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, t
         if trajectory:
             trajs.append(torch.stack(path, 1).cpu().numpy())
     seconds = time.perf_counter() - t0
-    return SampleResult(np.concatenate(out), np.concatenate(trajs) if trajectory else None, visited, seconds, faces)
+    return SampleResult(np.concatenate(out), np.concatenate(trajs) if trajectory else None, visited, seconds, faces,
+                        ckpt.get("task", ""))
+
+
+def write_animations(result: SampleResult, out_dir: str | Path, count: int, max_frames: int = 0,
+                     view: tuple[float, float] | None = None, progress=None) -> list[Path]:
+    """animation/sample_XXXX/ (frame_XXXX.obj for meshes, animation.gif) for the first `count` samples.
+
+    The trajectory must have been kept (`sample(..., trajectory=True)`).  `view` (elevation,
+    azimuth) in degrees; None picks the task's default.  Returns the sample folders.
+    """
+    from .animation import DEFAULT_VIEW, DEFAULT_VIEWS, AnimationStyle, write_animation
+
+    if result.trajectory is None:
+        raise ValueError("animations need the trajectory: sample with trajectory=True")
+    style = AnimationStyle(view=view or DEFAULT_VIEWS.get(result.task, DEFAULT_VIEW), max_frames=max_frames)
+    folders = []
+    for i, traj in enumerate(result.trajectory[:count]):
+        folder = Path(out_dir) / "animation" / f"sample_{i:04d}"
+        write_animation(traj, result.faces if result.faces.size else None, folder, style, times=result.times)
+        folders.append(folder)
+        if progress is not None:
+            progress()
+    return folders
 
 
 def write_samples(result: SampleResult, out_dir: str | Path, grid: int = 16) -> dict[str, Path]:

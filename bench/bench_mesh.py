@@ -1,0 +1,139 @@
+"""Meshes and faces: DDK seconds per shape for the paper's mesh and face configurations on 1 and
+2 threads, and sampling seconds per mesh for a tiny model on a 5k-vertex sphere template.
+
+* mesh: mesh_shared.toml (5k-vertex sphere template, paper weights) on one shared mesh (spot),
+  or on one synthetic blob when ../shared/data is absent.  The paper runs 2,000 steps; a
+  measured prefix is extrapolated (the first steps, far from the target, are the slowest).
+* face: face_ict.toml (the neutral face, 6,706 vertices, toward jawOpen), 500 steps, a measured
+  prefix extrapolated likewise; skipped when the shared faces are absent.
+* sampling: the reverse loop of `ddm-train sample` (noise, then one network step) for 40 steps
+  with a tiny latent model, untrained: the cost does not depend on the weights.
+
+Each row's ratio is 1-thread seconds / 2-thread seconds (the baseline is the 1-thread run).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+QUICK = os.environ.get("DDM_BENCH_QUICK") == "1"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("DDM_SHARED_DATA", ROOT.parent / "shared" / "data"))
+THREADS = (1, 2)
+
+
+def _ddk_seconds(spec, threads: int) -> float:
+    """Seconds of `run_ddk` computing the spec's one shape again (normalize and template done beforehand)."""
+    from rich.console import Console
+
+    from pipeline.stages.deform import run_ddk
+
+    t0 = time.perf_counter()
+    report = run_ddk(spec, device="cpu", workers=threads, resume=False, console=Console(quiet=True))
+    if report.computed != 1:
+        raise RuntimeError(f"expected one shape computed, got {report.computed}")
+    return time.perf_counter() - t0
+
+
+def _prepare(spec) -> None:
+    from rich.console import Console
+
+    from pipeline.stages.normalize import run_normalize
+    from pipeline.stages.template import run_template
+
+    quiet = Console(quiet=True)
+    run_normalize(spec, console=quiet)
+    run_template(spec, console=quiet, device="cpu")
+
+
+def _ddk_row(name: str, spec, full_steps: int, measured: int, source: str) -> dict:
+    spec = spec.replace("ddk", steps=measured, interval=spec.ddk.interval if measured % spec.ddk.interval == 0 else 1,
+                        batch_size=1)
+    _prepare(spec)
+    per_shape = {n: _ddk_seconds(spec, n) * full_steps / measured for n in THREADS}
+    one, two = per_shape[1], per_shape[2]
+    solver = getattr(spec.ddk, "solver", "gradient")
+    return {"name": f"{name}, s/shape, 1 vs 2 threads", "baseline_s": one, "ours_s": two, "ratio": one / two,
+            "note": (f"{source}; solver {solver}; {measured} of {full_steps} steps measured, x{full_steps / measured:g} extrapolated; "
+                     f"{60 / one:.2f} shapes/min on 1 thread, {60 / two:.2f} on 2")}
+
+
+def _mesh_row(tmp: Path) -> dict:
+    from data_specs import SPECS_DIR, load_spec
+
+    spec = load_spec(SPECS_DIR / "mesh_shared.toml").replace("experiment", output=str(tmp / "mesh"))
+    spot = SHARED / "meshes" / "spot.obj"
+    if spot.exists():
+        spec, source = spec.replace("source", path=str(spot), split_fractions=(1.0, 0.0, 0.0)), "shared spot.obj"
+    else:
+        spec = spec.replace("source", path="synthetic:blobs", count=1, split_fractions=(1.0, 0.0, 0.0))
+        source = f"synthetic blob ({spot} absent)"
+    return _ddk_row("mesh DDK, 5k-vertex sphere, mesh_shared.toml", spec, 2000, 50 if QUICK else 400, source)
+
+
+def _face_row(tmp: Path) -> dict:
+    from data_specs import SPECS_DIR, load_spec
+
+    name = "face DDK, neutral -> jawOpen, face_ict.toml"
+    faces = SHARED / "faces"
+    if not (faces / "neutral.obj").exists() or not (faces / "jawOpen.obj").exists():
+        return {"name": name, "note": f"skipped: shared faces absent ({faces}; set DDM_SHARED_DATA)"}
+    spec = load_spec(SPECS_DIR / "face_ict.toml").replace("experiment", output=str(tmp / "face"))
+    spec = spec.replace("source", path=str(faces / "jawOpen.obj"), split_fractions=(1.0, 0.0, 0.0))
+    spec = spec.replace("template", path=str(faces / "neutral.obj"))
+    return _ddk_row(name, spec, 500, 25 if QUICK else 100, "shared jawOpen.obj")
+
+
+def _sampling_seconds(threads: int, n_meshes: int, steps: int = 40) -> float:
+    """Seconds per mesh of the reverse loop of `trainer.sample` on a 5k-vertex sphere template."""
+    import torch
+
+    from pipeline.geometry.template import sphere_mesh
+    from trainer.model import ModelConfig
+    from trainer.network import DDMNetwork
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    net = DDMNetwork(ModelConfig.from_size("tiny", "latent")).eval()
+    template = torch.tensor(sphere_mesh(5000)[0], dtype=torch.float32)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        x = template.unsqueeze(0).expand(n_meshes, -1, -1).clone()
+        t0 = time.perf_counter()
+        z = net.prior.sample(n_meshes, generator=gen)
+        for k in range(steps, 0, -1):
+            x_in = x + torch.randn(x.shape, generator=gen) * 0.05**0.5
+            x = net.step(x_in, torch.full((n_meshes,), k / steps), z)
+        seconds = time.perf_counter() - t0
+    torch.set_num_threads(1)
+    return seconds / n_meshes
+
+
+def _sampling_row() -> dict:
+    n = 1 if QUICK else 4
+    per = {t: _sampling_seconds(t, n) for t in THREADS}
+    return {"name": "sampling, tiny latent model, 5k-vertex sphere template, 40 steps, s/mesh, 1 vs 2 threads",
+            "baseline_s": per[1], "ours_s": per[2], "ratio": per[1] / per[2],
+            "note": f"batch of {n} mesh(es); {1 / per[1]:.2f} meshes/s on 1 thread"}
+
+
+def run() -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        rows.append(_mesh_row(tmp))
+        rows.append(_face_row(tmp))
+    rows.append(_sampling_row())
+    return rows
+
+
+if __name__ == "__main__":
+    from bench.__main__ import print_rows
+
+    print_rows(run())

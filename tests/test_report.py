@@ -1,0 +1,143 @@
+"""`ddm-train report`: on the demo spec, the DDK model's metrics after its CPU budget are reported
+next to GDK's (issue 5's acceptance), reruns reuse the models, and the shipped eval spec is sized."""
+
+import json
+import math
+import re
+import subprocess
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from data_specs import SPECS_DIR, load_spec
+from pipeline.cli import app as pipeline_app
+from pipeline.sources import hashed_split
+from trainer.cli import app as trainer_app
+from trainer.metrics import PAPER_SCALES
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = 20
+
+
+def _demo_spec(tmp: Path) -> Path:
+    """The shipped demo spec with smaller sizes (24 shapes of 128 points, 4 in the test split)."""
+    text = (SPECS_DIR / "demo.toml").read_text()
+    for old, new in (('output = "runs/demo"', f'output = "{tmp / "out"}"'),
+                     ("count = 40", "count = 24\nsplit_fractions = [0.6, 0.1, 0.3]"),
+                     ("n_points = 512", "n_points = 128"), ("n_vertices = 512", "n_vertices = 128"),
+                     ("average_steps = 400", "average_steps = 60")):
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp / "demo.toml"
+    path.write_text(text)
+    return path
+
+
+def _report(spec: Path, out: Path, *extra):
+    return runner.invoke(trainer_app, ["report", str(spec), "--output", str(out), "--max-steps", str(STEPS),
+                                       "--device", "cpu", "--emd", "exact", *map(str, extra)])
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    spec = _demo_spec(tmp)
+    pre = runner.invoke(pipeline_app, ["precompute", str(spec), "--device", "cpu"])
+    assert pre.exit_code == 0, pre.output
+    result = _report(spec, tmp / "report")
+    assert result.exit_code == 0, result.output
+    return spec, tmp / "report", result.output
+
+
+def test_ddk_metrics_are_reported_next_to_gdk(report):
+    spec, out, _ = report
+    data = json.loads((out / "metrics.json").read_text())
+    n_test = data["data"]["splits"]["test"]
+    assert n_test == data["data"]["n_references"] >= 2
+    assert set(data["kernels"]) == {"ddk", "gdk"}
+    for kernel, nfe in (("ddk", load_spec(spec).ddk.n_frames - 1), ("gdk", 100)):
+        k = data["kernels"][kernel]
+        for key, _, _ in PAPER_SCALES:
+            assert math.isfinite(k["metrics"][key]), (kernel, key, k["metrics"][key])
+        assert k["metrics"]["protocol"]["n_samples"] == k["metrics"]["protocol"]["n_references"] == n_test
+        assert k["sampling"]["nfe_per_shape"] == k["sampling"]["sampling_steps"] == nfe
+        assert k["sampling"]["seconds_per_shape"] > 0 and k["train"]["wall_seconds"] > 0
+        assert k["train"]["budget"]["max_steps"] == STEPS
+    # one budget: everything but the kernel is the same
+    assert data["kernels"]["ddk"]["train"]["budget"] == data["kernels"]["gdk"]["train"]["budget"]
+
+    md = (out / "report.md").read_text()
+    head = next(line for line in md.splitlines() if line.startswith("| kernel"))
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in md.splitlines() if line.startswith(("| DDK |", "| GDK |"))}
+    assert set(rows) == {"DDK", "GDK"}
+    nfe = cols.index("NFE / shape")
+    assert (rows["DDK"][nfe], rows["GDK"][nfe]) == ("10", "100")
+    mmd = cols.index("MMD-CD (x10^3)")
+    assert float(rows["DDK"][mmd]) == pytest.approx(data["kernels"]["ddk"]["metrics"]["MMD-CD"] * 1e3, abs=0.006)
+    for word in ("synthetic:blobs", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds"):
+        assert word in md, word
+
+    for png in ("samples_ddk.png", "samples_gdk.png", "reference.png", "loss.png"):
+        with Image.open(out / png) as im:
+            im.verify()
+        with Image.open(out / png) as im:
+            assert im.format == "PNG" and min(im.size) > 100
+
+    git = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    expected = git.stdout.strip() if git.returncode == 0 else "unknown"
+    assert data["commit"] == expected and (expected == "unknown" or re.fullmatch(r"[0-9a-f]{40}", expected))
+    assert f"`{expected}`" in md
+
+
+def test_rerun_reuses_models_samples_and_metrics(report):
+    spec, out, _ = report
+    ckpt = out / "ddk" / "train" / "checkpoint.pt"
+    before = (ckpt.stat().st_mtime_ns, json.loads((out / "metrics.json").read_text())["kernels"])
+    again = _report(spec, out)
+    assert again.exit_code == 0, again.output
+    assert again.output.count("reusing") == 6  # 2 kernels x (model, samples, metrics)
+    after = json.loads((out / "metrics.json").read_text())["kernels"]
+    assert ckpt.stat().st_mtime_ns == before[0]
+    assert after == before[1] and after["gdk"]["train"]["fit_runs"] == 1
+
+
+def test_other_budget_in_the_same_folder_is_refused(report):
+    spec, out, _ = report
+    result = _report(spec, out, "--seed", 3)
+    assert result.exit_code == 2
+    text = " ".join(result.output.split())
+    assert "another budget" in text and "seed 0 -> 3" in text
+
+
+def test_missing_store_says_to_precompute(tmp_path):
+    spec = _demo_spec(tmp_path)
+    result = _report(spec, tmp_path / "r")
+    assert result.exit_code == 2
+    text = " ".join(result.output.split())
+    assert "does not exist" in text and f"make precompute SPEC={spec}" in text
+    assert not (tmp_path / "r").exists()
+
+
+def test_bad_evaluation_option_fails_before_training(report, tmp_path):
+    spec, _, _ = report
+    result = _report(spec, tmp_path / "r", "--normalization", "unit")
+    assert result.exit_code == 2 and "--normalization must be one of" in result.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_eval_spec_is_a_sized_pointcloud_experiment():
+    spec = load_spec(SPECS_DIR / "eval_cpu.toml")
+    assert spec.experiment.task == "pointcloud" and spec.source.is_synthetic
+    assert spec.template.n_vertices == spec.normalize.n_points  # samples and references of one size
+    assert spec.ddk.n_frames - 1 == 10  # the paper's 10 sampling steps
+    family = spec.source.path.split(":", 1)[1]
+    splits = Counter(hashed_split(f"{family}_{i:04d}", spec.experiment.seed, spec.source.split_fractions)
+                     for i in range(spec.source.count))
+    assert splits["test"] >= 16 and splits["train"] >= 3 * splits["test"], splits
+    assert f"{splits['train']} train / {splits['val']} val / {splits['test']} test" in (SPECS_DIR / "eval_cpu.toml").read_text()

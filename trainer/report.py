@@ -1,0 +1,393 @@
+"""`ddm-train report SPEC`: the DDK model next to the GDK baseline, one budget, one test split.
+
+    ddm-train report data_specs/specs/eval_cpu.toml                 # what `make eval` runs
+    ddm-train report SPEC --model-size paper --max-steps 100000 --device cuda
+
+Steps, each reused when its output is already there (so a killed run picks up where it stopped):
+
+1. fit a DDK and a GDK model with one budget: the spec's [train] network size, latent encoder,
+   prior, batch, steps, learning rate and seed, only ``kernel`` differs
+   (OUTPUT/{ddk,gdk}/train, continued with ``fit --resume``);
+2. sample as many shapes as the reference split holds from each (OUTPUT/{ddk,gdk}/samples);
+3. the PointFlow metrics of both sets against that split of the spec's trajectory store;
+4. OUTPUT/metrics.json (raw values), report.md (paper scales), samples_ddk.png,
+   samples_gdk.png, reference.png and loss.png.
+
+The report never writes a store: the spec's trajectory store must exist (`make precompute`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import platform
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+
+from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
+
+from .checkpoint import load_checkpoint
+from .evaluate import load_clouds, run_evaluation
+from .metrics import JSD_MODES, NORMALIZATIONS, PAPER_SCALES, format_table
+from .train import FitOptions, fit, resolve_device
+
+KERNELS = ("ddk", "gdk")
+# The [train] fields that make up the shared budget: a model trained under other values is not reused.
+BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior", "batch_size", "max_steps", "lr",
+                 "weight_decay", "beta", "shuffle_buffer", "seed")
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+class ReportError(ValueError):
+    """The report cannot run as asked; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    """Everything the report depends on besides the spec file.
+
+    train_overrides: [train] fields replacing the spec's (e.g. max_steps, model_size), the same for
+    both kernels. sample_steps: DDK reverse steps (None = [sample].steps; 0 = every trained frame).
+    emd_points: EMD on a seeded subsample of that many points per cloud (0 = all).
+    """
+
+    output: Path = Path("report")
+    split: str = "test"
+    train_overrides: dict = field(default_factory=dict)
+    gdk_steps: int = 100
+    sample_steps: int | None = None
+    sample_seed: int | None = None
+    normalization: str = "shape_bbox"
+    emd: str = "approx"
+    emd_points: int = 0
+    jsd_mode: str = "self"
+    device: str = "auto"
+    threads: int = 1
+
+
+def git_commit(root: Path = PROJECT_ROOT) -> str:
+    """The checked-out commit of the project, or 'unknown' (no git, not a checkout)."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and commit else "unknown"
+
+
+def reference_clouds(spec: Spec, split: str) -> np.ndarray:
+    """(R, M, 3) target points of the complete shapes of `split` in the spec's own trajectory store."""
+    store = spec.trajectory_store
+    hint = f"run `make precompute SPEC={spec.path}` (or `ddm-pipeline precompute {spec.path}`) first"
+    if not store.exists():
+        raise ReportError(f"{store}: the trajectory store of {spec.path} does not exist; {hint}")
+    try:
+        info = validate_store(store, check_values=False)
+    except StoreError as exc:
+        raise ReportError(f"{exc}; {hint}") from exc
+    if info.spec_sha256 != spec.precompute_sha256():
+        raise ReportError(f"{store}: written by another spec (hash {info.spec_sha256[:12]}, {spec.path} has "
+                          f"{spec.precompute_sha256()[:12]}), so its shapes are not this spec's; rebuild it with "
+                          f"`ddm-pipeline precompute {spec.path} --force`, or set another [experiment].output")
+    if info.n_complete < info.n_shapes:
+        raise ReportError(f"{store}: only {info.n_complete} of {info.n_shapes} shapes are complete; {hint} (it resumes)")
+    if split not in SPLITS:
+        raise ReportError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    if not (info.split == SPLITS[split]).any():
+        raise ReportError(f"{store}: the {split} split is empty; change [source].split_fractions or count")
+    return load_clouds(store, split=split)
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_jsonable))
+    tmp.replace(path)
+
+
+def _jsonable(v):
+    if isinstance(v, (np.integer, np.floating)):
+        return v.item()
+    if isinstance(v, (np.ndarray, tuple)):
+        return list(v)
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"not JSON-serialisable: {type(v).__name__}")
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float32).tobytes())
+    return h.hexdigest()
+
+
+def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console) -> dict:
+    """Fit (or continue, or reuse) the `kernel` model; returns its budget and timing record.
+
+    Wall seconds add up over resumed runs (OUTPUT/KERNEL/train/report_fit.json); a run killed
+    hard loses the seconds since its start from the sum, an interrupted one (Ctrl-C) keeps them.
+    """
+    out = opts.output / kernel / "train"
+    fo = FitOptions.from_section(spec.train, spec.train_stores, out, kernel=kernel, device=opts.device, resume=True,
+                                 threads=opts.threads, gdk_steps=opts.gdk_steps, **opts.train_overrides)
+    budget = {name: getattr(fo, name) for name in BUDGET_FIELDS} | {"gdk_steps": fo.gdk_steps}
+    record_path = out / "report_fit.json"
+    record = _read_json(record_path) or {}
+    done = 0
+    if fo.checkpoint.exists():
+        ckpt = load_checkpoint(fo.checkpoint)
+        trained = {name: ckpt["train"].get(name) for name in BUDGET_FIELDS} | {"gdk_steps": ckpt.get("gdk_steps")}
+        if ckpt.get("kernel") != kernel:
+            raise ReportError(f"{fo.checkpoint}: a {ckpt.get('kernel')} model where the {kernel} one belongs; "
+                              f"delete {opts.output / kernel} or pass another --output")
+        changed = sorted(k for k in budget if trained[k] != budget[k])
+        if changed:
+            raise ReportError(f"{out}: holds a {ckpt['kernel']} model trained with another budget "
+                              f"({', '.join(f'{k} {trained[k]} -> {budget[k]}' for k in changed)}); "
+                              f"delete {opts.output / kernel} or pass another --output")
+        done = ckpt["step"]
+    record = {"budget": budget, "wall_seconds": float(record.get("wall_seconds", 0.0)),
+              "fit_runs": int(record.get("fit_runs", 0))}
+    if done >= fo.max_steps:
+        console.print(f"report: {kernel}: reusing {fo.checkpoint} ({done} steps, trained in "
+                      f"{record['wall_seconds']:.0f} s)")
+    else:
+        console.print(f"report: {kernel}: training {fo.max_steps} steps" + (f" (resuming at {done})" if done else ""))
+        t0 = time.perf_counter()
+        try:
+            fit(fo, console)
+        finally:
+            record["wall_seconds"] += time.perf_counter() - t0
+            record["fit_runs"] += 1
+            _write_json(record_path, record)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    rates = [r["samples_per_s"] for r in rows]
+    return {**record, "checkpoint": str(fo.checkpoint), "steps": fo.max_steps, "metrics_jsonl": str(out / "metrics.jsonl"),
+            "final_loss": rows[-1]["loss"] if rows else None,
+            "samples_per_s_median": float(np.median(rates)) if rates else None, "device": fo.device}
+
+
+def sample_kernel(kernel: str, train: dict, n: int, opts: ReportOptions, spec: Spec, console: Console) -> tuple[np.ndarray, dict]:
+    """n samples of the trained `kernel` model (reused when the same checkpoint/n/steps/seed made them)."""
+    from .sample import sample, write_samples
+
+    out = opts.output / kernel / "samples"
+    steps = spec.sample.steps if opts.sample_steps is None else opts.sample_steps
+    seed = spec.sample.seed if opts.sample_seed is None else opts.sample_seed
+    ckpt_step = load_checkpoint(train["checkpoint"])["step"]
+    # the checkpoint's mtime too: a model retrained into the same folder must not reuse old samples
+    key = {"n": n, "steps": steps if kernel == "ddk" else opts.gdk_steps, "seed": seed, "beta": spec.sample.beta,
+           "checkpoint_step": ckpt_step, "checkpoint_mtime_ns": Path(train["checkpoint"]).stat().st_mtime_ns}
+    record = _read_json(out / "report_sample.json")
+    if record and record.get("key") == key and (out / "samples.npy").exists():
+        console.print(f"report: {kernel}: reusing {n} samples in {out}")
+        return np.load(out / "samples.npy"), record
+    device = resolve_device(opts.device)
+    with console.status(f"report: {kernel}: sampling {n} shapes"):
+        result = sample(train["checkpoint"], n=n, steps=steps, seed=seed, device=device, beta=spec.sample.beta)
+    write_samples(result, out)
+    sampling_steps = len(result.times) - 1
+    # One regressor evaluation per reverse step, for either kernel; the latent prior draw is one
+    # extra (much cheaper) pass of the prior per shape and the encoder is not used.
+    record = {"key": key, "sampling_steps": sampling_steps, "nfe_per_shape": sampling_steps,
+              "seconds": result.seconds, "seconds_per_shape": result.seconds / n, "device": str(device),
+              "samples": str(out / "samples.npy")}
+    _write_json(out / "report_sample.json", record)
+    console.print(f"report: {kernel}: {n} shapes, {sampling_steps} steps, {result.seconds / n:.3f} s per shape")
+    return result.samples, record
+
+
+def evaluate_kernel(kernel: str, samples: np.ndarray, refs: np.ndarray, opts: ReportOptions, console: Console) -> dict:
+    """The PointFlow metrics of samples against refs (reused when samples, refs and settings match)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    settings = {"normalization": opts.normalization, "emd": opts.emd, "emd_points": opts.emd_points,
+                "jsd_mode": opts.jsd_mode, "data": _digest(samples, refs)}
+    path = opts.output / kernel / "metrics.json"
+    cached = _read_json(path)
+    if cached and cached.get("settings") == settings:
+        console.print(f"report: {kernel}: reusing metrics in {path}")
+        return cached["result"]
+    t0 = time.perf_counter()
+    with Progress(TextColumn(f"[bold]metrics {kernel}" + " {task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn(), console=console) as progress:
+        result = run_evaluation(samples, refs, normalization=opts.normalization, emd=opts.emd, jsd_mode=opts.jsd_mode,
+                                emd_points=opts.emd_points, progress=progress, console=console, label=kernel.upper(),
+                                quiet=True)
+    result["seconds"] = time.perf_counter() - t0
+    _write_json(path, {"settings": settings, "result": result})
+    return result
+
+
+def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | None = None) -> dict:
+    """Train, sample and evaluate both kernels; write OUTPUT/{metrics.json, report.md, *.png}."""
+    from .plots import plot_loss_curves, plot_sample_grid
+
+    console = console or Console()
+    _check_evaluation(opts)  # before hours of training, not after
+    spec = load_spec(spec_path)
+    if spec.experiment.task != "pointcloud":
+        raise ReportError(f"{spec.path}: the report compares point-cloud generators; task is {spec.experiment.task!r}")
+    if resolve_device(opts.device).type == "cpu":
+        torch.set_num_threads(opts.threads)
+    refs = reference_clouds(spec, opts.split)
+    opts.output.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    kernels: dict[str, dict] = {}
+    for kernel in KERNELS:
+        console.rule(f"{kernel.upper()}")
+        train = train_kernel(spec, kernel, opts, console)
+        samples, sampling = sample_kernel(kernel, train, len(refs), opts, spec, console)
+        if samples.shape[1] != refs.shape[1]:
+            raise ReportError(f"{kernel} samples have {samples.shape[1]} points, the references {refs.shape[1]}: "
+                              "set [template].n_vertices = [normalize].n_points in the spec")
+        metrics = evaluate_kernel(kernel, samples, refs, opts, console)
+        kernels[kernel] = {"metrics": metrics, "train": train, "sampling": sampling}
+
+    info = validate_store(spec.trajectory_store, check_values=False)
+    counts = {name: int((info.split == code).sum()) for name, code in SPLITS.items()}
+    report = {
+        "spec": str(spec.path), "experiment": spec.experiment.name, "commit": git_commit(),
+        "data": {"source": spec.source.path, "count": spec.source.count, "task": spec.experiment.task,
+                 "store": str(spec.trajectory_store), "store_normalization": spec.normalize.convention,
+                 "points_per_shape": int(refs.shape[1]), "splits": counts, "reference_split": opts.split,
+                 "n_references": int(len(refs)), "ddk_steps": info.steps, "ddk_interval": info.interval},
+        "evaluation": {"normalization": opts.normalization, "emd": opts.emd, "emd_points": opts.emd_points,
+                       "jsd_mode": opts.jsd_mode},
+        "budget": kernels["ddk"]["train"]["budget"],
+        "seeds": {"experiment": spec.experiment.seed, "train": kernels["ddk"]["train"]["budget"]["seed"],
+                  "sample": kernels["ddk"]["sampling"]["key"]["seed"], "emd_subsample": 0 if opts.emd_points else None},
+        "environment": {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
+                        "threads": opts.threads, "device": str(resolve_device(opts.device))},
+        "kernels": kernels,
+        "seconds_this_run": time.perf_counter() - t_start,
+    }
+    _write_json(opts.output / "metrics.json", report)
+    plot_sample_grid(np.load(kernels["ddk"]["sampling"]["samples"])[:16], opts.output / "samples_ddk.png")
+    plot_sample_grid(np.load(kernels["gdk"]["sampling"]["samples"])[:16], opts.output / "samples_gdk.png")
+    plot_sample_grid(refs[:16], opts.output / "reference.png")
+    plot_loss_curves({k.upper(): kernels[k]["train"]["metrics_jsonl"] for k in KERNELS}, opts.output / "loss.png",
+                     titles={"DDK": "DDK: squared error per point / step scale^2",
+                             "GDK": "GDK: epsilon-prediction MSE (DDPM)"})
+    (opts.output / "report.md").write_text(render_markdown(report))
+    console.print(_rich_table(report))
+    console.print(f"report: wrote {opts.output}/ (metrics.json, report.md, samples_ddk.png, samples_gdk.png, "
+                  f"reference.png, loss.png) in {report['seconds_this_run']:.0f} s")
+    return report
+
+
+def _check_evaluation(opts: ReportOptions) -> None:
+    for name, value, allowed in (("--normalization", opts.normalization, NORMALIZATIONS),
+                                 ("--emd", opts.emd, ("approx", "exact", "none")), ("--jsd-mode", opts.jsd_mode, JSD_MODES)):
+        if value not in allowed:
+            raise ReportError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def _cell(v, scale: float) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.2f}"
+
+
+def render_table(report: dict) -> str:
+    """The Markdown comparison table: one row per kernel, metrics in the papers' scales."""
+    head = ["kernel"] + [h for _, h, _ in PAPER_SCALES] + ["sampling steps", "NFE / shape", "s / shape", "train s"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for kernel, k in report["kernels"].items():
+        cells = [_cell(k["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
+        cells += [str(k["sampling"]["sampling_steps"]), str(k["sampling"]["nfe_per_shape"]),
+                  f"{k['sampling']['seconds_per_shape']:.3f}", f"{k['train']['wall_seconds']:.0f}"]
+        lines.append(f"| {kernel.upper()} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _rich_table(report: dict):
+    """The Markdown table transposed (one column per kernel), so it fits a terminal."""
+    from rich.table import Table
+
+    lines = [[c.strip() for c in line.strip("|").split("|")] for line in render_table(report).splitlines()]
+    table = Table(title=f"DDK vs GDK on {report['data']['n_references']} {report['data']['reference_split']} shapes")
+    table.add_column("")
+    rows = lines[2:]
+    for row in rows:
+        table.add_column(row[0], justify="right")
+    for i, name in enumerate(lines[0][1:], start=1):
+        table.add_row(name, *(row[i] for row in rows))
+    return table
+
+
+def render_markdown(report: dict) -> str:
+    d, b, s, env = report["data"], report["budget"], report["seeds"], report["environment"]
+    ddk, gdk = report["kernels"]["ddk"], report["kernels"]["gdk"]
+    proto_line = format_table(ddk["metrics"]).splitlines()[-1]
+    splits = ", ".join(f"{k} {v}" for k, v in d["splits"].items())
+    return "\n".join([
+        f"# DDK vs GDK: {report['experiment']} ({d['reference_split']} split, {d['n_references']} reference shapes)",
+        "",
+        render_table(report),
+        "",
+        "MMD lower is better, COV higher, 1-NNA nearest 50% (0% = memorised, 100% = separable), JSD lower. "
+        "NFE: regressor evaluations per generated shape. s / shape: sampling wall time per shape on "
+        f"{ddk['sampling']['device']} (GDK / DDK: {_ratio(gdk, ddk)}x); train s: wall seconds of the fit.",
+        "",
+        "## Setup",
+        "",
+        f"- **data**: `{d['source']}` ({d['count'] or 'all'} shapes, task {d['task']}), store `{d['store']}`; "
+        f"splits {splits}; {d['points_per_shape']} points per shape; DDK {d['ddk_steps']} steps, "
+        f"a frame every {d['ddk_interval']}",
+        f"- **normalisation**: store `{d['store_normalization']}`; before the metrics "
+        f"`{report['evaluation']['normalization']}`",
+        f"- **metrics**: {proto_line}",
+        f"- **budget (both kernels)**: model {b['model_size']}, conditioning {b['conditioning']} "
+        f"(latent {b['latent_dim']}, prior {b['prior']}, KL weight {b['kl_weight']:g}), batch {b['batch_size']}, "
+        f"{b['max_steps']} steps, lr {b['lr']:g}, weight decay {b['weight_decay']:g}; DDK training noise beta "
+        f"{b['beta']:g}; GDK {b['gdk_steps']} DDPM steps, betas linear 1e-4 .. 0.02",
+        f"- **training**: DDK {ddk['train']['wall_seconds']:.0f} s, GDK {gdk['train']['wall_seconds']:.0f} s wall "
+        f"(median {_rate(ddk)} / {_rate(gdk)} samples/s; device {env['device']}, {env['threads']} thread(s))",
+        f"- **seeds**: experiment {s['experiment']}, train {s['train']}, sample {s['sample']}"
+        + (f", EMD subsample {s['emd_subsample']}" if s["emd_subsample"] is not None else ""),
+        f"- **commit**: `{report['commit']}` (git HEAD; uncommitted changes are not recorded); spec "
+        f"`{report['spec']}`; torch {env['torch']}, python {env['python']}",
+        "",
+        "## Pictures",
+        "",
+        "| DDK samples | GDK samples | reference shapes |",
+        "|---|---|---|",
+        "| ![](samples_ddk.png) | ![](samples_gdk.png) | ![](reference.png) |",
+        "",
+        "Training loss (each kernel in its own units): ![](loss.png)",
+        "",
+    ])
+
+
+def _ratio(a: dict, b: dict) -> str:
+    den = b["sampling"]["seconds_per_shape"]
+    return f"{a['sampling']['seconds_per_shape'] / den:.1f}" if den > 0 else "n/a"
+
+
+def _rate(k: dict) -> str:
+    r = k["train"]["samples_per_s_median"]
+    return "n/a" if r is None else f"{r:.1f}"
+
+
+def budget_overrides(**values) -> dict:
+    """The [train] overrides given on the command line (None = keep the spec's value)."""
+    known = {f.name for f in dataclasses.fields(FitOptions)}
+    unknown = set(values) - known
+    if unknown:
+        raise ValueError(f"not [train] fields: {sorted(unknown)}")
+    return {k: v for k, v in values.items() if v is not None}
