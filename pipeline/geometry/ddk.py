@@ -114,7 +114,8 @@ class DeformationKernel:
 
     def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None):
         if config.uses_mesh and topology is None:
-            raise ValueError("DDK: lambda_e/lambda_n/lambda_l need a mesh template (faces); set them to 0 for point clouds")
+            raise ValueError("DDK: lambda_e/lambda_n/lambda_l and solver 'arap' need a mesh template (faces); "
+                             "for point clouds set them to 0 and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
             raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
         if config.laplacian_reference not in ("previous", "template"):
