@@ -53,6 +53,7 @@ def _ddk_row(name: str, spec, full_steps: int, measured: int, source: str) -> di
     spec = spec.replace("ddk", steps=measured, interval=spec.ddk.interval if measured % spec.ddk.interval == 0 else 1,
                         batch_size=1)
     _prepare(spec)
+    _ddk_seconds(spec, 1)  # untimed: creates the store, so both timed runs only recompute the shape
     per_shape = {n: _ddk_seconds(spec, n) * full_steps / measured for n in THREADS}
     one, two = per_shape[1], per_shape[2]
     solver = getattr(spec.ddk, "solver", "gradient")

@@ -68,7 +68,8 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
         assert k["sampling"]["seconds_per_shape"] > 0 and k["train"]["wall_seconds"] > 0
         assert k["train"]["budget"]["max_steps"] == STEPS
     # one budget: everything but the kernel is the same
-    assert data["kernels"]["ddk"]["train"]["budget"] == data["kernels"]["gdk"]["train"]["budget"]
+    ddk_budget, gdk_budget = data["kernels"]["ddk"]["train"]["budget"], data["kernels"]["gdk"]["train"]["budget"]
+    assert gdk_budget == {**ddk_budget, "gdk_steps": gdk_budget["gdk_steps"]}
 
     md = (out / "report.md").read_text()
     head = next(line for line in md.splitlines() if line.startswith("| kernel"))

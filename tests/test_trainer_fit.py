@@ -116,6 +116,11 @@ def test_gdk_baseline_is_one_flag(store, tmp_path):
     out = sample(result.checkpoint, n=2, seed=0)
     assert out.samples.shape == (2, 256, 3) and np.isfinite(out.samples).all()
     assert len(out.times) == 11  # 10 ancestral steps
+    # on a mesh template the GDK samples are still point clouds: no faces that would index them
+    ckpt = torch.load(result.checkpoint, weights_only=False)
+    ckpt["template_faces"] = torch.tensor([[0, 1, 2], [1, 2, 3]])
+    torch.save(ckpt, result.checkpoint)
+    assert sample(result.checkpoint, n=1, seed=0).faces.shape == (0, 3)
 
 
 def test_latent_mode_trains_and_samples_from_prior(store, tmp_path):

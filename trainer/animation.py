@@ -159,10 +159,12 @@ def write_mp4(images: Sequence[np.ndarray], path: str | Path, style: AnimationSt
     height, width = images[0].shape[:2]
     writer = imageio_ffmpeg.write_frames(str(path), (width, height), fps=1000.0 / style.frame_ms,
                                          macro_block_size=8, quality=7)
-    writer.send(None)
-    for im in images:
-        writer.send(np.ascontiguousarray(im))
-    writer.close()
+    try:
+        writer.send(None)
+        for im in images:
+            writer.send(np.ascontiguousarray(im))
+    finally:
+        writer.close()
     return path
 
 

@@ -139,7 +139,11 @@ def _animate(result, out: Path, count: int, max_frames: int, view) -> None:
         task = progress.add_task("animate", total=count)
         folders = write_animations(result, out, count, max_frames, view, progress=lambda: progress.advance(task))
     what = "frame_XXXX.obj + animation.gif" if result.faces.size else "animation.gif"
-    console.print(f"animate: {len(folders)} sample(s), {len(result.times)} frames each ({what}) -> {out / 'animation'}/")
+    from .animation import shown_frames
+
+    gif_frames = len(shown_frames(len(result.times), max_frames))
+    console.print(f"animate: {len(folders)} sample(s), {len(result.times)} steps each, {gif_frames} in the GIF "
+                  f"({what}) -> {out / 'animation'}/")
 
 
 @app.command()
@@ -148,7 +152,7 @@ def evaluate(
     reference: Annotated[Path, typer.Argument(help="Reference shapes: .npy, a folder, or a trajectory store (its target points).", show_default=False)],
     split: Annotated[str, typer.Option("--split", help="With a store as REFERENCE: train, val, test or all.")] = "test",
     normalization: Annotated[str, typer.Option("--normalization", help="shape_bbox (paper Table 1), shape_unit, global or none.")] = "shape_bbox",
-    emd: Annotated[str, typer.Option("--emd", help="approx (batched Sinkhorn), exact (assignment) or none.")] = "approx",
+    emd: Annotated[str, typer.Option("--emd", help="approx (certified batched auction, error bound recorded), exact (assignment) or none.")] = "approx",
     jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self (grid on the normalised clouds) or dpm3d (DPM3D's compatibility grid).")] = "self",
     emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points; CD and JSD always use all). `python -m bench metrics` gives the error and time per N.")] = 0,
     emd_seed: Annotated[int, typer.Option("--emd-seed", help="Seed of the --emd-points subsample.")] = 0,

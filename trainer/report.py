@@ -36,6 +36,7 @@ from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
 
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
+from .gdk import GaussianSchedule
 from .metrics import JSD_MODES, NORMALIZATIONS, PAPER_SCALES, format_table
 from .train import FitOptions, fit, resolve_device
 
@@ -146,7 +147,9 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
     out = opts.output / kernel / "train"
     fo = FitOptions.from_section(spec.train, spec.train_stores, out, kernel=kernel, device=opts.device, resume=True,
                                  threads=opts.threads, gdk_steps=opts.gdk_steps, **opts.train_overrides)
-    budget = {name: getattr(fo, name) for name in BUDGET_FIELDS} | {"gdk_steps": fo.gdk_steps}
+    budget = {name: getattr(fo, name) for name in BUDGET_FIELDS}
+    if kernel == "gdk":  # the DDK model does not depend on the DDPM step count
+        budget["gdk_steps"] = fo.gdk_steps
     record_path = out / "report_fit.json"
     record = _read_json(record_path) or {}
     done = 0
@@ -247,6 +250,10 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
     if resolve_device(opts.device).type == "cpu":
         torch.set_num_threads(opts.threads)
     refs = reference_clouds(spec, opts.split)
+    info = validate_store(spec.trajectory_store, check_values=False)
+    if info.n_vertices != refs.shape[1]:  # DDK samples have the template's size: fail before training
+        raise ReportError(f"{spec.path}: the template has {info.n_vertices} points, the references {refs.shape[1]}: "
+                          "set [template].n_vertices = [normalize].n_points in the spec")
     opts.output.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     kernels: dict[str, dict] = {}
@@ -260,7 +267,6 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
         metrics = evaluate_kernel(kernel, samples, refs, opts, console)
         kernels[kernel] = {"metrics": metrics, "train": train, "sampling": sampling}
 
-    info = validate_store(spec.trajectory_store, check_values=False)
     counts = {name: int((info.split == code).sum()) for name, code in SPLITS.items()}
     report = {
         "spec": str(spec.path), "experiment": spec.experiment.name, "commit": git_commit(),
@@ -272,7 +278,7 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
                        "jsd_mode": opts.jsd_mode},
         "budget": kernels["ddk"]["train"]["budget"],
         "seeds": {"experiment": spec.experiment.seed, "train": kernels["ddk"]["train"]["budget"]["seed"],
-                  "sample": kernels["ddk"]["sampling"]["key"]["seed"], "emd_subsample": 0 if opts.emd_points else None},
+                  "sample": kernels["ddk"]["sampling"]["key"]["seed"], "emd_subsample": kernels["ddk"]["metrics"]["protocol"].get("emd_subsample_seed")},
         "environment": {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
                         "threads": opts.threads, "device": str(resolve_device(opts.device))},
         "kernels": kernels,
@@ -355,7 +361,8 @@ def render_markdown(report: dict) -> str:
         f"- **budget (both kernels)**: model {b['model_size']}, conditioning {b['conditioning']} "
         f"(latent {b['latent_dim']}, prior {b['prior']}, KL weight {b['kl_weight']:g}), batch {b['batch_size']}, "
         f"{b['max_steps']} steps, lr {b['lr']:g}, weight decay {b['weight_decay']:g}; DDK training noise beta "
-        f"{b['beta']:g}; GDK {b['gdk_steps']} DDPM steps, betas linear 1e-4 .. 0.02",
+        f"{b['beta']:g}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
+        f"{GaussianSchedule.beta_start:g} .. {GaussianSchedule.beta_end:g}",
         f"- **training**: DDK {ddk['train']['wall_seconds']:.0f} s, GDK {gdk['train']['wall_seconds']:.0f} s wall "
         f"(median {_rate(ddk)} / {_rate(gdk)} samples/s; device {env['device']}, {env['threads']} thread(s))",
         f"- **seeds**: experiment {s['experiment']}, train {s['train']}, sample {s['sample']}"

@@ -52,7 +52,8 @@ def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, t
     net, ckpt = load_network(checkpoint, device)
     gen = torch.Generator().manual_seed(seed)
     beta = ckpt["train"]["beta"] if beta is None or beta < 0 else beta
-    faces = ckpt["template_faces"].numpy()
+    # GDK samples are point clouds of the target size: the template's faces do not index them
+    faces = np.empty((0, 3), np.int64) if ckpt["kernel"] == "gdk" else ckpt["template_faces"].numpy()
     template = ckpt["template_vertices"].to(device)
     times_all = ckpt["frame_times"]
     T = float(ckpt["steps"])
