@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
@@ -144,16 +144,23 @@ def inspect(
 def quality(
     spec: SpecArg,
     as_json: Annotated[bool, typer.Option("--json", help="Print the per-shape reports as JSON.")] = False,
+    samples: Annotated[Optional[Path], typer.Option("--samples", help="Assess sampled meshes instead: the samples.npy (n, V, 3) of `ddm-train sample`, on the store's template faces; chamfer/normals against each sample's nearest target.")] = None,
 ):
-    """Mesh quality of the DDK final frames: manifoldness, Euler, flips, self-intersections,
-    triangle shape, chamfer/normal fit, and per-vertex error where the targets share the topology."""
-    from .quality_report import print_quality, store_quality
+    """Mesh quality of the DDK final frames (or of sampled meshes): manifoldness, Euler, flips,
+    self-intersections, triangle shape, chamfer/normal fit, and per-vertex error where the targets
+    share the topology."""
+    from .quality_report import print_quality, samples_quality, store_quality
 
-    rows = _guard(store_quality, _load(spec))
+    if samples is not None:
+        rows = _guard(samples_quality, _load(spec), samples)
+        title = f"mesh quality of {samples}"
+    else:
+        rows = _guard(store_quality, _load(spec))
+        title = "mesh quality of the DDK final frames (t = 0)"
     if as_json:
         sys.stdout.write(json.dumps(rows, indent=2) + "\n")
     else:
-        print_quality(rows, console)
+        print_quality(rows, console, title)
 
 
 def main() -> None:  # pragma: no cover

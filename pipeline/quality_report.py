@@ -57,11 +57,44 @@ def store_quality(spec: Spec) -> list[dict]:
     return rows
 
 
-def print_quality(rows: list[dict], console: Console) -> None:
+def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
+    """mesh_quality of sampled meshes (`ddm-train sample` writes samples.npy, (n, V, 3)) on the
+    store's template faces; the fit columns are against the nearest target of the store (chamfer)."""
+    from scipy.spatial import cKDTree
+
+    from .io.meshes import InputError
+
+    info = validate_store(spec.trajectory_store)
+    g = zarr.open_group(str(spec.trajectory_store), mode="r")
+    faces = np.asarray(g["template_faces"][:])
+    template = np.asarray(g["template_vertices"][:], np.float64)
+    if faces.size == 0:
+        raise StageError(f"{spec.trajectory_store}: a point-cloud store has no mesh to assess")
+    try:
+        samples = np.load(samples_npy)
+    except (OSError, ValueError) as exc:
+        raise InputError(samples_npy, f"unreadable: {exc}", "pass the samples.npy written by `ddm-train sample`") from exc
+    if samples.ndim != 3 or samples.shape[1:] != template.shape:
+        raise InputError(samples_npy, f"shape {samples.shape} does not match the template's {template.shape}",
+                         "sample from a checkpoint trained on this spec's store (GDK samples have no mesh)")
+    targets = [np.asarray(g["target_points"][s]) for s in np.flatnonzero(info.complete)]
+    target_ids = [list(g["shape_id"][:])[s] for s in np.flatnonzero(info.complete)]
+    trees = [cKDTree(t) for t in targets]
+    rows = []
+    for i, v in enumerate(np.asarray(samples, np.float64)):
+        tree_v = cKDTree(v)
+        cds = [(tr.query(v)[0] ** 2).mean() + (tree_v.query(t)[0] ** 2).mean() for tr, t in zip(trees, targets)]
+        nearest = int(np.argmin(cds))
+        q = mesh_quality(v, faces, template, targets[nearest], np.asarray(g["target_normals"][np.flatnonzero(info.complete)[nearest]]))
+        rows.append({"shape_id": f"sample_{i:04d} (nearest {target_ids[nearest]})", **q})
+    return rows
+
+
+def print_quality(rows: list[dict], console: Console, title: str = "mesh quality of the DDK final frames (t = 0)") -> None:
     cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction", "self_intersecting_faces",
             "min_angle_p5", "aspect_p95", "chamfer", "normal_consistency", "error_to_displacement", "region_error_mean"]
     cols = [c for c in cols if any(c in r for r in rows)]
-    table = Table(title="mesh quality of the DDK final frames (t = 0)")
+    table = Table(title=title)
     for c in cols:
         table.add_column(c.replace("_", " "), overflow="fold")
     for r in rows:

@@ -79,7 +79,27 @@ def test_synthetic_meshes_stay_valid(tmp_path):
     spec = _shipped("mesh_demo.toml", tmp_path, source={"count": 2}, normalize={"n_points": 2000},
                     ddk={"steps": 200, "interval": 20, "batch_size": 2})
     info = _run_all(spec)
-    _assert_valid_meshes(zarr.open_group(str(spec.trajectory_store), mode="r"), info, chamfer_below=0.01)
+    g = zarr.open_group(str(spec.trajectory_store), mode="r")
+    _assert_valid_meshes(g, info, chamfer_below=0.01)
+
+    # the same report for sampled meshes (samples.npy of `ddm-train sample`)
+    import pytest
+
+    from pipeline.io.meshes import InputError
+    from pipeline.quality_report import samples_quality
+
+    finals = np.asarray(g["frames"][:, 0])
+    mirrored = np.asarray(g["template_vertices"][:]) * np.array([-1.0, 1.0, 1.0])  # orientation reversed
+    samples = tmp_path / "samples.npy"
+    np.save(samples, np.concatenate([finals[::-1], mirrored[None]]).astype(np.float32))
+    rows = samples_quality(spec, samples)
+    ids = list(g["shape_id"][:])
+    assert [r["shape_id"] for r in rows[:2]] == [f"sample_{i:04d} (nearest {ids[1 - i]})" for i in range(2)]
+    assert all(r["watertight"] and r["flipped_fraction"] < 0.01 for r in rows[:2])
+    assert rows[2]["flipped_fraction"] > 0.5
+    np.save(samples, finals[:, :10])
+    with pytest.raises(InputError, match="samples.npy.*does not match the template"):
+        samples_quality(spec, samples)
 
 
 def test_face_spec_every_step_is_a_frame(tmp_path):
