@@ -95,6 +95,7 @@ def _sampling_seconds(threads: int, n_meshes: int, steps: int = 40) -> float:
     from pipeline.geometry.template import sphere_mesh
     from trainer.model import ModelConfig
     from trainer.network import DDMNetwork
+    from trainer.sample import reverse_ddk
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -105,9 +106,7 @@ def _sampling_seconds(threads: int, n_meshes: int, steps: int = 40) -> float:
         x = template.unsqueeze(0).expand(n_meshes, -1, -1).clone()
         t0 = time.perf_counter()
         z = net.prior.sample(n_meshes, generator=gen)
-        for k in range(steps, 0, -1):
-            x_in = x + torch.randn(x.shape, generator=gen) * 0.05**0.5
-            x = net.step(x_in, torch.full((n_meshes,), k / steps), z)
+        reverse_ddk(net, x, [k / steps for k in range(steps, 0, -1)], 0.05, z, gen)
         seconds = time.perf_counter() - t0
     torch.set_num_threads(1)
     return seconds / n_meshes

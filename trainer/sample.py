@@ -43,6 +43,18 @@ def step_indices(n_frames: int, steps: int) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(n_frames - 1, 0, steps + 1)}, reverse=True)
 
 
+def reverse_ddk(net: DDMNetwork, x: torch.Tensor, times: list[float], beta: float, z: torch.Tensor | None,
+                generator: torch.Generator) -> list[torch.Tensor]:
+    """Paper Alg. 3 from x (B, V, 3): x <- phi(x + eps, t) for each normalised time t in `times`
+    (template end first), eps ~ N(0, beta I).  Returns every state, x first ((len(times) + 1) x (B, V, 3))."""
+    path = [x]
+    for t in times:
+        x_in = x + torch.randn(x.shape, generator=generator).to(x.device) * beta**0.5
+        x = net.step(x_in, torch.full((x.shape[0],), t, device=x.device), z)
+        path.append(x)
+    return path
+
+
 @torch.no_grad()
 def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, trajectory: bool = False,
            device: str | torch.device = "cpu", condition: np.ndarray | None = None, beta: float | None = None,
@@ -82,13 +94,9 @@ def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, t
                 x = schedule.reverse_step(x, ti, eps_pred, torch.randn(x.shape, generator=gen).to(device))
                 path.append(x)
         else:
-            x = template.unsqueeze(0).expand(b, -1, -1).clone()
-            path = [x]
-            for k in ks[:-1]:
-                t = torch.full((b,), times_all[k] / T, device=device)
-                x_in = x + torch.randn(x.shape, generator=gen).to(device) * beta**0.5
-                x = net.step(x_in, t, z)
-                path.append(x)
+            x0 = template.unsqueeze(0).expand(b, -1, -1).clone()
+            path = reverse_ddk(net, x0, [times_all[k] / T for k in ks[:-1]], beta, z, gen)
+            x = path[-1]
         out.append(x.cpu().numpy())
         if trajectory:
             trajs.append(torch.stack(path, 1).cpu().numpy())
