@@ -83,9 +83,7 @@ def bench_cd_set() -> dict:
     samples, refs = _mixed(S, N, seed=1), _mixed(R, N, seed=11)
     t0 = time.perf_counter()
     Xn, Yn = M.normalize_clouds(samples), M.normalize_clouds(refs)
-    D = M.pairwise_chamfer(np.concatenate([Xn, Yn]))
-    ss, rr, sr = D[:S, :S], D[S:, S:], D[:S, S:]
-    vals = (M.mmd(sr), M.coverage(sr), M.one_nn_accuracy(ss, rr, sr))
+    vals = _set_metrics(M.pairwise_chamfer(np.concatenate([Xn, Yn])), S)
     t_cd = time.perf_counter() - t0
     t1 = time.perf_counter()
     M.jsd_between_point_cloud_sets(Xn, Yn)
@@ -113,7 +111,8 @@ S_FULL = 20 if QUICK else 100  # shapes per set of the extrapolated EMD set
 SUBSAMPLES = (128, 256) if QUICK else (256, 512, 1024)
 
 
-def _emd_set_metrics(D: np.ndarray, s: int) -> tuple[float, float, float]:
+def _set_metrics(D: np.ndarray, s: int) -> tuple[float, float, float]:
+    """MMD, COV, 1-NNA from the distance matrix D of s samples followed by the references."""
     ss, rr, sr = D[:s, :s], D[s:, s:], D[:s, s:]
     return M.mmd(sr), M.coverage(sr), M.one_nn_accuracy(ss, rr, sr)
 
@@ -127,7 +126,7 @@ def _emd_subgrid() -> tuple[np.ndarray, np.ndarray, float, float]:
     both = np.concatenate([M.normalize_clouds(samples), M.normalize_clouds(refs)])
     t0 = time.perf_counter()
     D, bound = M.pairwise_emd(both, return_bound=True)
-    _emd_set_metrics(D, S_SUB)
+    _set_metrics(D, S_SUB)
     return both, D, bound, time.perf_counter() - t0
 
 
@@ -168,7 +167,7 @@ def bench_emd_subsample(n: int) -> dict:
     sub = M.subsample_points(both, n, seed=0)
     t0 = time.perf_counter()
     Dn, bound = M.pairwise_emd(sub, return_bound=True)
-    _emd_set_metrics(Dn, S_SUB)
+    sub_vals = _set_metrics(Dn, S_SUB)
     t_sub = time.perf_counter() - t0
     iu = np.triu_indices(len(both), k=1)
     rel = (Dn[iu] - D[iu]) / D[iu]
@@ -178,7 +177,7 @@ def bench_emd_subsample(n: int) -> dict:
     for p in pick:
         M.emd_exact(sub[iu[0][p]], sub[iu[1][p]])
     exact_rate = (time.perf_counter() - t1) / len(pick)
-    full_vals, sub_vals = _emd_set_metrics(D, S_SUB), _emd_set_metrics(Dn, S_SUB)
+    full_vals = _set_metrics(D, S_SUB)
     off = ~np.eye(len(both), dtype=bool)
     nn_full = np.where(off, D, np.inf).argmin(1)
     nn_sub = np.where(off, Dn, np.inf).argmin(1)

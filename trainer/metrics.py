@@ -56,6 +56,7 @@ __all__ = [
     "compute_all_metrics",
     "format_table",
     "PAPER_SCALES",
+    "paper_scale_cell",
 ]
 
 NORMALIZATIONS = ("shape_bbox", "shape_unit", "global", "none")
@@ -806,22 +807,24 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
     return out
 
 
-_TABLE = (("MMD-CD", "MMD-CD (x10^3)", 1e3), ("COV-CD", "COV-CD (%)", 100.0),
-          ("1-NNA-CD", "1-NNA-CD (%)", 100.0), ("MMD-EMD", "MMD-EMD (x10)", 10.0),
-          ("COV-EMD", "COV-EMD (%)", 100.0), ("1-NNA-EMD", "1-NNA-EMD (%)", 100.0),
-          ("JSD", "JSD (x10^2)", 100.0))
-PAPER_SCALES = _TABLE  # (result key, column header, factor to the papers' scale) per metric
+# (result key, column header, factor to the papers' scale) per metric
+PAPER_SCALES = (("MMD-CD", "MMD-CD (x10^3)", 1e3), ("COV-CD", "COV-CD (%)", 100.0),
+                ("1-NNA-CD", "1-NNA-CD (%)", 100.0), ("MMD-EMD", "MMD-EMD (x10)", 10.0),
+                ("COV-EMD", "COV-EMD (%)", 100.0), ("1-NNA-EMD", "1-NNA-EMD (%)", 100.0),
+                ("JSD", "JSD (x10^2)", 100.0))
+
+
+def paper_scale_cell(value, scale: float) -> str:
+    """One table cell: value x scale to 2 decimals, "n/a" for a missing or NaN value."""
+    return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value * scale:.2f}"
 
 
 def format_table(result: dict, label: str = "ours") -> str:
     """Markdown table of a :func:`compute_all_metrics` result in the papers' scales:
     CD x 10^3, EMD x 10, JSD x 10^2, COV and 1-NNA in percent."""
-    head = "| | " + " | ".join(h for _, h, _ in _TABLE) + " |"
-    rule = "|---|" + "---:|" * len(_TABLE)
-    cells = []
-    for key, _, scale in _TABLE:
-        v = result.get(key, float("nan"))
-        cells.append("n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.2f}")
+    head = "| | " + " | ".join(h for _, h, _ in PAPER_SCALES) + " |"
+    rule = "|---|" + "---:|" * len(PAPER_SCALES)
+    cells = [paper_scale_cell(result.get(key), scale) for key, _, scale in PAPER_SCALES]
     row = f"| {label} | " + " | ".join(cells) + " |"
     lines = [head, rule, row]
     proto = result.get("protocol")

@@ -12,9 +12,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def read_metrics_jsonl(path: str | Path) -> list[dict]:
+    """The records of a metrics.jsonl written by `fit`, in order (blank lines skipped)."""
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
 def plot_loss_curve(metrics_jsonl: str | Path, png: str | Path, label: str = "") -> Path:
     """Training loss and the identity-step baseline against steps (log scale)."""
-    rows = [json.loads(line) for line in Path(metrics_jsonl).read_text().splitlines() if line.strip()]
+    rows = read_metrics_jsonl(metrics_jsonl)
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     if rows:
         steps = [r["step"] for r in rows]
@@ -68,7 +73,7 @@ def plot_loss_curves(curves: dict[str, str | Path], png: str | Path, titles: dic
     """
     fig, axes = plt.subplots(1, len(curves), figsize=(5 * len(curves), 3.5), dpi=100, squeeze=False)
     for ax, (label, path) in zip(axes[0], curves.items()):
-        rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+        rows = read_metrics_jsonl(path)
         if rows:
             steps = [r["step"] for r in rows]
             marker = "o" if len(rows) < 20 else None  # a short run's few points stay visible

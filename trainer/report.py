@@ -21,8 +21,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import platform
+import shutil
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -37,7 +37,7 @@ from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
 from .gdk import GaussianSchedule
-from .metrics import JSD_MODES, NORMALIZATIONS, PAPER_SCALES, format_table
+from .metrics import JSD_MODES, NORMALIZATIONS, PAPER_SCALES, format_table, paper_scale_cell
 from .train import FitOptions, fit, resolve_device
 
 KERNELS = ("ddk", "gdk")
@@ -179,7 +179,9 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
             record["wall_seconds"] += time.perf_counter() - t0
             record["fit_runs"] += 1
             _write_json(record_path, record)
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    from .plots import read_metrics_jsonl
+
+    rows = read_metrics_jsonl(out / "metrics.jsonl")
     rates = [r["samples_per_s"] for r in rows]
     return {**record, "checkpoint": str(fo.checkpoint), "steps": fo.max_steps, "metrics_jsonl": str(out / "metrics.jsonl"),
             "final_loss": rows[-1]["loss"] if rows else None,
@@ -285,8 +287,8 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
         "seconds_this_run": time.perf_counter() - t_start,
     }
     _write_json(opts.output / "metrics.json", report)
-    plot_sample_grid(np.load(kernels["ddk"]["sampling"]["samples"])[:16], opts.output / "samples_ddk.png")
-    plot_sample_grid(np.load(kernels["gdk"]["sampling"]["samples"])[:16], opts.output / "samples_gdk.png")
+    for k in KERNELS:  # `write_samples` drew each kernel's grid (its first 16 samples) already
+        shutil.copyfile(Path(kernels[k]["sampling"]["samples"]).parent / "samples.png", opts.output / f"samples_{k}.png")
     plot_sample_grid(refs[:16], opts.output / "reference.png")
     plot_loss_curves({k.upper(): kernels[k]["train"]["metrics_jsonl"] for k in KERNELS}, opts.output / "loss.png",
                      titles={"DDK": "DDK: squared error per point / step scale^2",
@@ -305,16 +307,12 @@ def _check_evaluation(opts: ReportOptions) -> None:
             raise ReportError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
 
-def _cell(v, scale: float) -> str:
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.2f}"
-
-
 def render_table(report: dict) -> str:
     """The Markdown comparison table: one row per kernel, metrics in the papers' scales."""
     head = ["kernel"] + [h for _, h, _ in PAPER_SCALES] + ["sampling steps", "NFE / shape", "s / shape", "train s"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for kernel, k in report["kernels"].items():
-        cells = [_cell(k["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
+        cells = [paper_scale_cell(k["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
         cells += [str(k["sampling"]["sampling_steps"]), str(k["sampling"]["nfe_per_shape"]),
                   f"{k['sampling']['seconds_per_shape']:.3f}", f"{k['train']['wall_seconds']:.0f}"]
         lines.append(f"| {kernel.upper()} | " + " | ".join(cells) + " |")
