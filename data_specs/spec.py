@@ -29,6 +29,7 @@ MODEL_SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")
 PRIORS = ("normal", "flow")
 KERNELS = ("ddk", "gdk")
+STEP_SAMPLINGS = ("uniform", "motion")
 
 
 class SpecError(ValueError):
@@ -177,6 +178,7 @@ class TrainSection:
     lr: float = 2e-4
     weight_decay: float = 1e-6
     beta: float = 0.05
+    step_sampling: str = "uniform"
     checkpoint_every: int = 1000
     log_every: int = 10
     shuffle_buffer: int = 256
@@ -189,6 +191,7 @@ class TrainSection:
         _choice(where, "model_size", self.model_size, MODEL_SIZES)
         _choice(where, "conditioning", self.conditioning, CONDITIONINGS)
         _choice(where, "prior", self.prior, PRIORS)
+        _choice(where, "step_sampling", self.step_sampling, STEP_SAMPLINGS)
         for name in ("latent_dim", "batch_size", "max_steps", "checkpoint_every", "log_every", "shuffle_buffer"):
             _at_least(where, name, getattr(self, name), 1)
         _at_least(where, "workers", self.workers, 0)

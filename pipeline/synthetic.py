@@ -13,6 +13,10 @@ Families
     then deformed slice by slice along ``y`` by a taper (positive per-slice scale), a twist
     (per-slice rotation) and a bend (per-slice translation).  Each of those slice maps is
     a bijection of R^3 with positive Jacobian, hence the embedding and orientation survive.
+``primitives``
+    Tapered superquadrics with widely varying proportions (semi-axes 0.25-1.25, squareness
+    from boxy to pinched): rods, slabs, boxes, spindles and spheres.  Few parameters and large
+    differences between shapes, so a small model learns the family in minutes (the demo).
 ``vases``
     Surfaces of revolution about ``y`` with an elliptic cross-section: the icosphere's
     height ``s = u_y`` stays monotone, and the horizontal radius ``sqrt(1 - s^2)`` is
@@ -36,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-SYNTHETIC_FAMILIES = ("blobs", "vases")
+SYNTHETIC_FAMILIES = ("blobs", "vases", "primitives")
 
 _N_BUMPS = 3
 _N_HARMONICS = 3
@@ -126,6 +130,9 @@ def _make_shape(name: str, family: int, seed: int, i: int, directions: np.ndarra
     if name == "blobs":
         params = _blob_params(rng)
         vertices = _blob_vertices(directions, params)
+    elif name == "primitives":
+        params = _primitive_params(rng)
+        vertices = _primitive_vertices(directions, params)
     else:
         params = _vase_params(rng)
         vertices = _vase_vertices(directions, params)
@@ -211,6 +218,28 @@ def _slice_deform(x: np.ndarray, taper: float, twist: float, bend: float) -> np.
     out[:, 1] = y
     out[:, 2] = sin * px + cos * pz
     return out
+
+
+# ----------------------------------------------------------------------------- primitives
+
+
+def _primitive_params(rng: np.random.Generator) -> dict[str, float]:
+    p = {
+        # wide proportions: rods, slabs, cubes and spheres after normalisation
+        "axis_x": rng.uniform(0.25, 1.25),
+        "axis_y": rng.uniform(0.25, 1.25),
+        "axis_z": rng.uniform(0.25, 1.25),
+        "exp_ns": rng.uniform(0.3, 1.3),
+        "exp_ew": rng.uniform(0.3, 1.3),
+        "taper": rng.uniform(-0.6, 0.6),
+    }
+    return {key: float(value) for key, value in p.items()}
+
+
+def _primitive_vertices(u: np.ndarray, p: dict[str, float]) -> np.ndarray:
+    """Map unit directions u (V, 3) to the surface of a tapered superquadric (V, 3)."""
+    radius = _superquadric_radius(u, (p["axis_x"], p["axis_y"], p["axis_z"]), p["exp_ns"], p["exp_ew"])
+    return _slice_deform(u * radius[:, None], p["taper"], 0.0, 0.0)
 
 
 # ----------------------------------------------------------------------------- vases

@@ -24,3 +24,25 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def demo(tmp_path_factory):
+    """The shipped demo spec (what `make precompute` runs), precomputed into a temporary output.
+
+    Shared by the pipeline tests (store contract) and the trainer's acceptance test; nobody
+    writes to it after the precompute.
+    """
+    from typer.testing import CliRunner
+
+    from data_specs import SPECS_DIR, load_spec
+    from pipeline.cli import app
+
+    tmp = tmp_path_factory.mktemp("demo")
+    text = (SPECS_DIR / "demo.toml").read_text().replace('output = "runs/demo"', f'output = "{tmp / "out"}"')
+    assert str(tmp / "out") in text
+    spec = tmp / "demo.toml"
+    spec.write_text(text)
+    result = CliRunner().invoke(app, ["precompute", str(spec), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    return load_spec(spec)

@@ -55,21 +55,6 @@ def invoke(*args):
     return result
 
 
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    """The shipped demo spec (what `make precompute` runs), written to a temporary output."""
-    from data_specs import SPECS_DIR
-
-    tmp = tmp_path_factory.mktemp("demo")
-    text = (SPECS_DIR / "demo.toml").read_text().replace('output = "runs/demo"', f'output = "{tmp / "out"}"')
-    assert str(tmp / "out") in text
-    spec = tmp / "demo.toml"
-    spec.write_text(text)
-    result = invoke("precompute", spec, "--device", "cpu")
-    assert result.exit_code == 0, result.output
-    return load_spec(spec)
-
-
 def test_precompute_store_validates_and_converges(demo):
     info = validate_store(demo.trajectory_store, require_complete=True)
     S, N = demo.source.count, demo.normalize.n_points
@@ -80,7 +65,8 @@ def test_precompute_store_validates_and_converges(demo):
     from scipy.spatial import cKDTree
 
     norm = zarr.open_group(str(demo.normalized_store), mode="r")
-    for s, shape in enumerate(synthetic_shapes("blobs", S, seed=0)):
+    family = demo.source.path.removeprefix("synthetic:")
+    for s, shape in enumerate(synthetic_shapes(family, S, seed=0)):
         v = (shape.vertices - np.asarray(norm["center"][s])) / float(norm["scale"][s])
         a, _ = sample_surface(v, shape.faces, N, seed=101)
         b, _ = sample_surface(v, shape.faces, N, seed=202)
@@ -134,7 +120,8 @@ def test_inspect_json_export_render(demo, tmp_path):
     K, N = demo.ddk.n_frames, demo.normalize.n_points
     assert d["shapes"] == d["complete"] == demo.source.count and d["frames_chunks"] == [1, K, N, 3]
     assert d["bytes_on_disk"] > 0 and d["compression_ratio"] > 0.5
-    result = invoke("inspect", demo.trajectory_store, "--shape", "blobs_0002", "--export", tmp_path / "ex", "--render", tmp_path / "s.png")
+    shape_id = str(zarr.open_group(str(demo.trajectory_store), mode="r")["shape_id"][2])
+    result = invoke("inspect", demo.trajectory_store, "--shape", shape_id, "--export", tmp_path / "ex", "--render", tmp_path / "s.png")
     assert result.exit_code == 0, result.output
     files = sorted((tmp_path / "ex").glob("*.ply"))
     assert len(files) == K

@@ -158,3 +158,20 @@ def test_score_cli_compares_with_identity(trained, store):
     assert cli.exit_code == 0, cli.output
     ratio = float(cli.output.split("ratio")[1].split()[0])
     assert ratio < 0.85
+
+
+def test_motion_step_sampling_from_the_command_line(store, tmp_path):
+    spec = tmp_path / "spec.toml"
+    spec.write_text(f'[train]\nstores = ["{store}"]\nbatch_size = 4\nmax_steps = 3\nlog_every = 1\n'
+                    f'lr = 1e-3\noutput = "{tmp_path / "m"}"\n')
+    cli = runner.invoke(app, ["fit", str(spec), "--step-sampling", "motion", "--latent-dim", "8", "--kl-weight", "0.5",
+                              "--conditioning", "latent", "--device", "cpu"])
+    assert cli.exit_code == 0, cli.output
+    ckpt = torch.load(tmp_path / "m" / "checkpoint.pt", weights_only=False)
+    assert (ckpt["train"]["step_sampling"], ckpt["train"]["latent_dim"], ckpt["train"]["kl_weight"]) == ("motion", 8, 0.5)
+    # the mock store's motion varies over its 5 steps, so a motion epoch is longer than a uniform one
+    words = " ".join(cli.output.split())
+    pairs = int(words.split(" training pairs per epoch")[0].split()[-1])
+    assert pairs > 8 * 5, words
+    bad = runner.invoke(app, ["fit", str(spec), "--step-sampling", "often", "--device", "cpu"])
+    assert bad.exit_code == 2 and "step_sampling: 'often' is not one of" in bad.output

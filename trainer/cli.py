@@ -51,11 +51,17 @@ def fit(
     model_size: Annotated[Optional[str], typer.Option("--model-size", help="tiny (CPU minutes), small, or paper (PointNet++ widths).")] = None,
     conditioning: Annotated[Optional[str], typer.Option("--conditioning", help="none (Alg. 3 as written) or latent (PointNet encoder + prior).")] = None,
     prior: Annotated[Optional[str], typer.Option("--prior", help="Latent prior: normal or flow.")] = None,
+    latent_dim: Annotated[Optional[int], typer.Option("--latent-dim", min=1, help="Size of the shape latent z (latent mode).")] = None,
+    kl_weight: Annotated[Optional[float], typer.Option("--kl-weight", min=0.0, help="Weight of KL(q(z|x) || prior) in the loss (latent mode).")] = None,
+    step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="uniform (the paper: every pair once per epoch) or motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged).")] = None,
     max_steps: Annotated[Optional[int], typer.Option("--max-steps", min=1, help="Optimizer steps (paper: 100k).")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Pairs per step (paper: 32).")] = None,
     lr: Annotated[Optional[float], typer.Option("--lr", help="AdamW learning rate (paper: 2e-4).")] = None,
+    weight_decay: Annotated[Optional[float], typer.Option("--weight-decay", min=0.0, help="AdamW weight decay (paper: 1e-6).")] = None,
     beta: Annotated[Optional[float], typer.Option("--beta", help="Variance of the training noise added to x_t (paper: 0.05 pcl/mesh, 0.01 face).")] = None,
     checkpoint_every: Annotated[Optional[int], typer.Option("--checkpoint-every", min=1, help="Write checkpoint.pt every N steps.")] = None,
+    log_every: Annotated[Optional[int], typer.Option("--log-every", min=1, help="Append a metrics.jsonl record every N steps.")] = None,
+    shuffle_buffer: Annotated[Optional[int], typer.Option("--shuffle-buffer", min=1, help="Pairs held by the streaming shuffle (memory bound).")] = None,
     workers: Annotated[Optional[int], typer.Option("--workers", min=0, help="DataLoader worker processes (0 = read in the main process).")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of weights, data order and noise.")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
@@ -71,8 +77,9 @@ def fit(
     s = _guard(load_spec, spec)
     stores = store or s.train_stores
     opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, kernel=kernel, model_size=model_size,
-                  conditioning=conditioning, prior=prior, max_steps=max_steps, batch_size=batch_size, lr=lr, beta=beta,
-                  checkpoint_every=checkpoint_every, workers=workers, seed=seed, device=device, resume=resume,
+                  conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
+                  step_sampling=step_sampling, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+                  beta=beta, checkpoint_every=checkpoint_every, log_every=log_every, shuffle_buffer=shuffle_buffer, workers=workers, seed=seed, device=device, resume=resume,
                   stop_at=stop_at, threads=threads)
     _guard(run_fit, opts, console)
 

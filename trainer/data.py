@@ -7,7 +7,8 @@ and memory stays bounded by the shuffle buffer, whatever the store size.
 Every epoch, all units of the split are shuffled with (seed, epoch) — the same order in every
 process — and unit u goes to global worker ``u % (world_size * num_workers)``.  The pairs of a
 worker's units pass through a bounded shuffle buffer.  So over an epoch every (shape, frame)
-pair is yielded exactly once across all ranks and DataLoader workers.
+pair is yielded exactly once across all ranks and DataLoader workers, or exactly ``m_k`` times
+with its loss weight ``w_k`` when `repeats` come from :mod:`trainer.step_sampling`.
 """
 
 from __future__ import annotations
@@ -65,7 +66,8 @@ class TrajectoryPairs(IterableDataset):
 
     ``x_t`` (V, 3) frame k, ``x_prev`` (V, 3) frame k-1, ``t`` () float t_k / T in (0, 1],
     ``t_prev`` () float t_{k-1} / T, ``k`` () int64, ``shape`` () int64 (index in its store),
-    ``store`` () int64, ``x_data`` (M, 3) the target points of the shape (for the latent encoder).
+    ``store`` () int64, ``x_data`` (M, 3) the target points of the shape (for the latent encoder),
+    ``weight`` () float32 the pair's loss weight (1 unless `repeats` say otherwise).
 
     Args:
         stores: trajectory store paths.
@@ -73,11 +75,14 @@ class TrajectoryPairs(IterableDataset):
         shuffle_buffer: pairs held for shuffling (memory bound: buffer * V * 24 bytes).
         seed, epoch: the shuffle order; call `set_epoch` between epochs.
         rank, world_size: distributed split (defaults read from torch.distributed if initialised).
+        repeats: per store, (visits (K,), weights (K,)) from `trainer.step_sampling.store_repeats`:
+            frame k's pair is yielded visits[k] times per epoch with loss weight weights[k].
+            None: every pair once with weight 1.
     """
 
     def __init__(self, stores: Sequence[str | Path], split: str | None = "train", shuffle_buffer: int = 256,
                  seed: int = 0, epoch: int = 0, rank: int | None = None, world_size: int | None = None,
-                 shuffle: bool = True):
+                 shuffle: bool = True, repeats: Sequence[tuple[np.ndarray, np.ndarray]] | None = None):
         super().__init__()
         self.paths = [str(p) for p in stores]
         self.infos = open_stores(self.paths)
@@ -95,10 +100,22 @@ class TrajectoryPairs(IterableDataset):
             ready = dist.is_available() and dist.is_initialized()
             rank, world_size = (dist.get_rank(), dist.get_world_size()) if ready else (0, 1)
         self.rank, self.world_size = rank, world_size
+        if repeats is not None and len(repeats) != len(self.paths):
+            raise ValueError(f"repeats: need one (visits, weights) per store ({len(self.paths)}), got {len(repeats)}")
+        for i, (visits, weights) in enumerate(repeats or ()):
+            if len(visits) != self.infos[i].n_frames or len(weights) != self.infos[i].n_frames:
+                raise ValueError(f"repeats[{i}]: need {self.infos[i].n_frames} entries (one per frame), got {len(visits)}")
+        self.repeats = None if repeats is None else [(np.asarray(v, np.int64), np.asarray(w, np.float32)) for v, w in repeats]
+
+    def _visits(self, store: int, k: int) -> tuple[int, float]:
+        if self.repeats is None:
+            return 1, 1.0
+        visits, weights = self.repeats[store]
+        return int(visits[k]), float(weights[k])
 
     @property
     def pairs_per_epoch(self) -> int:
-        return sum(u.k_stop - u.k_start for u in self.units)
+        return sum(self._visits(u.store, k)[0] for u in self.units for k in range(u.k_start, u.k_stop))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -141,10 +158,13 @@ class TrajectoryPairs(IterableDataset):
         T = float(info.steps)
         for k in range(unit.k_start, unit.k_stop):
             row = k - unit.k_start + 1
-            yield {
+            visits, weight = self._visits(unit.store, k)
+            item = {
                 "x_t": torch.from_numpy(frames[row]), "x_prev": torch.from_numpy(frames[row - 1]),
                 "t": torch.tensor(info.frame_times[k] / T, dtype=torch.float32),
                 "t_prev": torch.tensor(info.frame_times[k - 1] / T, dtype=torch.float32),
                 "k": torch.tensor(k), "shape": torch.tensor(unit.shape), "store": torch.tensor(unit.store),
-                "x_data": x_data,
+                "x_data": x_data, "weight": torch.tensor(weight, dtype=torch.float32),
             }
+            for _ in range(visits):
+                yield item

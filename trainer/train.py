@@ -4,7 +4,8 @@
     torchrun --nproc_per_node 2 -m trainer fit SPEC        # DDP: gloo on CPU, nccl on CUDA
 
 DDK loss: ``| x_in + phi(x_in, t) - x_{t-1} |^2`` with ``x_in = x_t + eps``, eps ~ N(0, beta I),
-averaged over points and batch (+ kl_weight * KL in latent mode).  GDK loss (the baseline):
+averaged over points and batch (+ kl_weight * KL in latent mode); with ``step_sampling =
+"motion"`` each pair carries the importance weight of :mod:`trainer.step_sampling`.  GDK loss (the baseline):
 DDPM epsilon-prediction on the target points.  AdamW + cosine schedule.  Checkpoints hold
 model, optimizer, scheduler, RNG states and the data-stream position (epoch, batches consumed),
 so that `--resume` continues exactly where an interrupted run stopped.
@@ -32,6 +33,7 @@ from .data import TrajectoryPairs
 from .gdk import GaussianSchedule
 from .model import ModelConfig
 from .network import DDMNetwork
+from .step_sampling import store_repeats
 
 
 @dataclass(frozen=True)
@@ -103,8 +105,13 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     out = Path(opts.output)
     out.mkdir(parents=True, exist_ok=True)
 
-    dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
+    uniform = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
                               rank=rank, world_size=world)
+    dataset = uniform
+    if opts.kernel == "ddk" and opts.step_sampling != "uniform":
+        repeats = store_repeats(uniform.paths, uniform.infos, opts.step_sampling)
+        dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
+                                  rank=rank, world_size=world, repeats=repeats)
     torch.manual_seed(opts.seed)  # same initial weights on every rank
     net = build_network(opts).to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
@@ -123,7 +130,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         if is_main:
             console.print(f"fit: resuming {opts.checkpoint} at step {step} (epoch {epoch}, batch {skip})")
     else:
-        net.offset_scale.fill_(_step_scale(dataset) if opts.kernel == "ddk" else 1.0)
+        net.offset_scale.fill_(_step_scale(uniform) if opts.kernel == "ddk" else 1.0)
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
@@ -214,12 +221,13 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
 def _loss(model, net: DDMNetwork, batch: dict, opts: FitOptions, noise_rng: torch.Generator, schedule: GaussianSchedule):
     x_t, x_prev, x_data = batch["x_t"], batch["x_prev"], batch["x_data"]
     s2 = net.offset_scale**2  # losses in units of the typical squared step (identity ~ 3)
-    identity = (((x_t - x_prev) ** 2).sum(-1).mean() / s2).detach()
+    w = batch["weight"]  # step-sampling weights (all 1 for uniform): the weighted mean is unbiased
+    identity = ((((x_t - x_prev) ** 2).sum(-1).mean(-1) * w).mean() / s2).detach()
     if opts.kernel == "ddk":
         eps = torch.randn(x_t.shape, generator=noise_rng).to(x_t.device) * opts.beta**0.5
         x_in = x_t + eps
         offset, kl = model(x_in, batch["t"], x_data)
-        recon = ((x_in + offset - x_prev) ** 2).sum(-1).mean() / s2
+        recon = (((x_in + offset - x_prev) ** 2).sum(-1).mean(-1) * w).mean() / s2
     else:
         t_index = torch.randint(0, schedule.steps, (x_data.shape[0],), generator=noise_rng).to(x_data.device)
         eps = torch.randn(x_data.shape, generator=noise_rng).to(x_data.device)

@@ -1,0 +1,89 @@
+"""Which reverse steps a training epoch visits, and how often (`[train] step_sampling`).
+
+``uniform`` (the paper): every (shape, frame k) pair once per epoch, each weighted 1.
+
+``motion``: importance sampling of the steps.  The DDK moves most in its first steps (with
+eta = 1 the step out of the template carries about 40% of a trajectory's RMS motion), so a
+uniform epoch spends most of its pairs on steps that barely move while the step that decides
+the shape is seen once in K-1 pairs.  ``motion`` visits the pair of frame k ``m_k`` times per
+epoch, with ``m_k`` about proportional to that step's RMS displacement, and weights its loss by
+``w_k = (sum_j m_j / (K-1)) / m_k``.  The epoch's weighted mean loss is then exactly the uniform
+mean over pairs (the paper's objective, unbiased), only with less variance where it matters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import zarr
+
+from data_specs import SPLITS, StoreInfo
+
+__all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "store_repeats"]
+
+# Epochs of `motion` hold about this many times the pairs of a uniform epoch.
+EPOCH_FACTOR = 2.0
+
+
+def step_motion(frames: np.ndarray) -> np.ndarray:
+    """RMS displacement per step: frames (S, K, V, 3) -> (K,), entry k the pair (k, k-1), entry 0 = 0.
+
+    Root of the mean over shapes, vertices and coordinates of (x_k - x_{k-1})^2 (units of the
+    store's coordinates).
+    """
+    frames = np.asarray(frames, dtype=np.float64)
+    if frames.ndim != 4 or frames.shape[1] < 2 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must be (S, K >= 2, V, 3), got {frames.shape}")
+    ms = np.square(np.diff(frames, axis=1)).mean(axis=(0, 2, 3))  # (K-1,)
+    return np.concatenate([[0.0], np.sqrt(ms)])
+
+
+def motion_repeats(motion: np.ndarray, factor: float = EPOCH_FACTOR) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame visit counts and loss weights from the step motion (K,) of `step_motion`.
+
+    m_k = max(1, round(factor * (K-1) * p_k)) with p_k = motion_k / sum(motion), and
+    w_k = (sum m / (K-1)) / m_k, so that sum_k m_k w_k L_k / sum_k m_k = mean_k L_k.
+    Returns (repeats (K,) int64, weights (K,) float64); entry 0 (no pair) is 0.
+    """
+    motion = np.asarray(motion, dtype=np.float64)
+    if motion.ndim != 1 or len(motion) < 2 or not np.isfinite(motion).all() or (motion < 0).any():
+        raise ValueError(f"motion must be a finite non-negative (K >= 2,) array, got {motion}")
+    steps = motion[1:]
+    if steps.sum() <= 0:
+        return uniform_repeats(len(motion))
+    m = np.maximum(1, np.rint(factor * len(steps) * steps / steps.sum())).astype(np.int64)
+    w = (m.sum() / len(steps)) / m
+    return np.concatenate([[0], m]), np.concatenate([[0.0], w])
+
+
+def uniform_repeats(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair once, weight 1: (repeats (K,), weights (K,)), entry 0 = 0."""
+    repeats = np.ones(n_frames, np.int64)
+    repeats[0] = 0
+    return repeats, repeats.astype(np.float64)
+
+
+def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
+                  max_shapes: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(repeats, weights) per store for `mode` ("uniform" | "motion").
+
+    The motion is measured on the first `max_shapes` complete training shapes of each store,
+    one shape read at a time (memory: one trajectory), so every rank and every resume computes
+    the same counts.
+    """
+    if mode == "uniform":
+        return [uniform_repeats(info.n_frames) for info in infos]
+    if mode != "motion":
+        raise ValueError(f"step_sampling must be 'uniform' or 'motion', got {mode!r}")
+    out = []
+    for path, info in zip(paths, infos):
+        shapes = np.flatnonzero(info.complete & (info.split == SPLITS["train"]))[:max_shapes]
+        if len(shapes) == 0:
+            shapes = np.flatnonzero(info.complete)[:max_shapes]
+        frames = zarr.open_group(str(path), mode="r")["frames"]
+        ms = np.zeros(info.n_frames)
+        for s in shapes:
+            ms += step_motion(np.asarray(frames[int(s)])[None]) ** 2
+        out.append(motion_repeats(np.sqrt(ms / max(len(shapes), 1))))
+    return out
