@@ -37,7 +37,7 @@ demo: $(STAMP)
 	$(BIN)/ddm-pipeline precompute data_specs/specs/demo.toml
 	$(BIN)/ddm-train fit data_specs/specs/demo.toml --resume
 	$(BIN)/ddm-train sample $(DEMO_OUT)/train/checkpoint.pt --n 16 --output $(DEMO_OUT)/samples
-	$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split all --output $(DEMO_OUT)/metrics.json
+	$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split test --output $(DEMO_OUT)/metrics.json
 	@echo "demo outputs in $(DEMO_OUT)/: trajectories.zarr, template.png, ddk_strip.png, train/loss.png, samples/samples.png, samples/shapes/, metrics.json"
 
 precompute: $(STAMP)

@@ -13,7 +13,8 @@ import zarr
 from scipy.spatial import cKDTree
 
 from data_specs import SPLITS
-from trainer.sample import load_network, sample
+from trainer.evaluate import distances_to_shapes
+from trainer.sample import load_network
 from trainer.train import FitOptions, evaluate_pairs, fit
 
 
@@ -29,13 +30,6 @@ def demo_fit(demo, tmp_path_factory):
     return fit(opts)
 
 
-@pytest.fixture(scope="module")
-def demo_arrays(demo):
-    g = zarr.open_group(str(demo.trajectory_store), mode="r")
-    train = np.flatnonzero(np.asarray(g["split"][:]) == SPLITS["train"])
-    return np.asarray(g["target_points"][:])[train], np.asarray(g["template_vertices"][:])
-
-
 def test_demo_training_beats_the_identity_step(demo, demo_fit):
     net, _ = load_network(demo_fit.checkpoint, torch.device("cpu"))
     train = evaluate_pairs(net, demo.train_stores, split="train")
@@ -46,21 +40,21 @@ def test_demo_training_beats_the_identity_step(demo, demo_fit):
     assert val["model"] < 0.85 * val["identity"], val
 
 
-def test_demo_samples_land_closer_to_the_training_shapes_than_the_template(demo_fit, demo_arrays):
-    targets, template = demo_arrays
-
-    def nearest(x):
-        return min(chamfer(x, t) for t in targets)
-
-    generated = sample(demo_fit.checkpoint, n=16, seed=0).samples
-    assert np.isfinite(generated).all()
-    to_nearest = np.mean([nearest(x) for x in generated])
+def test_demo_samples_land_closer_to_the_training_shapes_than_the_template(demo, demo_fit):
+    d = distances_to_shapes(demo_fit.checkpoint, demo.trajectory_store, split="train", n=16, n_reconstruct=8)
+    print(f"\ndemo chamfer: {d}")
+    assert d["samples_to_nearest"] < d["template_to_nearest"], d
     # conditional: reconstructing training shapes through the encoder lands near each one
-    own = targets[:8]
-    recon = sample(demo_fit.checkpoint, n=8, seed=0, condition=own).samples
-    to_own = np.mean([chamfer(r, t) for r, t in zip(recon, own)])
-    template_to_own = np.mean([chamfer(template, t) for t in own])
-    print(f"\ndemo chamfer to the nearest training shape: samples {to_nearest:.5f}, template {nearest(template):.5f}; "
-          f"reconstructions to their own shape {to_own:.5f}, template {template_to_own:.5f}")
-    assert to_nearest < nearest(template), (to_nearest, nearest(template))
-    assert to_own < 0.85 * template_to_own, (to_own, template_to_own)
+    assert d["reconstructions_to_own"] < 0.85 * d["template_to_own"], d
+
+
+def test_distances_to_shapes_by_hand(demo, demo_fit):
+    """The helper's template figures, recomputed here from the store with an independent chamfer."""
+    g = zarr.open_group(str(demo.trajectory_store), mode="r")
+    train = np.flatnonzero(np.asarray(g["split"][:]) == SPLITS["train"])
+    targets = np.asarray(g["target_points"][:])[train]
+    template = np.asarray(g["template_vertices"][:])
+    d = distances_to_shapes(demo_fit.checkpoint, demo.trajectory_store, split="train", n=1, n_reconstruct=2)
+    assert d["shapes"] == len(train)
+    assert d["template_to_nearest"] == pytest.approx(min(chamfer(template, t) for t in targets), rel=1e-5)
+    assert d["template_to_own"] == pytest.approx(np.mean([chamfer(template, t) for t in targets[:2]]), rel=1e-5)

@@ -221,8 +221,12 @@ def score(
     store: Annotated[list[Path], typer.Argument(help="Trajectory store(s) to score on.", show_default=False)],
     split: Annotated[str, typer.Option("--split", help="train, val, test or all.")] = "train",
     limit: Annotated[int, typer.Option("--limit", min=1, help="At most this many pairs.")] = 512,
+    samples: Annotated[int, typer.Option("--samples", min=0, help="Also draw this many shapes from the template and report their chamfer to the nearest shape of the split against the template's (and, in latent mode, 8 reconstructions against the template). 0 = skip.")] = 0,
 ):
-    """Mean squared error of one reverse step, model vs the identity step (x_{t-1} = x_t), noise-free."""
+    """Mean squared error of one reverse step, model vs the identity step (x_{t-1} = x_t), noise-free.
+
+    With --samples N, also where sampling lands: chamfer to the split's shapes, against the template's.
+    """
     import torch
 
     from .sample import load_network
@@ -233,6 +237,15 @@ def score(
     r = _guard(evaluate_pairs, net, store, split=None if split == "all" else split, limit=limit)
     console.print(f"score on {r['pairs']} {split} pairs: model {r['model']:.4g}, identity {r['identity']:.4g}, "
                   f"ratio {r['model'] / r['identity']:.3f}")
+    if samples:
+        from .evaluate import distances_to_shapes
+
+        d = _guard(distances_to_shapes, checkpoint, store[0], split=split, n=samples)
+        console.print(f"chamfer to the nearest of {d['shapes']} {split} shapes: {samples} samples {d['samples_to_nearest']:.5g}, "
+                      f"template {d['template_to_nearest']:.5g} (ratio {d['samples_to_nearest'] / d['template_to_nearest']:.3f})")
+        if "reconstructions_to_own" in d:
+            console.print(f"reconstructions to their own shape: {d['reconstructions_to_own']:.5g}, template "
+                          f"{d['template_to_own']:.5g} (ratio {d['reconstructions_to_own'] / d['template_to_own']:.3f})")
 
 
 def main() -> None:  # pragma: no cover

@@ -77,3 +77,35 @@ def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: s
     if not quiet:
         console.print(format_table(result, label=label))
     return result
+
+
+
+def distances_to_shapes(checkpoint: str | Path, store: str | Path, split: str = "train", n: int = 16,
+                        n_reconstruct: int = 8, seed: int = 0) -> dict[str, float]:
+    """Where sampling from the template lands, against the template itself (chamfer, squared units).
+
+    Draws `n` samples (z from the prior in latent mode) and reports the mean chamfer of each to
+    its nearest shape of `split` ("samples_to_nearest"), next to the template's own nearest
+    ("template_to_nearest").  In latent mode, also reconstructs the first `n_reconstruct` shapes
+    of the split through the encoder ("reconstructions_to_own" vs "template_to_own").
+    """
+    from .checkpoint import load_checkpoint
+    from .metrics import chamfer_distance
+    from .sample import sample
+
+    ckpt = load_checkpoint(checkpoint)
+    template = ckpt["template_vertices"].numpy()
+    shapes = load_clouds(store, split)
+
+    def nearest(x: np.ndarray) -> float:
+        return min(chamfer_distance(x, s) for s in shapes)
+
+    generated = sample(checkpoint, n=n, seed=seed).samples
+    out = {"shapes": len(shapes), "samples": n, "samples_to_nearest": float(np.mean([nearest(x) for x in generated])),
+           "template_to_nearest": nearest(template)}
+    if ckpt["model_config"]["conditioning"] == "latent" and n_reconstruct > 0:
+        own = shapes[:n_reconstruct]
+        recon = sample(checkpoint, n=len(own), seed=seed, condition=own).samples
+        out["reconstructions_to_own"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)]))
+        out["template_to_own"] = float(np.mean([chamfer_distance(template, s) for s in own]))
+    return out
