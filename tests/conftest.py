@@ -21,6 +21,13 @@ def shared_path(*parts: str) -> Path:
     return path
 
 
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Squared-distance chamfer, mean per direction, summed, with KD-trees: independent of trainer.metrics."""
+    from scipy.spatial import cKDTree
+
+    return float((cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean())
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
@@ -30,8 +37,8 @@ def rng():
 def demo(tmp_path_factory):
     """The shipped demo spec (what `make precompute` runs), precomputed into a temporary output.
 
-    Shared by the pipeline tests (store contract) and the trainer's acceptance test; nobody
-    writes to it after the precompute.
+    Shared by the pipeline tests (store contract) and the trainer's acceptance test. Only
+    `precompute` reruns on it (and must leave it unchanged).
     """
     from typer.testing import CliRunner
 

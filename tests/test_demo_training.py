@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from scipy.spatial import cKDTree
+from conftest import chamfer
 
 from data_specs import SPLITS
 from trainer.evaluate import distances_to_shapes
@@ -18,9 +18,7 @@ from trainer.sample import load_network
 from trainer.train import FitOptions, evaluate_pairs, fit
 
 
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Squared-distance chamfer, mean per direction, summed (the metrics' CD)."""
-    return float((cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean())
+pytestmark = pytest.mark.slow  # trains the demo spec: about 4 minutes
 
 
 @pytest.fixture(scope="module")

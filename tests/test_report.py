@@ -27,7 +27,7 @@ def _demo_spec(tmp: Path) -> Path:
     """The shipped demo spec with smaller sizes (24 shapes of 128 points, 4 in the test split)."""
     text = (SPECS_DIR / "demo.toml").read_text()
     for old, new in (('output = "runs/demo"', f'output = "{tmp / "out"}"'),
-                     ("count = 40", "count = 24\nsplit_fractions = [0.6, 0.1, 0.3]"),
+                     ("count = 96", "count = 24\nsplit_fractions = [0.6, 0.1, 0.3]"),
                      ("n_points = 512", "n_points = 128"), ("n_vertices = 512", "n_vertices = 128"),
                      ("average_steps = 400", "average_steps = 60")):
         assert old in text, old
@@ -81,7 +81,7 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     assert (rows["DDK"][nfe], rows["GDK"][nfe]) == ("10", "100")
     mmd = cols.index("MMD-CD (x10^3)")
     assert float(rows["DDK"][mmd]) == pytest.approx(data["kernels"]["ddk"]["metrics"]["MMD-CD"] * 1e3, abs=0.006)
-    for word in ("synthetic:blobs", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds"):
+    for word in ("synthetic:primitives", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds"):
         assert word in md, word
 
     for png in ("samples_ddk.png", "samples_gdk.png", "reference.png", "loss.png"):

@@ -7,7 +7,9 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from data_specs import SpecError, load_spec, mock_trajectory_store
+import zarr
+
+from data_specs import SpecError, load_spec, mock_trajectory_store, validate_store
 from trainer.data import TrajectoryPairs
 from trainer.step_sampling import motion_repeats, step_motion, store_repeats, uniform_repeats
 
@@ -49,26 +51,72 @@ def test_motion_repeats_reject_bad_input_and_handle_no_motion():
     assert uniform_repeats(3)[1].tolist() == [0.0, 1.0, 1.0]
 
 
+def _accelerating_store(path, n_shapes, steps, seed=0):
+    """A mock store whose frame k sits at ((K-1)^2 - k^2) * 0.01 from the template: step k moves 2k - 1."""
+    mock_trajectory_store(path, n_shapes=n_shapes, steps=steps, interval=2, n_points=32, seed=seed)
+    g = zarr.open_group(str(path), mode="r+")
+    template = np.asarray(g["template_vertices"][:], dtype=np.float64)
+    K = g["frames"].shape[1]
+    offsets = ((K - 1) ** 2 - np.arange(K) ** 2) * 0.01
+    frames = template[None, None] + offsets[None, :, None, None] + np.zeros((n_shapes, 1, 1, 1))
+    g["frames"][:] = frames.astype(np.float32)
+    return path
+
+
+def test_store_repeats_by_hand(tmp_path):
+    path = _accelerating_store(tmp_path / "a.zarr", n_shapes=3, steps=10)  # K = 6, steps move 1, 3, 5, 7, 9
+    info = validate_store(path)
+    (m, w), = store_repeats([str(path)], [info], "motion")
+    # 2 * 5 * (1, 3, 5, 7, 9) / 25 = 0.4, 1.2, 2, 2.8, 3.6 -> 1, 1, 2, 3, 4 (at least 1); w = (11 / 5) / m
+    assert m.tolist() == [0, 1, 1, 2, 3, 4]
+    np.testing.assert_allclose(w, [0, 2.2, 2.2, 1.1, 2.2 / 3, 0.55])
+    (mu, wu), = store_repeats([str(path)], [info], "uniform")
+    assert mu.tolist() == [0, 1, 1, 1, 1, 1] and wu.tolist() == [0, 1, 1, 1, 1, 1]
+
+
 def test_stream_yields_each_pair_m_k_times_with_its_weight(tmp_path):
     path = tmp_path / "m.zarr"
     mock_trajectory_store(path, n_shapes=4, steps=10, interval=2, n_points=32)
     paths = [str(path)]
-    base = TrajectoryPairs(paths, split=None)
-    reps = store_repeats(paths, base.infos, "motion")
-    m, w = reps[0]
-    assert m[1:].min() >= 1 and m[1:].sum() > 5  # K = 6: 5 steps, longer epoch than uniform
-    seen, weights = Counter(), {}
+    visits = np.array([0, 1, 2, 3, 4, 5])
+    weights = np.array([0.0, 0.5, 0.6, 0.7, 0.8, 0.9])
+    seen, seen_weights = Counter(), {}
     for rank in range(2):
-        ds = TrajectoryPairs(paths, split=None, shuffle_buffer=5, seed=1, rank=rank, world_size=2, repeats=reps)
+        ds = TrajectoryPairs(paths, split=None, shuffle_buffer=5, seed=1, rank=rank, world_size=2,
+                             repeats=[(visits, weights)])
         for batch in DataLoader(ds, batch_size=3, num_workers=2):
             for s, k, wt in zip(batch["shape"].tolist(), batch["k"].tolist(), batch["weight"].tolist()):
                 seen[(s, k)] += 1
-                weights[k] = wt
-    assert seen == {(s, k): int(m[k]) for s in range(4) for k in range(1, 6)}
-    np.testing.assert_allclose([weights[k] for k in range(1, 6)], w[1:], rtol=1e-6)
-    assert ds.pairs_per_epoch == 4 * int(m[1:].sum())
+                seen_weights.setdefault(k, set()).add(round(wt, 6))
+    assert seen == {(s, k): int(visits[k]) for s in range(4) for k in range(1, 6)}
+    assert seen_weights == {k: {weights[k]} for k in range(1, 6)}
+    assert ds.pairs_per_epoch == 4 * 15
     uniform = next(iter(DataLoader(TrajectoryPairs(paths, split=None), batch_size=4)))
     assert torch.equal(uniform["weight"], torch.ones(4))
+    with pytest.raises(ValueError, match="need 6 entries"):
+        TrajectoryPairs(paths, split=None, repeats=[(visits[:3], weights)])
+
+
+def test_two_stores_weighted_epoch_mean_is_the_mean_over_all_pairs(tmp_path):
+    """Stores of different K: one weight factor keeps the weighted epoch mean equal to the uniform one."""
+    paths = [str(_accelerating_store(tmp_path / "a.zarr", 3, steps=10)),
+             str(_accelerating_store(tmp_path / "b.zarr", 2, steps=16, seed=1))]
+    infos = [validate_store(p) for p in paths]
+    reps = store_repeats(paths, infos, "motion")
+    assert reps[0][0].tolist() != [0] + [1] * 5 and len(reps[1][0]) == 9
+    loss = {(st, k): 1.0 + 0.37 * k + st for st in range(2) for k in range(1, 9)}  # any per-pair loss
+    def epoch_mean(ds):
+        total = weight_sum = n = 0.0
+        for item in ds:
+            key = (int(item["store"]), int(item["k"]))
+            total += float(item["weight"]) * loss[key]
+            weight_sum += float(item["weight"])
+            n += 1
+        return total / n, weight_sum / n
+    uniform_mean, _ = epoch_mean(TrajectoryPairs(paths, split="train"))
+    weighted_mean, mean_weight = epoch_mean(TrajectoryPairs(paths, split="train", repeats=reps))
+    assert weighted_mean == pytest.approx(uniform_mean, rel=1e-6)
+    assert mean_weight == pytest.approx(1.0, rel=1e-6)
 
 
 def test_step_sampling_is_validated(tmp_path):

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from scipy.spatial import cKDTree
+from conftest import chamfer
 from typer.testing import CliRunner
 
 from data_specs import mock_trajectory_store
@@ -41,10 +41,6 @@ def trained(store, tmp_path_factory):
     return result, out
 
 
-def chamfer(a, b):
-    return (cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean()
-
-
 def test_fit_beats_identity_and_writes_outputs(trained, store):
     result, out = trained
     net, _ = load_network(result.checkpoint, torch.device("cpu"))
@@ -68,10 +64,13 @@ def test_sampling_lands_closer_to_training_shapes_than_template(trained, store):
     assert np.mean([nearest(s) for s in out.samples]) < nearest(template)
 
 
-def test_resume_equals_uninterrupted(store, tmp_path):
-    straight = fit(_opts(store, tmp_path / "a", max_steps=40, checkpoint_every=10))
-    fit(_opts(store, tmp_path / "b", max_steps=40, checkpoint_every=10, stop_at=20))
-    resumed = fit(_opts(store, tmp_path / "b", max_steps=40, checkpoint_every=10, resume=True))
+@pytest.mark.parametrize("step_sampling", ["uniform", "motion"])
+def test_resume_equals_uninterrupted(store, tmp_path, step_sampling):
+    kw = dict(max_steps=40, checkpoint_every=10, step_sampling=step_sampling)
+    straight = fit(_opts(store, tmp_path / "a", **kw))
+    # an epoch is 5 batches of 8 pairs (10 with motion): step 17 stops mid-epoch
+    fit(_opts(store, tmp_path / "b", stop_at=17, **kw))
+    resumed = fit(_opts(store, tmp_path / "b", resume=True, **kw))
     assert resumed.steps == 40
     a = torch.load(straight.checkpoint, weights_only=False)["model"]
     b = torch.load(resumed.checkpoint, weights_only=False)["model"]
@@ -169,9 +168,32 @@ def test_motion_step_sampling_from_the_command_line(store, tmp_path):
     assert cli.exit_code == 0, cli.output
     ckpt = torch.load(tmp_path / "m" / "checkpoint.pt", weights_only=False)
     assert (ckpt["train"]["step_sampling"], ckpt["train"]["latent_dim"], ckpt["train"]["kl_weight"]) == ("motion", 8, 0.5)
-    # the mock store's motion varies over its 5 steps, so a motion epoch is longer than a uniform one
+    # the mock store's steps all move alike, so each is visited twice: twice the uniform epoch
     words = " ".join(cli.output.split())
     pairs = int(words.split(" training pairs per epoch")[0].split()[-1])
-    assert pairs > 8 * 5, words
+    assert pairs == 2 * 8 * 5, words
     bad = runner.invoke(app, ["fit", str(spec), "--step-sampling", "often", "--device", "cpu"])
     assert bad.exit_code == 2 and "step_sampling: 'often' is not one of" in bad.output
+    other = runner.invoke(app, ["fit", str(spec), "--step-sampling", "uniform", "--latent-dim", "8", "--kl-weight", "0.5",
+                                "--conditioning", "latent", "--max-steps", "6", "--resume", "--device", "cpu"])
+    assert other.exit_code == 2 and "trained with step_sampling 'motion'" in other.output
+
+
+def test_loss_weights_each_pair():
+    """_loss averages the per-pair squared error times the pair's weight (here 2 and 0)."""
+    from trainer.train import _loss, build_network
+
+    torch.manual_seed(0)
+    opts = FitOptions(stores=("unused",), output="unused", beta=0.0, device="cpu")
+    net = build_network(opts)
+    net.offset_scale.fill_(0.5)
+    x_t = torch.randn(2, 16, 3)
+    x_prev = x_t + torch.randn(2, 16, 3) * 0.1
+    batch = {"x_t": x_t, "x_prev": x_prev, "x_data": x_t, "t": torch.tensor([0.5, 1.0]), "weight": torch.tensor([2.0, 0.0])}
+    gen = torch.Generator().manual_seed(0)
+    loss, recon, kl, identity = _loss(net, net, batch, opts, gen, None)
+    with torch.no_grad():
+        pred = x_t + net(x_t, batch["t"])[0]
+    first = ((pred[0] - x_prev[0]) ** 2).sum(-1).mean() / 0.25
+    assert float(recon) == pytest.approx(float(first) * 2 / 2, rel=1e-5)  # (2 * L0 + 0 * L1) / 2
+    assert float(identity) == pytest.approx(float(((x_t[0] - x_prev[0]) ** 2).sum(-1).mean() / 0.25), rel=1e-5)

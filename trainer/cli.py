@@ -53,7 +53,7 @@ def fit(
     prior: Annotated[Optional[str], typer.Option("--prior", help="Latent prior: normal or flow.")] = None,
     latent_dim: Annotated[Optional[int], typer.Option("--latent-dim", min=1, help="Size of the shape latent z (latent mode).")] = None,
     kl_weight: Annotated[Optional[float], typer.Option("--kl-weight", min=0.0, help="Weight of KL(q(z|x) || prior) in the loss (latent mode).")] = None,
-    step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="uniform (the paper: every pair once per epoch) or motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged).")] = None,
+    step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch) or motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged).")] = None,
     max_steps: Annotated[Optional[int], typer.Option("--max-steps", min=1, help="Optimizer steps (paper: 100k).")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Pairs per step (paper: 32).")] = None,
     lr: Annotated[Optional[float], typer.Option("--lr", help="AdamW learning rate (paper: 2e-4).")] = None,
@@ -221,7 +221,7 @@ def score(
     store: Annotated[list[Path], typer.Argument(help="Trajectory store(s) to score on.", show_default=False)],
     split: Annotated[str, typer.Option("--split", help="train, val, test or all.")] = "train",
     limit: Annotated[int, typer.Option("--limit", min=1, help="At most this many pairs.")] = 512,
-    samples: Annotated[int, typer.Option("--samples", min=0, help="Also draw this many shapes from the template and report their chamfer to the nearest shape of the split against the template's (and, in latent mode, 8 reconstructions against the template). 0 = skip.")] = 0,
+    samples: Annotated[int, typer.Option("--samples", min=0, help="Also draw this many shapes from the template and report their chamfer to the nearest shape of the split (of the first store) against the template's (and, in latent mode, 8 reconstructions against the template). 0 = skip.")] = 0,
 ):
     """Mean squared error of one reverse step, model vs the identity step (x_{t-1} = x_t), noise-free.
 

@@ -100,11 +100,16 @@ class TrajectoryPairs(IterableDataset):
             ready = dist.is_available() and dist.is_initialized()
             rank, world_size = (dist.get_rank(), dist.get_world_size()) if ready else (0, 1)
         self.rank, self.world_size = rank, world_size
+        self.set_repeats(repeats)
+
+    def set_repeats(self, repeats: Sequence[tuple[np.ndarray, np.ndarray]] | None) -> None:
+        """Per store (visits (K,), weights (K,)), or None for every pair once with weight 1."""
         if repeats is not None and len(repeats) != len(self.paths):
             raise ValueError(f"repeats: need one (visits, weights) per store ({len(self.paths)}), got {len(repeats)}")
         for i, (visits, weights) in enumerate(repeats or ()):
             if len(visits) != self.infos[i].n_frames or len(weights) != self.infos[i].n_frames:
-                raise ValueError(f"repeats[{i}]: need {self.infos[i].n_frames} entries (one per frame), got {len(visits)}")
+                raise ValueError(f"repeats[{i}]: visits and weights need {self.infos[i].n_frames} entries (one per "
+                                 f"frame), got {len(visits)} and {len(weights)}")
         self.repeats = None if repeats is None else [(np.asarray(v, np.int64), np.asarray(w, np.float32)) for v, w in repeats]
 
     def _visits(self, store: int, k: int) -> tuple[int, float]:

@@ -150,12 +150,15 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
     budget = {name: getattr(fo, name) for name in BUDGET_FIELDS}
     if kernel == "gdk":  # the DDK model does not depend on the DDPM step count
         budget["gdk_steps"] = fo.gdk_steps
+    else:  # nor the GDK model on the DDK step sampling
+        budget["step_sampling"] = fo.step_sampling
     record_path = out / "report_fit.json"
     record = _read_json(record_path) or {}
     done = 0
     if fo.checkpoint.exists():
         ckpt = load_checkpoint(fo.checkpoint)
-        trained = {name: ckpt["train"].get(name) for name in BUDGET_FIELDS} | {"gdk_steps": ckpt.get("gdk_steps")}
+        trained = {name: ckpt["train"].get(name) for name in BUDGET_FIELDS} | {
+            "gdk_steps": ckpt.get("gdk_steps"), "step_sampling": ckpt["train"].get("step_sampling", "uniform")}
         if ckpt.get("kernel") != kernel:
             raise ReportError(f"{fo.checkpoint}: a {ckpt.get('kernel')} model where the {kernel} one belongs; "
                               f"delete {opts.output / kernel} or pass another --output")

@@ -45,6 +45,7 @@ def motion_repeats(motion: np.ndarray, factor: float = EPOCH_FACTOR) -> tuple[np
     m_k = max(1, round(factor * (K-1) * p_k)) with p_k = motion_k / sum(motion), and
     w_k = (sum m / (K-1)) / m_k, so that sum_k m_k w_k L_k / sum_k m_k = mean_k L_k.
     Returns (repeats (K,) int64, weights (K,) float64); entry 0 (no pair) is 0.
+    (For several stores, `store_repeats` rescales the weights by one common factor.)
     """
     motion = np.asarray(motion, dtype=np.float64)
     if motion.ndim != 1 or len(motion) < 2 or not np.isfinite(motion).all() or (motion < 0).any():
@@ -70,20 +71,30 @@ def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
 
     The motion is measured on the first `max_shapes` complete training shapes of each store,
     one shape read at a time (memory: one trajectory), so every rank and every resume computes
-    the same counts.
+    the same counts.  With several stores the weights share one factor,
+    w_k = (sum_s N_s sum_k m_sk) / (sum_s N_s (K_s - 1)) / m_k with N_s the store's training
+    shapes, so the epoch's weighted mean is still the uniform mean over all pairs.
     """
     if mode == "uniform":
         return [uniform_repeats(info.n_frames) for info in infos]
     if mode != "motion":
         raise ValueError(f"step_sampling must be 'uniform' or 'motion', got {mode!r}")
-    out = []
+    repeats, counts = [], []
     for path, info in zip(paths, infos):
-        shapes = np.flatnonzero(info.complete & (info.split == SPLITS["train"]))[:max_shapes]
-        if len(shapes) == 0:
-            shapes = np.flatnonzero(info.complete)[:max_shapes]
+        train = info.complete & (info.split == SPLITS["train"])
+        shapes = np.flatnonzero(train)[:max_shapes]
         frames = zarr.open_group(str(path), mode="r")["frames"]
         ms = np.zeros(info.n_frames)
         for s in shapes:
             ms += step_motion(np.asarray(frames[int(s)])[None]) ** 2
-        out.append(motion_repeats(np.sqrt(ms / max(len(shapes), 1))))
+        repeats.append(motion_repeats(np.sqrt(ms / max(len(shapes), 1)))[0])
+        counts.append(int(train.sum()))
+    visits = sum(n * int(m.sum()) for n, m in zip(counts, repeats))
+    pairs = sum(n * (len(m) - 1) for n, m in zip(counts, repeats))
+    factor = visits / pairs if pairs else 1.0
+    out = []
+    for m in repeats:
+        w = np.zeros(len(m))
+        w[1:] = factor / m[1:]
+        out.append((m, w))
     return out

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 
 from data_specs import TrainSection
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .data import TrajectoryPairs
 from .gdk import GaussianSchedule
 from .model import ModelConfig
@@ -105,13 +105,18 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     out = Path(opts.output)
     out.mkdir(parents=True, exist_ok=True)
 
-    uniform = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
+    if opts.kernel == "gdk" and opts.step_sampling != "uniform":
+        # GDK draws its noise level per sample; the checkpoint records what was actually used
+        if is_main:
+            console.print("fit: step_sampling applies to the DDK kernel only; GDK trains with 'uniform'")
+        opts = dataclasses.replace(opts, step_sampling="uniform")
+    dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
                               rank=rank, world_size=world)
-    dataset = uniform
-    if opts.kernel == "ddk" and opts.step_sampling != "uniform":
-        repeats = store_repeats(uniform.paths, uniform.infos, opts.step_sampling)
-        dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
-                                  rank=rank, world_size=world, repeats=repeats)
+    resuming = opts.resume and opts.checkpoint.exists()
+    # the typical step over a uniform stream, whatever the step sampling
+    step_scale = _step_scale(dataset) if opts.kernel == "ddk" and not resuming else 1.0
+    if opts.step_sampling != "uniform":
+        dataset.set_repeats(store_repeats(dataset.paths, dataset.infos, opts.step_sampling))
     torch.manual_seed(opts.seed)  # same initial weights on every rank
     net = build_network(opts).to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
@@ -119,18 +124,27 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     noise_rng = torch.Generator().manual_seed(opts.seed * 1009 + rank + 1)
     schedule = GaussianSchedule(steps=opts.gdk_steps)
     step, epoch, skip = 0, 0, 0
-    if opts.resume and opts.checkpoint.exists():
+    if resuming:
         ckpt = load_checkpoint(opts.checkpoint, expect_model=net.config.to_dict(), expect_kernel=opts.kernel)
+        trained_sampling = ckpt["train"].get("step_sampling", "uniform")
+        if opts.kernel == "ddk" and trained_sampling != opts.step_sampling:
+            raise CheckpointError(f"{opts.checkpoint}: trained with step_sampling '{trained_sampling}', requested "
+                                  f"'{opts.step_sampling}'; resume with --step-sampling {trained_sampling}, or use another --output")
         net.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         torch.set_rng_state(ckpt["rng"])
         noise_rng.set_state(ckpt["noise_rng"][rank] if isinstance(ckpt["noise_rng"], list) else ckpt["noise_rng"])
-        step, epoch, skip = ckpt["step"], ckpt["epoch"], ckpt["batches_in_epoch"]
+        # each rank's own stream position (ranks can hold a different number of batches per epoch)
+        positions = ckpt.get("positions") or [(ckpt["epoch"], ckpt["batches_in_epoch"])] * world
+        if len(positions) != world:
+            raise CheckpointError(f"{opts.checkpoint}: written by {len(positions)} ranks, resumed with {world}; "
+                                  f"resume with the same number of processes")
+        step, (epoch, skip) = ckpt["step"], positions[rank]
         if is_main:
             console.print(f"fit: resuming {opts.checkpoint} at step {step} (epoch {epoch}, batch {skip})")
     else:
-        net.offset_scale.fill_(_step_scale(uniform) if opts.kernel == "ddk" else 1.0)
+        net.offset_scale.fill_(step_scale)
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
@@ -192,13 +206,15 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                 progress.update(task, completed=step, loss=f"{record['loss']:.3e}", rate=f"{rate:.0f}")
                 window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
             if step % opts.checkpoint_every == 0 or step == end:
-                noise_states = _gather_noise_states(noise_rng, world)
+                noise_states = _gather(noise_rng.get_state(), world)
+                positions = _gather((epoch, batches_in_epoch), world)
                 if is_main:
                     save_checkpoint(opts.checkpoint, {
                         **meta, "model_config": net.config.to_dict(), "prior": opts.prior, "kernel": opts.kernel,
                         "train": dataclasses.asdict(opts), "gdk_steps": opts.gdk_steps,
                         "model": net.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                         "step": step, "epoch": epoch, "batches_in_epoch": batches_in_epoch,
+                        "positions": positions if world > 1 else [positions],
                         "rng": torch.get_rng_state(), "noise_rng": noise_states,
                     })
     digest = _weights_digest(net)
@@ -259,13 +275,13 @@ def _weights_digest(net: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def _gather_noise_states(noise_rng: torch.Generator, world: int):
-    state = noise_rng.get_state()
+def _gather(value, world: int):
+    """`value` of every rank, in rank order (all ranks call it); with one process, `value` itself."""
     if world <= 1:
-        return state
-    states = [None] * world
-    torch.distributed.all_gather_object(states, state)
-    return states
+        return value
+    values = [None] * world
+    torch.distributed.all_gather_object(values, value)
+    return values
 
 
 def _store_meta(stores) -> dict:
