@@ -139,7 +139,9 @@ def test_torchrun_two_ranks_agree(store, tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     text = " ".join((out.stdout + out.stderr).split())
     assert "all 2 ranks agree on weights" in text
-    assert (tmp_path / "ddp" / "checkpoint.pt").exists()
+    ckpt = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=False)
+    # each rank's own stream position, for --resume with the same 2 processes
+    assert len(ckpt["positions"]) == 2 and all(len(p) == 2 for p in ckpt["positions"])
 
 
 def test_bad_override_is_a_clear_error(store, tmp_path):
