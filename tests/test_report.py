@@ -69,6 +69,8 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
         assert k["train"]["budget"]["max_steps"] == STEPS
     # one budget: everything but the kernel is the same
     ddk_budget, gdk_budget = data["kernels"]["ddk"]["train"]["budget"], data["kernels"]["gdk"]["train"]["budget"]
+    # (the DDK step sampling does not apply to GDK, nor the DDPM step count to DDK)
+    assert ddk_budget.pop("step_sampling") == "motion"  # as demo.toml
     assert gdk_budget == {**ddk_budget, "gdk_steps": gdk_budget["gdk_steps"]}
 
     md = (out / "report.md").read_text()
@@ -81,7 +83,7 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     assert (rows["DDK"][nfe], rows["GDK"][nfe]) == ("10", "100")
     mmd = cols.index("MMD-CD (x10^3)")
     assert float(rows["DDK"][mmd]) == pytest.approx(data["kernels"]["ddk"]["metrics"]["MMD-CD"] * 1e3, abs=0.006)
-    for word in ("synthetic:primitives", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds"):
+    for word in ("synthetic:primitives", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds", "step sampling motion"):
         assert word in md, word
 
     for png in ("samples_ddk.png", "samples_gdk.png", "reference.png", "loss.png"):

@@ -362,7 +362,7 @@ def render_markdown(report: dict) -> str:
         f"- **budget (both kernels)**: model {b['model_size']}, conditioning {b['conditioning']} "
         f"(latent {b['latent_dim']}, prior {b['prior']}, KL weight {b['kl_weight']:g}), batch {b['batch_size']}, "
         f"{b['max_steps']} steps, lr {b['lr']:g}, weight decay {b['weight_decay']:g}; DDK training noise beta "
-        f"{b['beta']:g}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
+        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
         f"{GaussianSchedule.beta_start:g} .. {GaussianSchedule.beta_end:g}",
         f"- **training**: DDK {ddk['train']['wall_seconds']:.0f} s, GDK {gdk['train']['wall_seconds']:.0f} s wall "
         f"(median {_rate(ddk)} / {_rate(gdk)} samples/s; device {env['device']}, {env['threads']} thread(s))",
