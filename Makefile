@@ -1,5 +1,6 @@
 # Public verbs of the project. Every target bootstraps .venv on a fresh machine.
-#   make test        run the test suite
+#   make test        run the fast test suite (CI)
+#   make test-slow   the slow tier: end-to-end runs (the demo's acceptance, long trainings)
 #   make demo        the main job on the embedded synthetic dataset (no downloads)
 #   make precompute  SPEC=...  normalize -> template -> DDK trajectories
 #   make train       SPEC=...  fit the regressor on the spec's trajectory store
@@ -19,7 +20,7 @@ REPORT_ARGS ?=
 DEMO_OUT := runs/demo
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo precompute normalize template ddk train sample evaluate eval inspect bench clean
+.PHONY: venv test test-slow test-all demo precompute normalize template ddk train sample evaluate eval inspect bench clean
 
 venv: $(STAMP)
 
@@ -30,15 +31,23 @@ $(STAMP): pyproject.toml
 	touch $@
 
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow -s
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # The main job on the embedded dataset: precompute, train, sample, evaluate, pictures.
+# The DDK runs as two shards, one per core, into the same store (each shape is written once).
 demo: $(STAMP)
-	$(BIN)/ddm-pipeline precompute data_specs/specs/demo.toml
+	$(BIN)/ddm-pipeline precompute data_specs/specs/demo.toml --jobs 2
 	$(BIN)/ddm-train fit data_specs/specs/demo.toml --resume
 	$(BIN)/ddm-train sample $(DEMO_OUT)/train/checkpoint.pt --n 16 --output $(DEMO_OUT)/samples
 	$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split test --output $(DEMO_OUT)/metrics.json
-	@echo "demo outputs in $(DEMO_OUT)/: trajectories.zarr, template.png, ddk_strip.png, train/loss.png, samples/samples.png, samples/shapes/, metrics.json"
+	$(BIN)/ddm-train score $(DEMO_OUT)/train/checkpoint.pt $(DEMO_OUT)/trajectories.zarr --samples 48 --output $(DEMO_OUT)/heldout.json
+	@echo "demo outputs in $(DEMO_OUT)/: trajectories.zarr, template.png, ddk_strip.png, train/loss.png, train/checkpoint.pt, samples/samples.png, samples/samples.npy, samples/shapes/, metrics.json, heldout.json"
 
 precompute: $(STAMP)
 	$(BIN)/ddm-pipeline precompute $(SPEC)

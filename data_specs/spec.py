@@ -29,7 +29,10 @@ MODEL_SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")
 PRIORS = ("normal", "flow")
 KERNELS = ("ddk", "gdk")
-STEP_SAMPLINGS = ("uniform", "motion")
+STEP_SAMPLINGS = ("uniform", "motion", "template")
+TARGETS = ("step", "data_end")
+LATENT_PATHWAYS = ("film", "concat")
+LATENT_SCHEDULES = ("joint", "staged")
 
 
 class SpecError(ValueError):
@@ -125,10 +128,16 @@ class DDKSection:
     arap_weight_end: float = 1.0
     point_to_plane: float = 0.5
     reverse_weight: float = 0.1
+    smoothing_passes: int = 0
+    smoothing_passes_end: int = 0
+    smoothing_k: int = 8
     batch_size: int = 16
 
     def check(self, where: str) -> None:
         _at_least(where, "steps", self.steps, 1)
+        _at_least(where, "smoothing_passes", self.smoothing_passes, 0)
+        _at_least(where, "smoothing_passes_end", self.smoothing_passes_end, 0)
+        _at_least(where, "smoothing_k", self.smoothing_k, 1)
         _at_least(where, "interval", self.interval, 1)
         if self.steps % self.interval:
             raise SpecError(f"{where}.interval: must divide steps ({self.steps}), got {self.interval}")
@@ -179,6 +188,13 @@ class TrainSection:
     weight_decay: float = 1e-6
     beta: float = 0.05
     step_sampling: str = "uniform"
+    target: str = "step"
+    latent_pathway: str = "film"
+    latent_schedule: str = "joint"
+    prior_steps: int = 2000
+    ema_decay: float = 0.0
+    grad_clip: float = 0.0
+    warmup_steps: int = 0
     checkpoint_every: int = 1000
     log_every: int = 10
     shuffle_buffer: int = 256
@@ -192,12 +208,21 @@ class TrainSection:
         _choice(where, "conditioning", self.conditioning, CONDITIONINGS)
         _choice(where, "prior", self.prior, PRIORS)
         _choice(where, "step_sampling", self.step_sampling, STEP_SAMPLINGS)
+        _choice(where, "target", self.target, TARGETS)
+        _choice(where, "latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
+        _choice(where, "latent_schedule", self.latent_schedule, LATENT_SCHEDULES)
         for name in ("latent_dim", "batch_size", "max_steps", "checkpoint_every", "log_every", "shuffle_buffer"):
             _at_least(where, name, getattr(self, name), 1)
-        _at_least(where, "workers", self.workers, 0)
+        for name in ("workers", "warmup_steps", "prior_steps"):
+            _at_least(where, name, getattr(self, name), 0)
         _positive(where, "lr", self.lr)
-        for name in ("weight_decay", "beta", "kl_weight"):
+        for name in ("weight_decay", "beta", "kl_weight", "grad_clip", "ema_decay"):
             _at_least(where, name, getattr(self, name), 0.0)
+        if self.latent_schedule == "staged" and (self.prior != "flow" or self.conditioning != "latent"):
+            raise SpecError(f"{where}.latent_schedule: 'staged' fits a flow prior to a latent model's posterior; "
+                            f"set conditioning = \"latent\" and prior = \"flow\" (got {self.conditioning!r}, {self.prior!r})")
+        if not self.ema_decay < 1.0:
+            raise SpecError(f"{where}.ema_decay: must be < 1 (0 turns the average off), got {self.ema_decay}")
 
 
 @dataclass(frozen=True)
@@ -295,7 +320,8 @@ class Spec:
 # Precompute fields introduced after stores of schema 1 existed, whose defaults reproduce the old
 # behaviour; a new such field goes here, so that adding it does not orphan every store.
 FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
-    "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight"),
+    "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
+            "smoothing_passes_end", "smoothing_k"),
 }
 
 SECTIONS: dict[str, type] = {
@@ -395,7 +421,7 @@ def _nonempty(where: str, name: str, value: str) -> None:
 
 
 def _at_least(where: str, name: str, value: float, low: float) -> None:
-    if value < low:
+    if not value >= low:  # also refuses NaN
         raise SpecError(f"{where}.{name}: must be >= {low}, got {value}")
 
 

@@ -99,17 +99,18 @@ def ddk(
 
 
 @app.command()
-def precompute(spec: SpecArg, device: DeviceOpt = "auto", workers: WorkersOpt = 1, force: ForceOpt = False):
+def precompute(spec: SpecArg, device: DeviceOpt = "auto", workers: WorkersOpt = 1, force: ForceOpt = False,
+               jobs: Annotated[int, typer.Option("--jobs", min=1, help="Run the DDK as this many processes (one shard each, one store); 2 on a 2-core machine.")] = 1):
     """All three stages in order (each skips work that is already up to date)."""
     from .inspect_store import describe, print_description, render_shape_strip
-    from .stages.deform import Shard, resolve_device, run_ddk
+    from .stages.deform import resolve_device, run_ddk_jobs
     from .stages.normalize import run_normalize
     from .stages.template import run_template
 
     s = _load(spec)
     _guard(run_normalize, s, force=force, console=console)
     _guard(lambda: run_template(s, force=force, console=console, device=str(resolve_device(device)), workers=workers))
-    _guard(lambda: run_ddk(s, Shard(), device=device, workers=workers, force=force, console=console))
+    _guard(lambda: run_ddk_jobs(s, jobs, device=device, workers=workers, force=force, console=console))
     print_description(describe(s.trajectory_store), console)
     strip = _guard(render_shape_strip, s.trajectory_store, "0", s.output_dir / "ddk_strip.png")
     console.print(f"precompute done: store {s.trajectory_store}, pictures {s.output_dir / 'template.png'}, {strip}")

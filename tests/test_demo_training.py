@@ -1,58 +1,71 @@
-"""Acceptance of the trainer on the demo store: the shipped demo spec's [train], as `make demo` runs it.
+"""Acceptance of the generator on the demo: the shipped demo spec's [train], as `make demo` runs it.
 
-The tiny latent model trained for the spec's few hundred steps must (1) predict the reverse
-step better than the identity step by a margin, on training and on held-out shapes, and (2)
-generate shapes from the template that lie closer (chamfer) to the training shapes than the
-template does, both unconditionally (z from the prior) and when reconstructing a training shape.
+Judged as a user judges a generator: on the val and test shapes, which it never trained on, with
+figures a do-nothing model fails (trainer.heldout):
+
+* coverage: held-out shapes lie closer to their nearest sample than to the template (<= 0.6x);
+* fidelity: samples lie about as close to held-out shapes as replayed training shapes do (<= 1.3x);
+* diversity: the samples differ from each other at least half as much as the data does;
+* the samples' spread of min/max axis-extent ratio (rods and slabs vs spheres and cubes) covers
+  the held-out interquartile range.
+
+Slow tier (`make test-slow`): it precomputes and trains the demo, as `make demo` does.
 """
 
 import numpy as np
 import pytest
 import torch
 import zarr
-from conftest import chamfer
 
 from data_specs import SPLITS
-from trainer.evaluate import distances_to_shapes
-from trainer.sample import load_network
+from trainer.heldout import heldout_figures
+from trainer.sample import load_network, sample
+from trainer.schedules import rule_from_checkpoint
 from trainer.train import FitOptions, evaluate_pairs, fit
 
+pytestmark = pytest.mark.slow
 
-pytestmark = pytest.mark.slow  # trains the demo spec: about 4 minutes
+N_SAMPLES = 48  # stable figures: about 4 samples per held-out shape
+N_REPLAYED = 32
 
 
 @pytest.fixture(scope="module")
 def demo_fit(demo, tmp_path_factory):
     opts = FitOptions.from_section(demo.train, demo.train_stores, tmp_path_factory.mktemp("demo_fit"), device="cpu")
-    assert opts.max_steps <= 1000, "the demo budget is a few hundred steps"
     return fit(opts)
 
 
-def test_demo_training_beats_the_identity_step(demo, demo_fit):
-    net, _ = load_network(demo_fit.checkpoint, torch.device("cpu"))
-    train = evaluate_pairs(net, demo.train_stores, split="train")
-    val = evaluate_pairs(net, demo.train_stores, split="val")
-    print(f"\ndemo step error / identity: train {train['model'] / train['identity']:.3f}, "
-          f"val {val['model'] / val['identity']:.3f}")
-    assert train["model"] < 0.8 * train["identity"], train
-    assert val["model"] < 0.85 * val["identity"], val
-
-
-def test_demo_samples_land_closer_to_the_training_shapes_than_the_template(demo, demo_fit):
-    d = distances_to_shapes(demo_fit.checkpoint, demo.trajectory_store, split="train", n=16, n_reconstruct=8)
-    print(f"\ndemo chamfer: {d}")
-    assert d["samples_to_nearest"] < d["template_to_nearest"], d
-    # conditional: reconstructing training shapes through the encoder lands near each one
-    assert d["reconstructions_to_own"] < 0.85 * d["template_to_own"], d
-
-
-def test_distances_to_shapes_by_hand(demo, demo_fit):
-    """The helper's template figures, recomputed here from the store with an independent chamfer."""
+@pytest.fixture(scope="module")
+def figures(demo, demo_fit):
     g = zarr.open_group(str(demo.trajectory_store), mode="r")
-    train = np.flatnonzero(np.asarray(g["split"][:]) == SPLITS["train"])
-    targets = np.asarray(g["target_points"][:])[train]
-    template = np.asarray(g["template_vertices"][:])
-    d = distances_to_shapes(demo_fit.checkpoint, demo.trajectory_store, split="train", n=1, n_reconstruct=2)
-    assert d["shapes"] == len(train)
-    assert d["template_to_nearest"] == pytest.approx(min(chamfer(template, t) for t in targets), rel=1e-5)
-    assert d["template_to_own"] == pytest.approx(np.mean([chamfer(template, t) for t in targets[:2]]), rel=1e-5)
+    split = np.asarray(g["split"][:])
+    targets = np.asarray(g["target_points"][:])
+    heldout = targets[split != SPLITS["train"]]
+    replayed = targets[np.flatnonzero(split == SPLITS["train"])[:N_REPLAYED]]
+    samples = sample(demo_fit.checkpoint, n=N_SAMPLES, seed=1).samples
+    f = heldout_figures(samples, heldout, replayed, np.asarray(g["template_vertices"][:]))
+    print(f"\ndemo, held-out figures: {f.summary()}")
+    return f
+
+
+def test_demo_samples_cover_the_heldout_shapes(figures):
+    assert figures.coverage <= 0.6, figures
+
+
+def test_demo_samples_are_as_close_to_unseen_shapes_as_real_shapes_are(figures):
+    assert figures.fidelity <= 1.3, figures
+
+
+def test_demo_samples_differ_from_each_other(figures):
+    assert figures.diversity >= 0.5, figures
+
+
+def test_demo_samples_span_rods_slabs_and_round_shapes(figures):
+    assert figures.extent_spread_covers_iqr, figures
+
+
+def test_demo_reverse_step_beats_the_identity_step_on_heldout_pairs(demo, demo_fit):
+    net, ckpt = load_network(demo_fit.checkpoint, torch.device("cpu"))
+    val = evaluate_pairs(net, demo.train_stores, rule_from_checkpoint(ckpt), split="val")
+    print(f"\ndemo step error / identity on val pairs: {val['model'] / val['identity']:.3f}")
+    assert val["model"] < 0.5 * val["identity"], val

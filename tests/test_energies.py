@@ -167,3 +167,40 @@ def test_knn_self_excludes_self_even_with_duplicates():
     own = torch.arange(4).view(1, 4, 1)
     assert not (idx == own).any()
     assert idx[0, 0, 0] == 1 and idx[0, 1, 0] == 0
+
+
+def test_smooth_over_graph_hand_value_and_constants():
+    """One pass on a 3-vertex path graph (neighbours 0:[1], 1:[0, 2] as [0, 2], 2:[1]), by hand."""
+    from pipeline.geometry.energies import smooth_over_graph
+
+    nb = torch.tensor([[1, 1], [0, 2], [1, 1]])
+    f = torch.tensor([[[1.0], [0.0], [4.0]]])  # (B=1, V=3, C=1)
+    out = smooth_over_graph(f, nb, 1)
+    assert torch.allclose(out, torch.tensor([[[0.5], [1.25], [2.0]]]))
+    const = torch.full((2, 3, 3), 0.7)
+    assert torch.allclose(smooth_over_graph(const, nb, 5), const)
+    assert torch.equal(smooth_over_graph(f, nb, 0), f)
+
+
+def test_gradient_smoothing_makes_the_ddk_motion_coherent():
+    """The smoothed kernel's first interval has much less high-frequency motion than the paper's,
+    and its schedule of passes falls linearly to the end value."""
+    import sys
+
+    from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    from bench.roughness import rough_share
+
+    g = torch.Generator().manual_seed(0)
+    template = torch.randn(256, 3, generator=g) * 0.3
+    targets = torch.randn(2, 256, 3, generator=g) * torch.tensor([0.5, 0.1, 0.1])
+    shares = {}
+    for passes in (0, 10):
+        cfg = DDKConfig(steps=40, interval=10, tau=16.0, lambda_p=0.01, noise_std_start=0.0,
+                        smoothing_passes=passes, smoothing_passes_end=0)
+        frames = DeformationKernel(cfg, template).run(targets, None, [0, 1]).frames.numpy()
+        shares[passes] = float(np.mean([rough_share(f)[0][0] for f in frames]))
+    assert shares[10] < 0.3 * shares[0], shares
+    cfg = DDKConfig(steps=11, smoothing_passes=10, smoothing_passes_end=0)
+    assert [cfg.smoothing(j) for j in (0, 5, 10)] == [10, 5, 0]

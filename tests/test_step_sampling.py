@@ -124,3 +124,16 @@ def test_step_sampling_is_validated(tmp_path):
     spec.write_text('[experiment]\nname = "x"\ntask = "pointcloud"\n[train]\nstep_sampling = "often"\n')
     with pytest.raises(SpecError, match=r"\[train\]\.step_sampling: .often. is not one of"):
         load_spec(spec)
+
+
+def test_template_repeats_give_the_template_pair_half_of_every_epoch(tmp_path):
+    from trainer.step_sampling import template_repeats
+
+    m, w = template_repeats(6)  # pairs k = 1..5: the template pair (k = 5) 4 times, the others once
+    assert m.tolist() == [0, 1, 1, 1, 1, 4] and w.tolist() == [0, 1, 1, 1, 1, 1]
+    assert template_repeats(2)[0].tolist() == [0, 1]
+    path = tmp_path / "m.zarr"
+    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
+    ds = TrajectoryPairs([str(path)], split=None, repeats=store_repeats([str(path)], [validate_store(path)], "template"))
+    ks = Counter(int(item["k"]) for item in ds)
+    assert ks == {1: 3, 2: 3, 3: 3, 4: 3, 5: 12}

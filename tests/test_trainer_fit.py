@@ -14,6 +14,7 @@ from data_specs import mock_trajectory_store
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.cli import app
 from trainer.sample import load_network, sample
+from trainer.schedules import PaperStep, rule_from_checkpoint
 from trainer.train import FitOptions, evaluate_pairs, fit
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,8 +44,8 @@ def trained(store, tmp_path_factory):
 
 def test_fit_beats_identity_and_writes_outputs(trained, store):
     result, out = trained
-    net, _ = load_network(result.checkpoint, torch.device("cpu"))
-    scores = evaluate_pairs(net, [store], split="train")
+    net, ckpt = load_network(result.checkpoint, torch.device("cpu"))
+    scores = evaluate_pairs(net, [store], rule_from_checkpoint(ckpt), split="train")
     assert scores["model"] < 0.85 * scores["identity"], scores
     assert (out / "loss.png").stat().st_size > 0
     lines = (out / "metrics.jsonl").read_text().splitlines()
@@ -188,14 +189,14 @@ def test_loss_weights_each_pair():
     torch.manual_seed(0)
     opts = FitOptions(stores=("unused",), output="unused", beta=0.0, device="cpu")
     net = build_network(opts)
-    net.offset_scale.fill_(0.5)
+    rule = PaperStep(torch.zeros(16, 3), [0, 1, 2], 2, beta=0.0, scale=0.5)
     x_t = torch.randn(2, 16, 3)
     x_prev = x_t + torch.randn(2, 16, 3) * 0.1
     batch = {"x_t": x_t, "x_prev": x_prev, "x_data": x_t, "t": torch.tensor([0.5, 1.0]), "weight": torch.tensor([2.0, 0.0])}
     gen = torch.Generator().manual_seed(0)
-    loss, recon, kl, identity = _loss(net, net, batch, opts, gen, None)
+    loss, recon, kl, identity = _loss(net, rule, batch, opts, gen)
     with torch.no_grad():
-        pred = x_t + net(x_t, batch["t"])[0]
+        pred = x_t + 0.5 * net(x_t, batch["t"])[0]
     first = ((pred[0] - x_prev[0]) ** 2).sum(-1).mean() / 0.25
     assert float(recon) == pytest.approx(float(first) * 2 / 2, rel=1e-5)  # (2 * L0 + 0 * L1) / 2
     assert float(identity) == pytest.approx(float(((x_t[0] - x_prev[0]) ** 2).sum(-1).mean() / 0.25), rel=1e-5)

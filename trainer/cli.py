@@ -53,7 +53,14 @@ def fit(
     prior: Annotated[Optional[str], typer.Option("--prior", help="Latent prior: normal or flow.")] = None,
     latent_dim: Annotated[Optional[int], typer.Option("--latent-dim", min=1, help="Size of the shape latent z (latent mode).")] = None,
     kl_weight: Annotated[Optional[float], typer.Option("--kl-weight", min=0.0, help="Weight of KL(q(z|x) || prior) in the loss (latent mode).")] = None,
-    step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch) or motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged).")] = None,
+    step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch), motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged) or template (the pair out of the template as often as all others together, weights 1; for --target data_end).")] = None,
+    target: Annotated[Optional[str], typer.Option("--target", help="DDK only: what phi regresses. step (the paper: x_{t-1}) or data_end (the trajectory's frame 0; a sampling step covers the DDK's share of the remaining way).")] = None,
+    latent_pathway: Annotated[Optional[str], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding) or concat (also concatenated to every point's input and head).")] = None,
+    latent_schedule: Annotated[Optional[str], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).")] = None,
+    prior_steps: Annotated[Optional[int], typer.Option("--prior-steps", min=0, help="Staged schedule: optimizer steps of the prior fit.")] = None,
+    ema_decay: Annotated[Optional[float], typer.Option("--ema-decay", min=0.0, max=0.999999, help="Decay of the weights' moving average used for sampling (0 = off).")] = None,
+    grad_clip: Annotated[Optional[float], typer.Option("--grad-clip", min=0.0, help="Clip the gradient norm to this (0 = off).")] = None,
+    warmup_steps: Annotated[Optional[int], typer.Option("--warmup-steps", min=0, help="Linear learning-rate warm-up steps before the cosine decay (0 = none).")] = None,
     max_steps: Annotated[Optional[int], typer.Option("--max-steps", min=1, help="Optimizer steps (paper: 100k).")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Pairs per step (paper: 32).")] = None,
     lr: Annotated[Optional[float], typer.Option("--lr", help="AdamW learning rate (paper: 2e-4).")] = None,
@@ -78,7 +85,9 @@ def fit(
     stores = store or s.train_stores
     opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, kernel=kernel, model_size=model_size,
                   conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
-                  step_sampling=step_sampling, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+                  step_sampling=step_sampling, target=target, latent_pathway=latent_pathway,
+                  latent_schedule=latent_schedule, prior_steps=prior_steps, ema_decay=ema_decay, grad_clip=grad_clip,
+                  warmup_steps=warmup_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
                   beta=beta, checkpoint_every=checkpoint_every, log_every=log_every, shuffle_buffer=shuffle_buffer, workers=workers, seed=seed, device=device, resume=resume,
                   stop_at=stop_at, threads=threads)
     _guard(run_fit, opts, console)
@@ -96,6 +105,7 @@ def sample(
     beta: Annotated[float, typer.Option("--beta", help="Sampling noise variance (-1 = the training beta).")] = -1.0,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
+    weights: Annotated[str, typer.Option("--weights", help="ema (the moving average of the weights, when the checkpoint holds one) or last (the last optimizer step's).")] = "ema",
     animate: Annotated[bool, typer.Option("--animate", help="Also write animation/sample_XXXX/: frame_XXXX.obj per step (meshes) and animation.gif coloured by per-step displacement, plus animation.mp4 when imageio-ffmpeg is installed (implies --trajectory).")] = False,
     animate_n: Annotated[int, typer.Option("--animate-n", min=1, help="With --animate: animate the first N samples.")] = 4,
     animate_frames: Annotated[int, typer.Option("--animate-frames", min=0, help="With --animate: at most this many GIF frames, evenly spaced (0 = every step; the OBJ sequence always has every step).")] = 0,
@@ -117,8 +127,10 @@ def sample(
     cond = np.load(condition) if condition else None
     if cond is not None:
         n = len(cond)
+    if weights not in ("ema", "last"):
+        _fail(f"--weights must be ema or last, got {weights!r}")
     result = _guard(run_sample, checkpoint, n=n, steps=steps, seed=seed, trajectory=trajectory, device=dev,
-                    condition=cond, beta=beta)
+                    condition=cond, beta=beta, weights=weights)
     out = output or checkpoint.parent / "samples"
     files = write_samples(result, out)
     console.print(f"sample: {n} shapes x {result.samples.shape[1]} vertices in {result.seconds:.2f} s "
@@ -219,33 +231,48 @@ def report(
 def score(
     checkpoint: Annotated[Path, typer.Argument(help="checkpoint.pt written by `ddm-train fit`.", show_default=False)],
     store: Annotated[list[Path], typer.Argument(help="Trajectory store(s) to score on.", show_default=False)],
-    split: Annotated[str, typer.Option("--split", help="train, val, test or all.")] = "train",
+    split: Annotated[str, typer.Option("--split", help="Pairs of this split for the step error: train, val, test or all.")] = "val",
     limit: Annotated[int, typer.Option("--limit", min=1, help="At most this many pairs.")] = 512,
-    samples: Annotated[int, typer.Option("--samples", min=0, help="Also draw this many shapes from the template and report their chamfer to the nearest shape of the split (of the first store) against the template's (and, in latent mode, 8 reconstructions against the template). 0 = skip.")] = 0,
+    samples: Annotated[int, typer.Option("--samples", min=0, help="Also draw this many shapes and judge them on the val + test shapes of the first store: coverage, fidelity, diversity, extent-ratio spread (see trainer/heldout.py). 0 = skip.")] = 0,
+    replayed: Annotated[int, typer.Option("--replayed", min=1, help="With --samples: training shapes replayed as samples, the fidelity yardstick.")] = 32,
+    seed: Annotated[int, typer.Option("--seed", help="With --samples: seed of the samples.")] = 1,
+    output: Annotated[Optional[Path], typer.Option("--output", help="With --samples: also write the figures to this JSON file.")] = None,
 ):
-    """Mean squared error of one reverse step, model vs the identity step (x_{t-1} = x_t), noise-free.
+    """How good is a checkpoint?  The error of one reverse step against the identity step
+    (x_{t-1} = x_t, noise-free), and with --samples the held-out figures of generated shapes.
 
-    With --samples N, also where sampling lands: chamfer to the split's shapes, against the template's.
+    The figures: coverage (held-out shapes' chamfer to their nearest sample over their chamfer to
+    the template; the template scores 1), fidelity (samples' chamfer to their nearest held-out
+    shape over the same for replayed training shapes; real shapes score about 1), diversity (mean
+    pairwise chamfer of the samples over that of the held-out shapes; copies score 0), and whether
+    the samples' min/max axis-extent ratios span the held-out interquartile range.
     """
     import torch
 
     from .sample import load_network
+    from .schedules import rule_from_checkpoint
     from .train import evaluate_pairs
 
     torch.set_num_threads(1)
-    net, _ = _guard(load_network, checkpoint, torch.device("cpu"))
-    r = _guard(evaluate_pairs, net, store, split=None if split == "all" else split, limit=limit)
-    console.print(f"score on {r['pairs']} {split} pairs: model {r['model']:.4g}, identity {r['identity']:.4g}, "
-                  f"ratio {r['model'] / r['identity']:.3f}")
+    net, ckpt = _guard(load_network, checkpoint, torch.device("cpu"))
+    rule = _guard(rule_from_checkpoint, ckpt)
+    if rule.kind.startswith("ddk"):
+        r = _guard(evaluate_pairs, net, store, rule, split=None if split == "all" else split, limit=limit)
+        console.print(f"score on {r['pairs']} {split} pairs: model {r['model']:.4g}, identity {r['identity']:.4g}, "
+                      f"ratio {r['model'] / r['identity']:.3f}")
     if samples:
-        from .evaluate import distances_to_shapes
+        from .evaluate import generation_figures
+        from .heldout import HeldOutFigures
 
-        d = _guard(distances_to_shapes, checkpoint, store[0], split=split, n=samples)
-        console.print(f"chamfer to the nearest of {d['shapes']} {split} shapes: {samples} samples {d['samples_to_nearest']:.5g}, "
-                      f"template {d['template_to_nearest']:.5g} (ratio {d['samples_to_nearest'] / d['template_to_nearest']:.3f})")
-        if "reconstructions_to_own" in d:
-            console.print(f"reconstructions to their own shape: {d['reconstructions_to_own']:.5g}, template "
-                          f"{d['template_to_own']:.5g} (ratio {d['reconstructions_to_own'] / d['template_to_own']:.3f})")
+        d = _guard(generation_figures, checkpoint, store[0], n=samples, n_replayed=replayed, seed=seed)
+        fields = {k: v for k, v in d.items() if k in HeldOutFigures.__dataclass_fields__}
+        console.print("held-out: " + HeldOutFigures(**fields).summary(), soft_wrap=True)
+        if "reconstruction" in d:
+            console.print(f"held-out reconstructions through the encoder: {d['reconstruction']:.3f}x the template's chamfer")
+        if output:
+            output.parent.mkdir(parents=True, exist_ok=True)
+            output.write_text(json.dumps(d, indent=2))
+            console.print(f"score: figures -> {output}")
 
 
 def main() -> None:  # pragma: no cover

@@ -67,6 +67,7 @@ class TrajectoryPairs(IterableDataset):
     ``x_t`` (V, 3) frame k, ``x_prev`` (V, 3) frame k-1, ``t`` () float t_k / T in (0, 1],
     ``t_prev`` () float t_{k-1} / T, ``k`` () int64, ``shape`` () int64 (index in its store),
     ``store`` () int64, ``x_data`` (M, 3) the target points of the shape (for the latent encoder),
+    ``x_end`` (V, 3) frame 0, the data end of the trajectory (the ``data_end`` target),
     ``weight`` () float32 the pair's loss weight (1 unless `repeats` say otherwise).
 
     Args:
@@ -122,6 +123,23 @@ class TrajectoryPairs(IterableDataset):
     def pairs_per_epoch(self) -> int:
         return sum(self._visits(u.store, k)[0] for u in self.units for k in range(u.k_start, u.k_stop))
 
+    def training_trajectories(self, max_shapes: int) -> Iterator[np.ndarray]:
+        """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split, one read
+        at a time, in store order (the same on every rank and every resume)."""
+        seen = 0
+        for unit in self.units:
+            if seen >= max_shapes:
+                return
+            if unit.k_start == 1:  # one unit per shape starts at the first pair
+                seen += 1
+                yield np.asarray(zarr.open_group(self.paths[unit.store], mode="r")["frames"][unit.shape])
+
+    def shape_targets(self) -> Iterator[np.ndarray]:
+        """The target points (M, 3) of every shape of this split, one read at a time, in store order."""
+        for unit in self.units:
+            if unit.k_start == 1:
+                yield np.asarray(zarr.open_group(self.paths[unit.store], mode="r")["target_points"][unit.shape])
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
@@ -159,6 +177,8 @@ class TrajectoryPairs(IterableDataset):
         g = groups[unit.store]
         info = self.infos[unit.store]
         frames = np.asarray(g["frames"][unit.shape, unit.k_start - 1 : unit.k_stop])  # (n+1, V, 3)
+        # frame 0 is in this unit's read unless the trajectory spans several chunks
+        x_end = torch.from_numpy(frames[0] if unit.k_start == 1 else np.asarray(g["frames"][unit.shape, 0]))
         x_data = torch.from_numpy(np.asarray(g["target_points"][unit.shape]))
         T = float(info.steps)
         for k in range(unit.k_start, unit.k_stop):
@@ -169,7 +189,7 @@ class TrajectoryPairs(IterableDataset):
                 "t": torch.tensor(info.frame_times[k] / T, dtype=torch.float32),
                 "t_prev": torch.tensor(info.frame_times[k - 1] / T, dtype=torch.float32),
                 "k": torch.tensor(k), "shape": torch.tensor(unit.shape), "store": torch.tensor(unit.store),
-                "x_data": x_data, "weight": torch.tensor(weight, dtype=torch.float32),
+                "x_data": x_data, "x_end": x_end, "weight": torch.tensor(weight, dtype=torch.float32),
             }
             for _ in range(visits):
                 yield item

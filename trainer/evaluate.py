@@ -80,32 +80,40 @@ def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: s
 
 
 
-def distances_to_shapes(checkpoint: str | Path, store: str | Path, split: str = "train", n: int = 16,
-                        n_reconstruct: int = 8, seed: int = 0) -> dict[str, float]:
-    """Where sampling from the template lands, against the template itself (chamfer, squared units).
+def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n_replayed: int = 32, seed: int = 1,
+                       n_reconstruct: int = 8, device: str = "cpu") -> dict:
+    """The held-out figures of :mod:`trainer.heldout` for `n` samples of a checkpoint.
 
-    Draws `n` samples (z from the prior in latent mode) and reports the mean chamfer of each to
-    its nearest shape of `split` ("samples_to_nearest"), next to the template's own nearest
-    ("template_to_nearest").  In latent mode, also reconstructs the first `n_reconstruct` shapes
-    of the split through the encoder ("reconstructions_to_own" vs "template_to_own").
+    Held-out shapes: the val and test splits of `store`; yardsticks: the checkpoint's template and
+    the first `n_replayed` training shapes.  In latent mode also the mean chamfer of
+    `n_reconstruct` held-out shapes reconstructed through the encoder, over their chamfer to the
+    template ("reconstruction"; 1 = no better than the template).
     """
     from .checkpoint import load_checkpoint
+    from .heldout import heldout_figures
     from .metrics import chamfer_distance
     from .sample import sample
 
     ckpt = load_checkpoint(checkpoint)
     template = ckpt["template_vertices"].numpy()
-    shapes = load_clouds(store, split)
-
-    def nearest(x: np.ndarray) -> float:
-        return min(chamfer_distance(x, s) for s in shapes)
-
-    generated = sample(checkpoint, n=n, seed=seed).samples
-    out = {"shapes": len(shapes), "samples": n, "samples_to_nearest": float(np.mean([nearest(x) for x in generated])),
-           "template_to_nearest": nearest(template)}
+    val, test = (load_clouds(store, s) if _has_split(store, s) else None for s in ("val", "test"))
+    parts = [c for c in (val, test) if c is not None]
+    if not parts:
+        raise ValueError(f"{store}: no val or test shapes to judge the samples on; give [source] a held-out split")
+    heldout = np.concatenate(parts)
+    replayed = load_clouds(store, "train")[:n_replayed]
+    generated = sample(checkpoint, n=n, seed=seed, device=device).samples
+    if not np.isfinite(generated).all():
+        raise ValueError(f"{checkpoint}: the samples hold non-finite coordinates; the model is broken (retrain it)")
+    out = heldout_figures(generated, heldout, replayed, template).to_dict()
     if ckpt["model_config"]["conditioning"] == "latent" and n_reconstruct > 0:
-        own = shapes[:n_reconstruct]
-        recon = sample(checkpoint, n=len(own), seed=seed, condition=own).samples
-        out["reconstructions_to_own"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)]))
-        out["template_to_own"] = float(np.mean([chamfer_distance(template, s) for s in own]))
+        own = heldout[:n_reconstruct]
+        recon = sample(checkpoint, n=len(own), seed=seed, condition=own, device=device).samples
+        out["reconstruction"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)])
+                                      / np.mean([chamfer_distance(template, s) for s in own]))
     return out
+
+
+def _has_split(store: str | Path, split: str) -> bool:
+    info = validate_store(store, check_values=False)
+    return bool((info.complete & (info.split == SPLITS[split])).any())

@@ -42,6 +42,9 @@ __all__ = [
 
 SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")
+# How z reaches the per-point features: "film" only through the FiLM modulations (with the
+# time embedding); "concat" also concatenated to every point's input and to the head's input.
+LATENT_PATHWAYS = ("film", "concat")
 
 # Exact distances: the matmul shortcut of cdist has ~1e-3 float32 error, enough to move points
 # across a ball-query radius and to make a centroid's distance to itself non-zero.
@@ -326,10 +329,12 @@ class ModelConfig:
     transformer_level: int = 0
     n_heads: int = 2
     transformer_mlp_ratio: int = 2
+    latent_pathway: str = "film"
 
     def __post_init__(self) -> None:
         _check_choice("size", self.size, SIZES)
         _check_choice("conditioning", self.conditioning, CONDITIONINGS)
+        _check_choice("latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
         levels = len(self.sa_npoint)
         if levels < 2:
             raise ValueError("need at least 2 set-abstraction levels (the transformer sits between two)")
@@ -349,15 +354,22 @@ class ModelConfig:
             raise ValueError(f"latent_dim must be positive, got {self.latent_dim}")
 
     @classmethod
-    def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64) -> "ModelConfig":
+    def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64,
+                  latent_pathway: str = "film") -> "ModelConfig":
         """Preset widths for size in SIZES ("tiny" | "small" | "paper")."""
         _check_choice("size", size, SIZES)
-        return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, **_PRESETS[size])
+        return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, latent_pathway=latent_pathway,
+                   **_PRESETS[size])
 
     @property
     def cond_dim(self) -> int:
         """Width of the conditioning vector fed to every FiLM: E (+ D with latent conditioning)."""
         return self.time_dim + (self.latent_dim if self.conditioning == "latent" else 0)
+
+    @property
+    def point_latent_dim(self) -> int:
+        """Width of z concatenated to every point's input and head features (0 unless pathway 'concat')."""
+        return self.latent_dim if self.conditioning == "latent" and self.latent_pathway == "concat" else 0
 
     def to_dict(self) -> dict:
         """JSON-friendly dict (tuples become lists)."""
@@ -400,10 +412,10 @@ class PointTransformerRegressor(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
-        c0, cond = config.in_channels, config.cond_dim
+        c0, cond, zp = config.in_channels, config.cond_dim, config.point_latent_dim
         self.time_embed = SinusoidalTimeEmbedding(config.time_dim)
         self.cond_act = nn.SiLU()
-        self.input_mlp = nn.Sequential(nn.Linear(3, c0), nn.SiLU(), nn.Linear(c0, c0))
+        self.input_mlp = nn.Sequential(nn.Linear(3 + zp, c0), nn.SiLU(), nn.Linear(c0, c0))
         self.input_norm = nn.LayerNorm(c0)
         self.input_film = FiLM(cond, c0)
 
@@ -428,7 +440,7 @@ class PointTransformerRegressor(nn.Module):
 
         h = config.head_hidden
         self.head = nn.Sequential(
-            nn.Linear(coarse, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, 3)
+            nn.Linear(coarse + zp, h), nn.SiLU(), nn.Linear(h, h), nn.SiLU(), nn.Linear(h, 3)
         )
         # Zero last layer: the untrained model predicts no offset, i.e. the identity step.
         nn.init.zeros_(self.head[-1].weight)
@@ -464,7 +476,11 @@ class PointTransformerRegressor(nn.Module):
         xyz = x.to(dtype)
         cond = self._condition(t.to(dtype), None if z is None else z.to(dtype))
 
-        feats = self.input_film(self.input_norm(self.input_mlp(xyz)), cond)
+        zp = None
+        if self.config.point_latent_dim:
+            zp = z.to(dtype).unsqueeze(1).expand(-1, xyz.shape[1], -1)  # (B, N, D)
+        stem_in = xyz if zp is None else torch.cat([xyz, zp], -1)
+        feats = self.input_film(self.input_norm(self.input_mlp(stem_in)), cond)
         xyzs, level_feats = [xyz], [feats]
         for level, sa in enumerate(self.sa):
             centroids, feats = sa(xyzs[-1], level_feats[-1], cond)
@@ -477,6 +493,8 @@ class PointTransformerRegressor(nn.Module):
         for j, fp in enumerate(self.fp):
             dense = len(self.sa) - 1 - j
             h = fp(xyzs[dense], xyzs[dense + 1], level_feats[dense], h, cond)
+        if zp is not None:
+            h = torch.cat([h, zp], -1)
         return self.head(h).to(x.dtype)
 
 

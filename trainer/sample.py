@@ -1,7 +1,7 @@
-"""`ddm-train sample`: paper Algorithm 3, x_{t-1} = phi(x_t + eps, t), from the stored template.
+"""`ddm-train sample`: paper Algorithm 3 from the stored template, stepped by the checkpoint's rule.
 
-The checkpoint carries the template, its faces and the trained frame times, so sampling needs
-no store.  A GDK checkpoint samples by DDPM ancestral steps from Gaussian noise instead.
+The checkpoint carries the template, its faces, the trained frame times and the step rule
+(:mod:`trainer.schedules`), so sampling needs no store and holds no kernel branch.
 """
 
 from __future__ import annotations
@@ -14,43 +14,45 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint
-from .gdk import GaussianSchedule
 from .model import ModelConfig
 from .network import DDMNetwork
+from .schedules import StepRule, rule_from_checkpoint, step_indices
+
+__all__ = ["SampleResult", "load_network", "reverse", "sample", "step_indices", "write_animations", "write_samples"]
 
 
 @dataclass
 class SampleResult:
     samples: np.ndarray  # (n, V, 3)
-    trajectory: np.ndarray | None  # (n, S + 1, V, 3): the template first, the sample last
-    times: list[int]  # diffusion times visited, template time first
+    trajectory: np.ndarray | None  # (n, S + 1, V, 3): the start state first, the sample last
+    times: list[int]  # diffusion times visited, start time first
     seconds: float
     faces: np.ndarray  # (F, 3), empty for point clouds
     task: str = ""  # the store's task: "pointcloud", "mesh" or "face"
 
 
-def load_network(checkpoint: str | Path, device: torch.device) -> tuple[DDMNetwork, dict]:
+def load_network(checkpoint: str | Path, device: torch.device, weights: str = "ema") -> tuple[DDMNetwork, dict]:
+    """The trained network (eval mode) and the checkpoint dict.
+
+    weights: "ema" samples with the exponential moving average of the weights when the
+    checkpoint holds one (the default, as diffusion models sample), "last" with the last weights.
+    """
     ckpt = load_checkpoint(checkpoint)
     net = DDMNetwork(ModelConfig.from_dict(ckpt["model_config"]), ckpt.get("prior", "normal"))
-    net.load_state_dict(ckpt["model"])
+    state = ckpt["ema"] if weights == "ema" and ckpt.get("ema") is not None else ckpt["model"]
+    # checkpoints written before step rules kept the paper rule's scale as a network buffer
+    state = {k: v for k, v in state.items() if k != "offset_scale"}
+    net.load_state_dict(state)
     return net.to(device).eval(), ckpt
 
 
-def step_indices(n_frames: int, steps: int) -> list[int]:
-    """Frame indices visited from the template (K-1) to the data end (0); `steps` = 0 means all."""
-    if steps <= 0 or steps >= n_frames - 1:
-        return list(range(n_frames - 1, -1, -1))
-    return sorted({int(round(v)) for v in np.linspace(n_frames - 1, 0, steps + 1)}, reverse=True)
-
-
-def reverse_ddk(net: DDMNetwork, x: torch.Tensor, times: list[float], beta: float, z: torch.Tensor | None,
-                generator: torch.Generator) -> list[torch.Tensor]:
-    """Paper Alg. 3 from x (B, V, 3): x <- phi(x + eps, t) for each normalised time t in `times`
-    (template end first), eps ~ N(0, beta I).  Returns every state, x first ((len(times) + 1) x (B, V, 3))."""
+def reverse(net: DDMNetwork, rule: StepRule, x: torch.Tensor, z: torch.Tensor | None, generator: torch.Generator,
+            steps: int = 0) -> list[torch.Tensor]:
+    """Run the rule's reverse steps from x (B, N, 3).  Returns every state, x first."""
+    phi = net.phi(z)
     path = [x]
-    for t in times:
-        x_in = x + torch.randn(x.shape, generator=generator).to(x.device) * beta**0.5
-        x = net.step(x_in, torch.full((x.shape[0],), t, device=x.device), z)
+    for step in rule.plan(steps):
+        x = rule.reverse_step(x, step, phi, generator)
         path.append(x)
     return path
 
@@ -58,25 +60,21 @@ def reverse_ddk(net: DDMNetwork, x: torch.Tensor, times: list[float], beta: floa
 @torch.no_grad()
 def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, trajectory: bool = False,
            device: str | torch.device = "cpu", condition: np.ndarray | None = None, beta: float | None = None,
-           batch_size: int = 32) -> SampleResult:
-    """Generate n shapes. `condition` (n, M, 3): reconstruct these shapes through the encoder (latent mode)."""
+           batch_size: int = 32, weights: str = "ema") -> SampleResult:
+    """Generate n shapes. `condition` (n, M, 3): reconstruct these shapes through the encoder (latent mode).
+
+    beta: the sampling noise variance of a DDK rule (None or < 0: the training beta).
+    """
     device = torch.device(device)
-    net, ckpt = load_network(checkpoint, device)
+    net, ckpt = load_network(checkpoint, device, weights)
+    rule = rule_from_checkpoint(ckpt)
+    if beta is not None and beta >= 0 and hasattr(rule, "beta"):
+        rule.beta = float(beta)
     gen = torch.Generator().manual_seed(seed)
-    beta = ckpt["train"]["beta"] if beta is None or beta < 0 else beta
     # GDK samples are point clouds of the target size: the template's faces do not index them
-    faces = np.empty((0, 3), np.int64) if ckpt["kernel"] == "gdk" else ckpt["template_faces"].numpy()
-    template = ckpt["template_vertices"].to(device)
-    times_all = ckpt["frame_times"]
-    T = float(ckpt["steps"])
+    faces = np.empty((0, 3), np.int64) if rule.kind == "gdk" else ckpt["template_faces"].numpy()
     out, trajs = [], []
     t0 = time.perf_counter()
-    if ckpt["kernel"] == "gdk":
-        schedule = GaussianSchedule(steps=ckpt["gdk_steps"])
-        visited = list(range(schedule.steps, -1, -1))
-    else:
-        ks = step_indices(len(times_all), steps)
-        visited = [times_all[k] for k in ks]
     for start in range(0, n, batch_size):
         b = min(batch_size, n - start)
         z = None
@@ -85,24 +83,13 @@ def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, t
                 z = net.encode(torch.as_tensor(condition[start:start + b], dtype=torch.float32, device=device), sample=False)[0]
             else:
                 z = net.prior.sample(b, generator=gen).to(device)
-        if ckpt["kernel"] == "gdk":
-            x = torch.randn((b, ckpt["n_target_points"], 3), generator=gen).to(device)
-            path = [x]
-            for ti in range(schedule.steps - 1, -1, -1):
-                t = torch.full((b,), (ti + 1) / schedule.steps, device=device)
-                eps_pred = net.regressor(x, t, z)
-                x = schedule.reverse_step(x, ti, eps_pred, torch.randn(x.shape, generator=gen).to(device))
-                path.append(x)
-        else:
-            x0 = template.unsqueeze(0).expand(b, -1, -1).clone()
-            path = reverse_ddk(net, x0, [times_all[k] / T for k in ks[:-1]], beta, z, gen)
-            x = path[-1]
-        out.append(x.cpu().numpy())
+        path = reverse(net, rule, rule.start(b, gen, device), z, gen, steps)
+        out.append(path[-1].cpu().numpy())
         if trajectory:
             trajs.append(torch.stack(path, 1).cpu().numpy())
     seconds = time.perf_counter() - t0
-    return SampleResult(np.concatenate(out), np.concatenate(trajs) if trajectory else None, visited, seconds, faces,
-                        ckpt.get("task", ""))
+    return SampleResult(np.concatenate(out), np.concatenate(trajs) if trajectory else None, rule.visited_times(steps),
+                        seconds, faces, ckpt.get("task", ""))
 
 
 def write_animations(result: SampleResult, out_dir: str | Path, count: int, max_frames: int = 0,

@@ -9,6 +9,11 @@ the shape is seen once in K-1 pairs.  ``motion`` visits the pair of frame k ``m_
 epoch, with ``m_k`` about proportional to that step's RMS displacement, and weights its loss by
 ``w_k = (sum_j m_j / (K-1)) / m_k``.  The epoch's weighted mean loss is then exactly the uniform
 mean over pairs (the paper's objective, unbiased), only with less variance where it matters.
+
+``template``: the pair out of the template (frame K-1) is visited K-2 times per epoch, as often
+as all the other pairs together, and every pair keeps weight 1.  Not unbiased on purpose: with
+the ``data_end`` target that pair alone must produce the whole shape from z (every later frame
+already carries it), so it gets half of every epoch.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import zarr
 
 from data_specs import SPLITS, StoreInfo
 
-__all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "store_repeats"]
+__all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "template_repeats", "store_repeats"]
 
 # Epochs of `motion` hold about this many times the pairs of a uniform epoch.
 EPOCH_FACTOR = 2.0
@@ -65,6 +70,13 @@ def uniform_repeats(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     return repeats, repeats.astype(np.float64)
 
 
+def template_repeats(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The template pair (frame K-1) K-2 times (at least once), the others once; all weights 1."""
+    repeats, weights = uniform_repeats(n_frames)
+    repeats[-1] = max(1, n_frames - 2)
+    return repeats, weights
+
+
 def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
                   max_shapes: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
     """(repeats, weights) per store for `mode` ("uniform" | "motion").
@@ -77,8 +89,10 @@ def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
     """
     if mode == "uniform":
         return [uniform_repeats(info.n_frames) for info in infos]
+    if mode == "template":
+        return [template_repeats(info.n_frames) for info in infos]
     if mode != "motion":
-        raise ValueError(f"step_sampling must be 'uniform' or 'motion', got {mode!r}")
+        raise ValueError(f"step_sampling must be 'uniform', 'motion' or 'template', got {mode!r}")
     repeats, counts = [], []
     for path, info in zip(paths, infos):
         train = info.complete & (info.split == SPLITS["train"])

@@ -3,12 +3,15 @@
     ddm-train fit data_specs/specs/demo.toml --max-steps 600
     torchrun --nproc_per_node 2 -m trainer fit SPEC        # DDP: gloo on CPU, nccl on CUDA
 
-DDK loss: ``| x_in + phi(x_in, t) - x_{t-1} |^2`` with ``x_in = x_t + eps``, eps ~ N(0, beta I),
-averaged over points and batch (+ kl_weight * KL in latent mode); with ``step_sampling =
-"motion"`` each pair carries the importance weight of :mod:`trainer.step_sampling`.  GDK loss (the baseline):
-DDPM epsilon-prediction on the target points.  AdamW + cosine schedule.  Checkpoints hold
-model, optimizer, scheduler, RNG states and the data-stream position (epoch, batches consumed),
-so that `--resume` continues exactly where an interrupted run stopped.
+The loss of a pair is the step rule's (:mod:`trainer.schedules`: the paper's x_{t-1} target, the
+data-end target, or the GDK baseline's epsilon), averaged over the batch (+ kl_weight * KL in
+latent mode); with ``step_sampling = "motion"`` each pair carries the importance weight of
+:mod:`trainer.step_sampling`.  AdamW, optional linear warm-up, cosine schedule, optional
+gradient-norm clipping and an exponential moving average of the weights (used for sampling).
+With ``latent_schedule = "staged"`` the prior is fitted to the encoder's posterior after the
+regressor (:mod:`trainer.prior_fit`).  Checkpoints hold model, EMA, optimizer, scheduler, RNG
+states and the data-stream position (epoch, batches consumed), so that `--resume` continues
+exactly where an interrupted run stopped.
 """
 
 from __future__ import annotations
@@ -30,9 +33,9 @@ from data_specs import TrainSection
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .data import TrajectoryPairs
-from .gdk import GaussianSchedule
 from .model import ModelConfig
 from .network import DDMNetwork
+from .schedules import StepRule, build_rule, rule_from_checkpoint
 from .step_sampling import store_repeats
 
 
@@ -92,7 +95,31 @@ def _distributed(device_name: str) -> tuple[int, int, int]:
 
 
 def build_network(opts: FitOptions) -> DDMNetwork:
-    return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim), opts.prior)
+    return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway),
+                      opts.prior)
+
+
+def lr_lambda(warmup_steps: int, max_steps: int):
+    """Multiplier of the base learning rate at step s: linear warm-up to 1, then a cosine to 0."""
+    import math
+
+    def factor(s: int) -> float:
+        if s < warmup_steps:
+            return (s + 1) / warmup_steps
+        span = max(1, max_steps - warmup_steps)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (s - warmup_steps) / span)))
+
+    return factor
+
+
+@torch.no_grad()
+def update_ema(ema: dict[str, torch.Tensor], net: torch.nn.Module, decay: float) -> None:
+    """ema <- decay * ema + (1 - decay) * weights, for the floating-point entries of the state dict."""
+    for name, value in net.state_dict().items():
+        if value.is_floating_point():
+            ema[name].mul_(decay).add_(value.detach(), alpha=1.0 - decay)
+        else:
+            ema[name].copy_(value)
 
 
 def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
@@ -113,16 +140,21 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
                               rank=rank, world_size=world)
     resuming = opts.resume and opts.checkpoint.exists()
-    # the typical step over a uniform stream, whatever the step sampling
-    step_scale = _step_scale(dataset) if opts.kernel == "ddk" and not resuming else 1.0
+    meta = _store_meta(opts.stores)
+    # the rule's units come from a uniform stream, whatever the step sampling
+    rule = None if resuming else build_rule(opts.kernel, opts.target, dataset, meta, opts.beta, opts.gdk_steps)
     if opts.step_sampling != "uniform":
         dataset.set_repeats(store_repeats(dataset.paths, dataset.infos, opts.step_sampling))
     torch.manual_seed(opts.seed)  # same initial weights on every rank
     net = build_network(opts).to(device)
+    net.standard_kl = opts.latent_schedule == "staged"
     optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=opts.max_steps)
+    if opts.warmup_steps:
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(opts.warmup_steps, opts.max_steps))
+    else:  # the schedule of runs before warm-up existed (bit-identical resumes)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=opts.max_steps)
     noise_rng = torch.Generator().manual_seed(opts.seed * 1009 + rank + 1)
-    schedule = GaussianSchedule(steps=opts.gdk_steps)
+    ema = {k: v.detach().clone() for k, v in net.state_dict().items()} if opts.ema_decay > 0 else None
     step, epoch, skip = 0, 0, 0
     if resuming:
         ckpt = load_checkpoint(opts.checkpoint, expect_model=net.config.to_dict(), expect_kernel=opts.kernel)
@@ -130,7 +162,10 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         if opts.kernel == "ddk" and trained_sampling != opts.step_sampling:
             raise CheckpointError(f"{opts.checkpoint}: trained with step_sampling '{trained_sampling}', requested "
                                   f"'{opts.step_sampling}'; resume with --step-sampling {trained_sampling}, or use another --output")
-        net.load_state_dict(ckpt["model"])
+        net.load_state_dict({k: v for k, v in ckpt["model"].items() if k != "offset_scale"})
+        rule = rule_from_checkpoint(ckpt)
+        if ema is not None:
+            ema = ckpt.get("ema") or ema
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         torch.set_rng_state(ckpt["rng"])
@@ -143,8 +178,6 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         step, (epoch, skip) = ckpt["step"], positions[rank]
         if is_main:
             console.print(f"fit: resuming {opts.checkpoint} at step {step} (epoch {epoch}, batch {skip})")
-    else:
-        net.offset_scale.fill_(step_scale)
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
@@ -159,7 +192,6 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     metrics_path = out / "metrics.jsonl"
     if is_main and not (opts.resume and metrics_path.exists()):
         metrics_path.write_text("")
-    meta = _store_meta(opts.stores)
     if is_main:
         console.print(f"fit: {opts.kernel} {opts.model_size}/{opts.conditioning} on {dataset.pairs_per_epoch} training pairs "
                       f"per epoch ({', '.join(opts.stores)}), device {device}, world {world}, batch {opts.batch_size}")
@@ -185,11 +217,19 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                 continue
             batches_in_epoch += 1
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            loss, recon, kl, identity = _loss(model, net, batch, opts, noise_rng, schedule)
+            loss, recon, kl, identity = _loss(model, rule, batch, opts, noise_rng, step)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"fit: non-finite loss at step {step + 1} (shapes {batch['shape'].tolist()}); no checkpoint "
+                    f"written from it. Lower --lr, set --grad-clip, or check the store with `ddm-pipeline inspect`")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if opts.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
             optimizer.step()
             scheduler.step()
+            if ema is not None:
+                update_ema(ema, net, opts.ema_decay)
             step += 1
             window_loss += float(recon)
             window_id += float(identity)
@@ -211,12 +251,14 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                 if is_main:
                     save_checkpoint(opts.checkpoint, {
                         **meta, "model_config": net.config.to_dict(), "prior": opts.prior, "kernel": opts.kernel,
-                        "train": dataclasses.asdict(opts), "gdk_steps": opts.gdk_steps,
-                        "model": net.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                        "train": dataclasses.asdict(opts), "gdk_steps": opts.gdk_steps, "step_rule": rule.to_dict(),
+                        "model": net.state_dict(), "ema": ema, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                         "step": step, "epoch": epoch, "batches_in_epoch": batches_in_epoch,
                         "positions": positions if world > 1 else [positions],
                         "rng": torch.get_rng_state(), "noise_rng": noise_states,
                     })
+    if is_main and opts.latent_schedule == "staged" and step >= opts.max_steps:
+        _fit_prior_stage(opts, dataset, console)
     digest = _weights_digest(net)
     if world > 1:
         digests = [None] * world
@@ -234,35 +276,46 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     return FitResult(opts.checkpoint, last_loss, metrics_path, step)
 
 
-def _loss(model, net: DDMNetwork, batch: dict, opts: FitOptions, noise_rng: torch.Generator, schedule: GaussianSchedule):
-    x_t, x_prev, x_data = batch["x_t"], batch["x_prev"], batch["x_data"]
-    s2 = net.offset_scale**2  # losses in units of the typical squared step (identity ~ 3)
-    w = batch["weight"]  # step-sampling weights (all 1 for uniform): the weighted mean is unbiased
-    identity = ((((x_t - x_prev) ** 2).sum(-1).mean(-1) * w).mean() / s2).detach()
-    if opts.kernel == "ddk":
-        eps = torch.randn(x_t.shape, generator=noise_rng).to(x_t.device) * opts.beta**0.5
-        x_in = x_t + eps
-        offset, kl = model(x_in, batch["t"], x_data)
-        recon = (((x_in + offset - x_prev) ** 2).sum(-1).mean(-1) * w).mean() / s2
-    else:
-        t_index = torch.randint(0, schedule.steps, (x_data.shape[0],), generator=noise_rng).to(x_data.device)
-        eps = torch.randn(x_data.shape, generator=noise_rng).to(x_data.device)
-        x_noisy = schedule.noised(x_data, t_index, eps)
-        eps_pred, kl = model(x_noisy, (t_index.float() + 1) / schedule.steps, x_data)
-        recon = ((eps_pred - eps) ** 2).sum(-1).mean()
+def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Console) -> None:
+    """Staged schedule, stage 2: fit the flow prior to the posterior of the training shapes, in the
+    checkpoint's sampling weights (EMA when kept) and its last weights; done once per checkpoint."""
+    from .prior_fit import encode_shapes, fit_flow_prior, latent_two_sample
+
+    ckpt = load_checkpoint(opts.checkpoint)
+    if ckpt.get("prior_fit") is not None:
+        return
+    t0 = time.perf_counter()
+    records = {}
+    for key in ("ema", "model"):
+        state = ckpt.get(key)
+        if state is None:
+            continue
+        net = build_network(opts)
+        net.load_state_dict(state)
+        net.eval()
+        mu, logvar = encode_shapes(net, dataset.shape_targets())
+        history = fit_flow_prior(net.prior, mu, logvar, opts.prior_steps, seed=opts.seed)
+        records[key] = {"nll": history, "shapes": int(mu.shape[0]),
+                        **latent_two_sample(net.prior, mu, logvar, seed=opts.seed)}
+        state.update({k: v for k, v in net.state_dict().items() if k.startswith("prior.")})
+    ckpt["prior_fit"] = {"steps": opts.prior_steps, "seconds": time.perf_counter() - t0, **records}
+    save_checkpoint(opts.checkpoint, {k: v for k, v in ckpt.items() if k not in ("format", "schema_version")})
+    r = records.get("ema") or records["model"]
+    console.print(f"fit: flow prior fitted to the posterior of {r['shapes']} training shapes in "
+                  f"{ckpt['prior_fit']['seconds']:.1f} s ({opts.prior_steps} steps); prior vs posterior energy distance "
+                  f"{r['energy_distance']:.3g} (p = {r['p_value']:.2f}; N(0, I) would give {r['energy_distance_standard_normal']:.3g})")
+
+
+def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch.Generator, step: int = 0):
+    """(total, rule loss, kl, identity) of a batch: the rule's per-pair loss, weighted by the step
+    sampling's weights (all 1 for uniform: the weighted mean is unbiased), plus the weighted KL."""
+    w = batch["weight"]
+    inp = rule.training_input(batch, noise_rng)
+    phi, kl = model(inp.x_in, inp.t, batch["x_data"])
+    recon = (rule.loss(phi, inp) * w).mean()
+    identity = (inp.identity * w).mean()
     kl_mean = kl.mean()
     return recon + opts.kl_weight * kl_mean, recon.detach(), kl_mean.detach(), identity
-
-
-def _step_scale(dataset: TrajectoryPairs, pairs: int = 256) -> float:
-    """RMS per-coordinate displacement between consecutive frames over the first `pairs` pairs."""
-    total, count = 0.0, 0
-    for item in dataset:
-        total += float(((item["x_t"] - item["x_prev"]) ** 2).mean())
-        count += 1
-        if count >= pairs:
-            break
-    return max((total / count) ** 0.5, 1e-8)
 
 
 def _weights_digest(net: torch.nn.Module) -> str:
@@ -297,9 +350,16 @@ def _store_meta(stores) -> dict:
 
 
 @torch.no_grad()
-def evaluate_pairs(net: DDMNetwork, stores, split: str | None = None, beta: float = 0.0, limit: int = 512,
-                   seed: int = 0) -> dict[str, float]:
-    """Mean DDK loss of the model and of the identity step (x_{t-1} = x_t) on up to `limit` pairs."""
+def evaluate_pairs(net: DDMNetwork, stores, rule: StepRule, split: str | None = None, beta: float = 0.0,
+                   limit: int = 512, seed: int = 0) -> dict[str, float]:
+    """Mean squared error of the model's reverse step x_t -> x_{t-1} and of the identity step
+    (x_{t-1} = x_t) on up to `limit` pairs.  `rule`: the checkpoint's step rule (DDK rules only;
+    its noise is replaced by `beta`)."""
+    from .schedules import ReverseStep
+
+    if not rule.kind.startswith("ddk"):
+        raise ValueError(f"evaluate_pairs scores DDK reverse steps; a {rule.kind} model has none")
+    rule = dataclasses.replace(rule, beta=beta)
     data = TrajectoryPairs(stores, split=split, shuffle=False)
     gen = torch.Generator().manual_seed(seed)
     model_sum = id_sum = 0.0
@@ -307,9 +367,10 @@ def evaluate_pairs(net: DDMNetwork, stores, split: str | None = None, beta: floa
     net.eval()
     for batch in DataLoader(data, batch_size=32):
         x_t, x_prev = batch["x_t"], batch["x_prev"]
-        x_in = x_t + torch.randn(x_t.shape, generator=gen) * beta**0.5
         z = net.encode(batch["x_data"], sample=False)[0] if net.latent else None
-        pred = net.step(x_in, batch["t"], z)
+        phi = net.phi(z)
+        pred = torch.stack([rule.reverse_step(x_t[i:i + 1], ReverseStep(int(k), int(k) - 1, float(t)), phi, gen)[0]
+                            for i, (k, t) in enumerate(zip(batch["k"], batch["t"]))])
         model_sum += float(((pred - x_prev) ** 2).sum(-1).mean(-1).sum())
         id_sum += float(((x_t - x_prev) ** 2).sum(-1).mean(-1).sum())
         n += x_t.shape[0]

@@ -22,6 +22,15 @@ the template, whose weight falls geometrically from ``arap_weight_start`` to ``a
 (stiff first: the large coherent motions, then the detail).  A preconditioned (Gauss-Newton)
 step on the same kind of loss; the noise is added as in the gradient kernel.
 
+Gradient smoothing (``smoothing_passes`` > 0, point clouds and meshes alike): the chamfer pull
+is a per-point field, so neighbouring points pulled to different nearest targets move apart and
+the trajectories carry much high-frequency motion (``python -m bench.roughness``) that a network
+regressing them can only average.  Before each step the gradient is smoothed by ``m_j`` passes of
+``g <- (g + mean of g over the k nearest template neighbours) / 2``, a Sobolev-style
+preconditioning whose fixed points are the plain kernel's (a zero gradient stays zero).  ``m_j``
+falls linearly from ``smoothing_passes`` at the template to ``smoothing_passes_end``: coherent
+motion first, detail last (coarse to fine).
+
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
 
@@ -32,6 +41,7 @@ and frame K-1 the template.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -65,19 +75,21 @@ class DDKConfig:
     arap_weight_end: float = 1.0
     point_to_plane: float = 0.5
     reverse_weight: float = 0.1
+    smoothing_passes: int = 0
+    smoothing_passes_end: int = 0
+    smoothing_k: int = 8
     workers: int = 1
 
     @classmethod
     def from_section(cls, ddk, workers: int = 1) -> "DDKConfig":
-        """From a `data_specs.DDKSection`."""
-        return cls(
-            steps=ddk.steps, interval=ddk.interval, eta=ddk.eta, lambda_c=ddk.lambda_c, lambda_e=ddk.lambda_e,
-            lambda_n=ddk.lambda_n, lambda_l=ddk.lambda_l, lambda_p=ddk.lambda_p, potential_k=ddk.potential_k,
-            tau=ddk.tau, noise_std_start=ddk.noise_std_start, noise_std_end=ddk.noise_std_end,
-            laplacian_reference=ddk.laplacian_reference, solver=ddk.solver,
-            arap_weight_start=ddk.arap_weight_start, arap_weight_end=ddk.arap_weight_end,
-            point_to_plane=ddk.point_to_plane, reverse_weight=ddk.reverse_weight, workers=workers,
-        )
+        """From a `data_specs.DDKSection`: every field of the same name, `tau` from its property."""
+        names = [f.name for f in dataclasses.fields(cls) if f.name not in ("tau", "workers")]
+        return cls(**{n: getattr(ddk, n) for n in names}, tau=ddk.tau, workers=workers)
+
+    def smoothing(self, j: int) -> int:
+        """Gradient-smoothing passes of step j: linear from smoothing_passes (j = 0) to smoothing_passes_end."""
+        frac = j / max(self.steps - 1, 1)
+        return int(round(self.smoothing_passes + frac * (self.smoothing_passes_end - self.smoothing_passes)))
 
     @property
     def uses_mesh(self) -> bool:
@@ -129,6 +141,11 @@ class DeformationKernel:
         self._delta_template = (
             E.laplacian_coordinates(template.unsqueeze(0), self.topology) if self.topology is not None else None
         )
+        self._smoothing_graph = None
+        if max(config.smoothing_passes, config.smoothing_passes_end) > 0:
+            k = min(config.smoothing_k, template.shape[0] - 1)
+            _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1)
+            self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
         points = points.to(self.template.device, self.template.dtype)
@@ -193,6 +210,9 @@ class DeformationKernel:
             x = x + self.config.eta * (state["x_star"] - x)
         else:
             grad, _ = self.gradient(x, targets)
+            passes = self.config.smoothing(j) if self._smoothing_graph is not None else 0
+            if passes:
+                grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
             x = x - self.config.eta * grad
         sigma = self.config.noise_std(j)
         if sigma > 0:

@@ -136,6 +136,20 @@ def potential_grad(x: torch.Tensor, knn_idx: torch.Tensor) -> torch.Tensor:
     return g.sum(2) - _scatter_rows(g.reshape(B, V * k, 3), flat, V)
 
 
+# ---- smoothing ---------------------------------------------------------------------------------
+def smooth_over_graph(field: torch.Tensor, neighbours: torch.Tensor, passes: int) -> torch.Tensor:
+    """`passes` rounds of f <- (f + mean of f over each vertex's neighbours) / 2.
+
+    field (B, V, C); neighbours (V, k) int64, the same graph for the whole batch.  A constant
+    field is unchanged; the highest graph frequencies are damped most.
+    """
+    V, k = neighbours.shape
+    flat = neighbours.reshape(-1)
+    for _ in range(passes):
+        field = 0.5 * field + 0.5 * field[:, flat].reshape(field.shape[0], V, k, field.shape[-1]).mean(2)
+    return field
+
+
 # ---- metric form ---------------------------------------------------------------------------------
 def chamfer_mean(d2_xy: torch.Tensor, d2_yx: torch.Tensor) -> torch.Tensor:
     """Mean-reduced chamfer (the PointFlow/metrics form) from squared NN distances (B, V), (B, M): (B,)."""

@@ -182,3 +182,43 @@ def _kernel(group: zarr.Group, spec: Spec, dev: torch.device, workers: int) -> D
     if cfg.uses_mesh and faces.size == 0:
         raise StageError("ddk: lambda_e/lambda_n/lambda_l > 0 need a mesh template; use template.kind = sphere/given or set them to 0")
     return DeformationKernel(cfg, template, topo)
+
+
+def run_ddk_jobs(spec: Spec, jobs: int, device: str = "auto", workers: int = 1, force: bool = False,
+                 console: Console | None = None) -> DeformReport:
+    """`run_ddk` as `jobs` processes, shard i/jobs each, into the one store.
+
+    The store is created (or, with `force`, rebuilt) here first, so the shards only add shapes.
+    Shard 0 runs in this process with its progress bar; the others are `ddm-pipeline ddk --shard`
+    child processes whose output goes to OUTPUT/ddk_shard_I.log.  A failed shard is reported with
+    its log; the shapes every shard completed stay in the store (rerun to finish).
+    """
+    import subprocess
+    import sys
+
+    console = console or Console()
+    if jobs <= 1:
+        return run_ddk(spec, Shard(), device=device, workers=workers, force=force, console=console)
+    open_or_create_store(spec, force, console)
+    if not spec.path:
+        raise ValueError("--jobs needs a spec loaded from a file (the shards reload it)")
+    logs, children = [], []
+    for i in range(1, jobs):
+        log = spec.output_dir / f"ddk_shard_{i}.log"
+        logs.append(log)
+        cmd = [sys.executable, "-m", "pipeline", "ddk", str(spec.path), "--shard", f"{i}/{jobs}", "--device", device,
+               "--workers", str(workers)]
+        with log.open("w") as f:
+            children.append(subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT))
+    console.print(f"ddk: {jobs} processes (shards 1..{jobs - 1} log to {spec.output_dir}/ddk_shard_I.log)")
+    try:
+        report = run_ddk(spec, Shard(0, jobs), device=device, workers=workers, console=console)
+    finally:
+        codes = [c.wait() for c in children]
+    failed = [str(log) for log, code in zip(logs, codes) if code != 0]
+    if failed:
+        raise StoreError(f"{spec.trajectory_store}: DDK shard(s) failed, see {', '.join(failed)}; the shapes they "
+                         f"completed are kept, rerun the same command to finish")
+    info = validate_store(spec.trajectory_store, check_values=False)
+    computed = info.n_complete - report.skipped_complete
+    return DeformReport(spec.trajectory_store, computed, report.skipped_complete, report.seconds)

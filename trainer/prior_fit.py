@@ -1,0 +1,108 @@
+"""The staged latent schedule's second stage: fit the flow prior to the encoder's posterior.
+
+A latent DDK model is an autoencoder whose decoder is the reverse process.  Trained jointly, the
+prior chases codes that are still moving; staged (``[train] latent_schedule = "staged"``), the
+regressor and encoder are fitted first (with the closed-form KL to N(0, I) keeping the codes'
+scale), then the RealNVP prior is fitted by maximum likelihood to draws from the aggregate
+posterior q(z) = mean_x q(z | x) of the training shapes, so that prior samples land where the
+decoder was trained.  :func:`latent_two_sample` then tests that they do.
+
+Shape letters: S shapes, M points, D latent dimension.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .latent import FlowPrior
+from .network import DDMNetwork
+
+__all__ = ["encode_shapes", "fit_flow_prior", "energy_distance", "latent_two_sample"]
+
+
+@torch.no_grad()
+def encode_shapes(net: DDMNetwork, clouds: Iterable[Tensor], batch: int = 32) -> tuple[Tensor, Tensor]:
+    """(mu, logvar), each (S, D), of the posterior of every cloud (M, 3)."""
+    mus, logvars, chunk = [], [], []
+    device = next(net.parameters()).device
+
+    def flush():
+        mu, logvar = net.encoder(torch.stack(chunk).to(device))
+        mus.append(mu.cpu())
+        logvars.append(logvar.cpu())
+        chunk.clear()
+
+    for cloud in clouds:
+        chunk.append(torch.as_tensor(cloud, dtype=torch.float32))
+        if len(chunk) == batch:
+            flush()
+    if chunk:
+        flush()
+    if not mus:
+        raise ValueError("encode_shapes: no shapes")
+    return torch.cat(mus), torch.cat(logvars)
+
+
+def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, seed: int = 0, lr: float = 1e-3,
+                   batch: int = 256) -> list[float]:
+    """Maximum likelihood of `prior` on draws z = mu + sigma * eps of the posteriors (S, D).
+
+    Returns the negative log-likelihood per nat-logged step (one value per 100 steps and the last).
+    """
+    if not isinstance(prior, FlowPrior):
+        raise ValueError("the staged schedule fits a flow prior ([train] prior = \"flow\")")
+    gen = torch.Generator().manual_seed(seed)
+    device = next(prior.parameters()).device
+    mu, std = mu.to(device), (0.5 * logvar).exp().to(device)
+    opt = torch.optim.Adam(prior.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps))
+    history = []
+    prior.train()
+    for step in range(steps):
+        rows = torch.randint(0, mu.shape[0], (batch,), generator=gen).to(device)
+        z = mu[rows] + std[rows] * torch.randn(rows.shape[0], mu.shape[1], generator=gen).to(device)
+        nll = -prior.log_prob(z).mean()
+        opt.zero_grad(set_to_none=True)
+        nll.backward()
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == steps - 1:
+            history.append(float(nll))
+    prior.eval()
+    return history
+
+
+def energy_distance(a: Tensor, b: Tensor) -> float:
+    """Energy distance 2 E|a - b| - E|a - a'| - E|b - b'| between samples a (n, D) and b (m, D)."""
+    ab = torch.cdist(a, b).mean()
+    aa = torch.cdist(a, a).sum() / max(1, a.shape[0] * (a.shape[0] - 1))
+    bb = torch.cdist(b, b).sum() / max(1, b.shape[0] * (b.shape[0] - 1))
+    return float(2 * ab - aa - bb)
+
+
+@torch.no_grad()
+def latent_two_sample(prior, mu: Tensor, logvar: Tensor, n: int = 256, permutations: int = 200,
+                      seed: int = 0) -> dict[str, float]:
+    """Do prior samples land where posterior samples do?  Energy-distance permutation test.
+
+    Returns the statistic, its permutation p-value (small: the two differ) and, for scale, the
+    statistic of N(0, I) draws against the same posterior draws.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    rows = torch.randint(0, mu.shape[0], (n,), generator=gen)
+    post = mu[rows] + (0.5 * logvar[rows]).exp() * torch.randn(n, mu.shape[1], generator=gen)
+    drawn = prior.sample(n, generator=gen).cpu()
+    stat = energy_distance(drawn, post)
+    pooled = torch.cat([drawn, post])
+    rng = np.random.default_rng(seed)
+    exceed = 0
+    for _ in range(permutations):
+        perm = torch.from_numpy(rng.permutation(2 * n))
+        exceed += energy_distance(pooled[perm[:n]], pooled[perm[n:]]) >= stat
+    normal = torch.randn(n, mu.shape[1], generator=gen)
+    return {"energy_distance": stat, "p_value": (exceed + 1) / (permutations + 1),
+            "energy_distance_standard_normal": energy_distance(normal, post)}
