@@ -20,7 +20,8 @@ app = typer.Typer(
          "equispaced DDK trajectories into a chunked Zarr store that `ddm-train` reads.",
     no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False,
 )
-console = Console()
+# Piped to a file or `tee` rich would cut every line at 80 columns; keep whole lines there.
+console = Console() if sys.stdout.isatty() else Console(width=200)
 
 SpecArg = Annotated[Path, typer.Argument(help="Experiment spec (TOML), e.g. data_specs/specs/demo.toml.", show_default=False)]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Rebuild even if the output is up to date / discard an output written by another spec.")]

@@ -33,23 +33,38 @@ def rng():
     return np.random.default_rng(0)
 
 
-@pytest.fixture(scope="session")
-def demo(tmp_path_factory):
-    """The shipped demo spec (what `make precompute` runs), precomputed into a temporary output.
-
-    Shared by the pipeline tests (store contract) and the trainer's acceptance test. Only
-    `precompute` reruns on it (and must leave it unchanged).
-    """
+def _precompute_demo(tmp: Path, small: bool):
+    """The shipped demo spec precomputed into `tmp` (small: 24 shapes of 128 points, for the fast tier)."""
     from typer.testing import CliRunner
 
     from data_specs import SPECS_DIR, load_spec
     from pipeline.cli import app
 
-    tmp = tmp_path_factory.mktemp("demo")
     text = (SPECS_DIR / "demo.toml").read_text().replace('output = "runs/demo"', f'output = "{tmp / "out"}"')
     assert str(tmp / "out") in text
+    if small:
+        for old, new in (("count = 96", "count = 24\nsplit_fractions = [0.6, 0.2, 0.2]"),
+                         ("n_points = 512", "n_points = 128"), ("n_vertices = 512", "n_vertices = 128"),
+                         ("average_steps = 400", "average_steps = 60")):
+            assert old in text, old
+            text = text.replace(old, new)
     spec = tmp / "demo.toml"
     spec.write_text(text)
     result = CliRunner().invoke(app, ["precompute", str(spec), "--device", "cpu"])
     assert result.exit_code == 0, result.output
     return load_spec(spec)
+
+
+@pytest.fixture(scope="session")
+def demo(tmp_path_factory):
+    """The demo spec at a small size, precomputed (what `make precompute` runs, in seconds).
+
+    Used by the pipeline's store tests; only `precompute` reruns on it (and must leave it unchanged).
+    """
+    return _precompute_demo(tmp_path_factory.mktemp("demo_small"), small=True)
+
+
+@pytest.fixture(scope="session")
+def demo_full(tmp_path_factory):
+    """The shipped demo spec exactly, precomputed (slow tier: the generator's acceptance)."""
+    return _precompute_demo(tmp_path_factory.mktemp("demo"), small=False)

@@ -29,7 +29,7 @@ def _demo_spec(tmp: Path) -> Path:
     for old, new in (('output = "runs/demo"', f'output = "{tmp / "out"}"'),
                      ("count = 96", "count = 24\nsplit_fractions = [0.6, 0.1, 0.3]"),
                      ("n_points = 512", "n_points = 128"), ("n_vertices = 512", "n_vertices = 128"),
-                     ("average_steps = 400", "average_steps = 60")):
+                     ("average_steps = 400", "average_steps = 60"), ("prior_steps = 2000", "prior_steps = 50")):
         assert old in text, old
         text = text.replace(old, new)
     path = tmp / "demo.toml"
@@ -70,8 +70,12 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     # one budget: everything but the kernel is the same
     ddk_budget, gdk_budget = data["kernels"]["ddk"]["train"]["budget"], data["kernels"]["gdk"]["train"]["budget"]
     # (the DDK step sampling does not apply to GDK, nor the DDPM step count to DDK)
-    assert ddk_budget.pop("step_sampling") == "motion"  # as demo.toml
+    demo_train = load_spec(spec).train
+    assert ddk_budget.pop("step_sampling") == demo_train.step_sampling  # as demo.toml
+    assert ddk_budget.pop("target") == demo_train.target
     assert gdk_budget == {**ddk_budget, "gdk_steps": gdk_budget["gdk_steps"]}
+    # the yardstick row: training shapes replayed as samples, against the same references
+    assert data["replayed"]["n"] >= 1 and math.isfinite(data["replayed"]["metrics"]["MMD-CD"])
 
     md = (out / "report.md").read_text()
     head = next(line for line in md.splitlines() if line.startswith("| kernel"))
@@ -104,7 +108,7 @@ def test_rerun_reuses_models_samples_and_metrics(report):
     before = (ckpt.stat().st_mtime_ns, json.loads((out / "metrics.json").read_text())["kernels"])
     again = _report(spec, out)
     assert again.exit_code == 0, again.output
-    assert again.output.count("reusing") == 6  # 2 kernels x (model, samples, metrics)
+    assert again.output.count("reusing") == 7  # 2 kernels x (model, samples, metrics) + the replayed metrics
     after = json.loads((out / "metrics.json").read_text())["kernels"]
     assert ckpt.stat().st_mtime_ns == before[0]
     assert after == before[1] and after["gdk"]["train"]["fit_runs"] == 1

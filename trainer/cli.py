@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import json
 from pathlib import Path
 from typing import Annotated, Optional
@@ -21,7 +23,8 @@ app = typer.Typer(
          "and evaluate them with the PointFlow metrics. Never imports the pipeline: it reads the stores.",
     no_args_is_help=True, pretty_exceptions_show_locals=False, add_completion=False,
 )
-console = Console()
+# Piped to a file or `tee` rich would cut every line at 80 columns; keep whole lines there.
+console = Console() if sys.stdout.isatty() else Console(width=200)
 
 
 def _fail(message: str) -> None:

@@ -71,7 +71,7 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
         opt.step()
         sched.step()
         if step % 100 == 0 or step == steps - 1:
-            history.append(float(nll))
+            history.append(float(nll.detach()))
     prior.eval()
     return history
 

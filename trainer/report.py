@@ -43,7 +43,10 @@ from .train import FitOptions, fit, resolve_device
 KERNELS = ("ddk", "gdk")
 # The [train] fields that make up the shared budget: a model trained under other values is not reused.
 BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior", "batch_size", "max_steps", "lr",
-                 "weight_decay", "beta", "shuffle_buffer", "seed")
+                 "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "latent_schedule", "prior_steps",
+                 "ema_decay", "grad_clip", "warmup_steps")
+# DDK-only fields: what the regressor imitates and which pairs it sees (GDK has no trajectories)
+DDK_FIELDS = ("step_sampling", "target")
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -150,15 +153,16 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
     budget = {name: getattr(fo, name) for name in BUDGET_FIELDS}
     if kernel == "gdk":  # the DDK model does not depend on the DDPM step count
         budget["gdk_steps"] = fo.gdk_steps
-    else:  # nor the GDK model on the DDK step sampling
-        budget["step_sampling"] = fo.step_sampling
+    else:  # nor the GDK model on the DDK step sampling and target
+        budget.update({name: getattr(fo, name) for name in DDK_FIELDS})
     record_path = out / "report_fit.json"
     record = _read_json(record_path) or {}
     done = 0
     if fo.checkpoint.exists():
         ckpt = load_checkpoint(fo.checkpoint)
-        trained = {name: ckpt["train"].get(name) for name in BUDGET_FIELDS} | {
-            "gdk_steps": ckpt.get("gdk_steps"), "step_sampling": ckpt["train"].get("step_sampling", "uniform")}
+        defaults = FitOptions(stores=("-",), output="-")  # fields a checkpoint older than them did not record
+        trained = {name: ckpt["train"].get(name, getattr(defaults, name)) for name in (*BUDGET_FIELDS, *DDK_FIELDS)}
+        trained["gdk_steps"] = ckpt.get("gdk_steps")
         if ckpt.get("kernel") != kernel:
             raise ReportError(f"{fo.checkpoint}: a {ckpt.get('kernel')} model where the {kernel} one belongs; "
                               f"delete {opts.output / kernel} or pass another --output")
@@ -272,6 +276,13 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
         metrics = evaluate_kernel(kernel, samples, refs, opts, console)
         kernels[kernel] = {"metrics": metrics, "train": train, "sampling": sampling}
 
+    # The yardstick: real training shapes replayed as samples (train and reference splits are
+    # different shapes, so even real data is told apart; see the README)
+    console.rule("training shapes replayed")
+    replayed_clouds = load_clouds(spec.trajectory_store, split="train")[:len(refs)]
+    replayed = {"metrics": evaluate_kernel("replayed", replayed_clouds, refs, opts, console),
+                "n": int(len(replayed_clouds))}
+
     counts = {name: int((info.split == code).sum()) for name, code in SPLITS.items()}
     report = {
         "spec": str(spec.path), "experiment": spec.experiment.name, "commit": git_commit(),
@@ -287,6 +298,7 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
         "environment": {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
                         "threads": opts.threads, "device": str(resolve_device(opts.device))},
         "kernels": kernels,
+        "replayed": replayed,
         "seconds_this_run": time.perf_counter() - t_start,
     }
     _write_json(opts.output / "metrics.json", report)
@@ -319,7 +331,20 @@ def render_table(report: dict) -> str:
         cells += [str(k["sampling"]["sampling_steps"]), str(k["sampling"]["nfe_per_shape"]),
                   f"{k['sampling']['seconds_per_shape']:.3f}", f"{k['train']['wall_seconds']:.0f}"]
         lines.append(f"| {kernel.upper()} | " + " | ".join(cells) + " |")
+    if report.get("replayed"):
+        cells = [paper_scale_cell(report["replayed"]["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
+        lines.append(f"| {report['replayed']['n']} training shapes replayed | " + " | ".join(cells + ["-"] * 4) + " |")
     return "\n".join(lines)
+
+
+def yardstick_ratios(report: dict, kernel: str = "ddk") -> dict[str, float] | None:
+    """A kernel's MMD-CD and COV-CD over those of the replayed training shapes (None without them)."""
+    rep = report.get("replayed")
+    if not rep:
+        return None
+    k, r = report["kernels"][kernel]["metrics"], rep["metrics"]
+    ratio = lambda a, b: float(a / b) if b else float("nan")  # noqa: E731
+    return {"mmd_cd": ratio(k["MMD-CD"], r["MMD-CD"]), "cov_cd": ratio(k["COV-CD"], r["COV-CD"])}
 
 
 def _rich_table(report: dict):
@@ -351,6 +376,7 @@ def render_markdown(report: dict) -> str:
         "NFE: regressor evaluations per generated shape. s / shape: sampling wall time per shape on "
         f"{ddk['sampling']['device']} (GDK / DDK: {_ratio(gdk, ddk)}x); train s: wall seconds of the fit.",
         "",
+        *_yardstick_lines(report),
         "## Setup",
         "",
         f"- **data**: `{d['source']}` ({d['count'] or 'all'} shapes, task {d['task']}), store `{d['store']}`; "
@@ -362,7 +388,7 @@ def render_markdown(report: dict) -> str:
         f"- **budget (both kernels)**: model {b['model_size']}, conditioning {b['conditioning']} "
         f"(latent {b['latent_dim']}, prior {b['prior']}, KL weight {b['kl_weight']:g}), batch {b['batch_size']}, "
         f"{b['max_steps']} steps, lr {b['lr']:g}, weight decay {b['weight_decay']:g}; DDK training noise beta "
-        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
+        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}, target {ddk['train']['budget'].get('target', 'step')}; both: latent pathway {b.get('latent_pathway', 'film')}, latent schedule {b.get('latent_schedule', 'joint')}, EMA {b.get('ema_decay', 0):g}, gradient clip {b.get('grad_clip', 0):g}, warm-up {b.get('warmup_steps', 0)}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
         f"{GaussianSchedule.beta_start:g} .. {GaussianSchedule.beta_end:g}",
         f"- **training**: DDK {ddk['train']['wall_seconds']:.0f} s, GDK {gdk['train']['wall_seconds']:.0f} s wall "
         f"(median {_rate(ddk)} / {_rate(gdk)} samples/s; device {env['device']}, {env['threads']} thread(s))",
@@ -380,6 +406,16 @@ def render_markdown(report: dict) -> str:
         "Training loss (each kernel in its own units): ![](loss.png)",
         "",
     ])
+
+
+def _yardstick_lines(report: dict) -> list[str]:
+    lines = []
+    for kernel in report["kernels"]:
+        r = yardstick_ratios(report, kernel)
+        if r is not None:
+            lines.append(f"- {kernel.upper()} against the replayed training shapes: MMD-CD {r['mmd_cd']:.2f}x, "
+                         f"COV-CD {r['cov_cd']:.2f}x")
+    return lines + [""] if lines else []
 
 
 def _ratio(a: dict, b: dict) -> str:

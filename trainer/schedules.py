@@ -151,27 +151,34 @@ class PaperStep(_DDKRule):
     """The paper's rule: phi regresses x_{t-1} from x_t + eps (Alg. 2); sampling applies it (Alg. 3)."""
 
     kind: str = "ddk_step"
+    target_key = "x_prev"  # the batch entry phi's prediction must equal
 
     def training_input(self, batch: dict, generator: torch.Generator) -> TrainingInput:
-        x_t, x_prev = batch["x_t"], batch["x_prev"]
+        x_t, target = batch["x_t"], batch[self.target_key]
         x_in = self._noised(x_t, generator)
-        identity = self._loss_against(x_t, x_prev).detach()
-        return TrainingInput(x_in, batch["t"], identity, x_prev)
+        identity = self._loss_against(x_t, target).detach()
+        return TrainingInput(x_in, batch["t"], identity, target)
+
+    def share(self, step: ReverseStep) -> float:
+        """How much of the way to the prediction a reverse step moves: all of it."""
+        return 1.0
 
     def reverse_step(self, x: Tensor, step: ReverseStep, phi: Phi, generator: torch.Generator) -> Tensor:
         x_in = self._noised(x, generator)
-        return x_in + self.scale * phi(x_in, torch.full((x.shape[0],), step.t, device=x.device))
+        offset = self.scale * phi(x_in, torch.full((x.shape[0],), step.t, device=x.device))
+        return x_in + self.share(step) * offset
 
     def to_dict(self) -> dict:
         return self._dict()
 
 
 @dataclass
-class DataEndStep(_DDKRule):
+class DataEndStep(PaperStep):
     """phi predicts the data end x_0; a step moves the DDK's share of the remaining way to it."""
 
     remaining: list[float] = field(default_factory=list)  # (K,) RMS distance of frame k to frame 0
     kind: str = "ddk_data_end"
+    target_key = "x_end"
 
     def __post_init__(self) -> None:
         r = np.asarray(self.remaining, dtype=np.float64)
@@ -183,16 +190,8 @@ class DataEndStep(_DDKRule):
         """Share of the remaining displacement a step from frame k to frame j < k covers: 1 - r_j / r_k."""
         return 1.0 - self.remaining[j] / self.remaining[k]
 
-    def training_input(self, batch: dict, generator: torch.Generator) -> TrainingInput:
-        x_t, x_end = batch["x_t"], batch["x_end"]
-        x_in = self._noised(x_t, generator)
-        identity = self._loss_against(x_t, x_end).detach()
-        return TrainingInput(x_in, batch["t"], identity, x_end)
-
-    def reverse_step(self, x: Tensor, step: ReverseStep, phi: Phi, generator: torch.Generator) -> Tensor:
-        x_in = self._noised(x, generator)
-        x_end = x_in + self.scale * phi(x_in, torch.full((x.shape[0],), step.t, device=x.device))
-        return x_in + self.fraction(step.index, step.next_index) * (x_end - x_in)
+    def share(self, step: ReverseStep) -> float:
+        return self.fraction(step.index, step.next_index)
 
     def to_dict(self) -> dict:
         return {**self._dict(), "remaining": [float(r) for r in self.remaining]}

@@ -148,6 +148,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     torch.manual_seed(opts.seed)  # same initial weights on every rank
     net = build_network(opts).to(device)
     net.standard_kl = opts.latent_schedule == "staged"
+    if net.standard_kl:  # the prior is fitted after training (stage 2): no gradient reaches it before
+        net.prior.requires_grad_(False)
     optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     if opts.warmup_steps:
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(opts.warmup_steps, opts.max_steps))
@@ -368,9 +370,10 @@ def evaluate_pairs(net: DDMNetwork, stores, rule: StepRule, split: str | None = 
     for batch in DataLoader(data, batch_size=32):
         x_t, x_prev = batch["x_t"], batch["x_prev"]
         z = net.encode(batch["x_data"], sample=False)[0] if net.latent else None
-        phi = net.phi(z)
-        pred = torch.stack([rule.reverse_step(x_t[i:i + 1], ReverseStep(int(k), int(k) - 1, float(t)), phi, gen)[0]
-                            for i, (k, t) in enumerate(zip(batch["k"], batch["t"]))])
+        pred = torch.stack([
+            rule.reverse_step(x_t[i:i + 1], ReverseStep(int(k), int(k) - 1, float(t)),
+                              net.phi(None if z is None else z[i:i + 1]), gen)[0]
+            for i, (k, t) in enumerate(zip(batch["k"], batch["t"]))])
         model_sum += float(((pred - x_prev) ** 2).sum(-1).mean(-1).sum())
         id_sum += float(((x_t - x_prev) ** 2).sum(-1).mean(-1).sum())
         n += x_t.shape[0]
