@@ -95,7 +95,8 @@ def _sampling_seconds(threads: int, n_meshes: int, steps: int = 40) -> float:
     from pipeline.geometry.template import sphere_mesh
     from trainer.model import ModelConfig
     from trainer.network import DDMNetwork
-    from trainer.sample import reverse_ddk
+    from trainer.sample import reverse
+    from trainer.schedules import PaperStep
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -106,7 +107,8 @@ def _sampling_seconds(threads: int, n_meshes: int, steps: int = 40) -> float:
         x = template.unsqueeze(0).expand(n_meshes, -1, -1).clone()
         t0 = time.perf_counter()
         z = net.prior.sample(n_meshes, generator=gen)
-        reverse_ddk(net, x, [k / steps for k in range(steps, 0, -1)], 0.05, z, gen)
+        rule = PaperStep(template, list(range(steps + 1)), steps, beta=0.05, scale=1.0)
+        reverse(net, rule, x, z, gen)
         seconds = time.perf_counter() - t0
     torch.set_num_threads(1)
     return seconds / n_meshes

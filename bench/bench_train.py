@@ -45,20 +45,20 @@ def run_case(size: str, threads: int) -> dict:
     if size != "tiny":  # sampling is timed on the tiny model only (the paper size takes minutes here)
         return {"train_rate": train_rate, "peak_mib": peak}
     with torch.no_grad():
-        net.eval()
-        xs = torch.randn(16, N, 3) * 0.3
-        t0 = time.perf_counter()
-        for k in range(10):
-            xs = net.step(xs, torch.full((16,), 1 - k / 10))
-        ddk = (time.perf_counter() - t0) / 16
         from trainer.gdk import GaussianSchedule
+        from trainer.sample import reverse
+        from trainer.schedules import GaussianStep, PaperStep
 
-        schedule = GaussianSchedule(steps=100)
-        xg = torch.randn(4, N, 3)
+        net.eval()
+        gen = torch.Generator().manual_seed(0)
+        xs = torch.randn(16, N, 3) * 0.3
+        ddk_rule = PaperStep(xs[0], list(range(11)), 10, beta=0.0, scale=1.0)
         t0 = time.perf_counter()
-        for ti in range(99, -1, -1):
-            eps = net.regressor(xg, torch.full((4,), (ti + 1) / 100))
-            xg = schedule.reverse_step(xg, ti, eps, torch.randn_like(xg))
+        reverse(net, ddk_rule, xs, None, gen)
+        ddk = (time.perf_counter() - t0) / 16
+        gdk_rule = GaussianStep(N, GaussianSchedule(steps=100))
+        t0 = time.perf_counter()
+        reverse(net, gdk_rule, gdk_rule.start(4, gen, "cpu"), None, gen)
         gdk = (time.perf_counter() - t0) / 4
     return {"train_rate": train_rate, "sample_s_per_shape_10": ddk, "gdk_s_per_shape_100": gdk, "peak_mib": peak}
 

@@ -43,7 +43,6 @@ def main() -> None:
     scale = float((x_prev - x_t).pow(2).mean().sqrt())
     torch.manual_seed(args.seed)
     net = DDMNetwork(ModelConfig.from_size("tiny", "latent"))
-    net.offset_scale.fill_(scale)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-6)
     t = torch.ones(args.batch)
     gen = torch.Generator().manual_seed(args.seed)
@@ -51,7 +50,8 @@ def main() -> None:
     print(f"{len(shapes)} training shapes, first step RMS {scale:.4g} per coordinate")
     for step in range(1, args.steps + 1):
         idx = torch.randint(0, len(shapes), (args.batch,), generator=gen)
-        offset, kl = net(x_t[idx], t, target[idx])
+        phi, kl = net(x_t[idx], t, target[idx])
+        offset = scale * phi  # the paper rule's offset (trainer.schedules.PaperStep)
         loss = ((x_t[idx] + offset - x_prev[idx]) ** 2).sum(-1).mean()
         identity = ((x_t[idx] - x_prev[idx]) ** 2).sum(-1).mean()
         opt.zero_grad()

@@ -198,3 +198,16 @@ def test_limit_then_rest(tmp_path):
     assert np.asarray(g["complete"][:]).sum() == 1
     assert invoke("ddk", spec, "--device", "cpu").exit_code == 0
     assert np.asarray(g["complete"][:]).all()
+
+
+def test_precompute_jobs_writes_the_one_process_store(tmp_path):
+    """`precompute --jobs 2` (shard 1 in a child process, shard 0 here) gives the same frames as one process."""
+    ref = _prepared(tmp_path, "one", count=6)
+    assert invoke("ddk", ref, "--device", "cpu").exit_code == 0
+    spec = _prepared(tmp_path, "jobs", count=6)
+    result = invoke("precompute", spec, "--device", "cpu", "--jobs", "2")
+    assert result.exit_code == 0, result.output
+    assert "2 processes" in result.output
+    assert np.array_equal(_frames(spec), _frames(ref))
+    validate_store(load_spec(spec).trajectory_store, require_complete=True)
+    assert (load_spec(spec).output_dir / "ddk_shard_1.log").stat().st_size > 0

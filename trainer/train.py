@@ -198,7 +198,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         console.print(f"fit: {opts.kernel} {opts.model_size}/{opts.conditioning} on {dataset.pairs_per_epoch} training pairs "
                       f"per epoch ({', '.join(opts.stores)}), device {device}, world {world}, batch {opts.batch_size}")
     window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
-    last_loss = float("nan")
+    last_loss = logged_loss = float("nan")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     progress = Progress(TextColumn("[bold]fit"), BarColumn(), MofNCompleteColumn(),
@@ -245,6 +245,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                 if is_main:
                     with metrics_path.open("a") as f:
                         f.write(json.dumps(record) + "\n")
+                logged_loss = record["loss"]
                 progress.update(task, completed=step, loss=f"{record['loss']:.3e}", rate=f"{rate:.0f}")
                 window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
             if step % opts.checkpoint_every == 0 or step == end:
@@ -274,7 +275,9 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         from .plots import plot_loss_curve
 
         png = plot_loss_curve(metrics_path, out / "loss.png")
-        console.print(f"fit: {step} steps, last loss {last_loss:.4g}; checkpoint {opts.checkpoint}, log {metrics_path}, curve {png}")
+        shown = (f"loss {logged_loss:.4g} (the last logged window's mean)" if logged_loss == logged_loss
+                 else "no step this run")
+        console.print(f"fit: {step} steps, {shown}; checkpoint {opts.checkpoint}, log {metrics_path}, curve {png}")
     return FitResult(opts.checkpoint, last_loss, metrics_path, step)
 
 
