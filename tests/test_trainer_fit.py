@@ -80,6 +80,28 @@ def test_resume_equals_uninterrupted(store, tmp_path, step_sampling):
         assert torch.equal(a[k], b[k]), k
 
 
+def test_resume_equals_uninterrupted_with_the_generator_recipe(store, tmp_path):
+    """Data-end target, template step sampling, warm-up, clipping and the weights' average: a resumed
+    run ends bit for bit where an uninterrupted one does, EMA included, and samples with the EMA."""
+    kw = dict(max_steps=30, checkpoint_every=10, target="data_end", step_sampling="template", warmup_steps=5,
+              grad_clip=0.5, ema_decay=0.9)
+    straight = fit(_opts(store, tmp_path / "a", **kw))
+    fit(_opts(store, tmp_path / "b", stop_at=13, **kw))
+    resumed = fit(_opts(store, tmp_path / "b", resume=True, **kw))
+    a = torch.load(straight.checkpoint, weights_only=False)
+    b = torch.load(resumed.checkpoint, weights_only=False)
+    for key in ("model", "ema"):
+        assert a[key].keys() == b[key].keys()
+        for k in a[key]:
+            assert torch.equal(a[key][k], b[key][k]), (key, k)
+    assert a["step_rule"]["kind"] == "ddk_data_end" and a["step_rule"] == b["step_rule"]
+    assert not all(torch.equal(a["ema"][k], a["model"][k]) for k in a["model"])  # the average is not the last weights
+    ema_net, _ = load_network(straight.checkpoint, torch.device("cpu"))
+    assert all(torch.equal(v, a["ema"][k]) for k, v in ema_net.state_dict().items())
+    scores = evaluate_pairs(ema_net, [store], rule_from_checkpoint(a), split="train")
+    assert scores["model"] < scores["identity"], scores
+
+
 def test_other_model_size_or_schema_is_refused(trained, store, tmp_path):
     result, out = trained
     with pytest.raises(CheckpointError, match=r"model differs.*size 'tiny', requested 'small'"):

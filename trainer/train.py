@@ -166,8 +166,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                                   f"'{opts.step_sampling}'; resume with --step-sampling {trained_sampling}, or use another --output")
         net.load_state_dict({k: v for k, v in ckpt["model"].items() if k != "offset_scale"})
         rule = rule_from_checkpoint(ckpt)
-        if ema is not None:
-            ema = ckpt.get("ema") or ema
+        if ema is not None:  # a checkpoint written without an average starts it at its own weights
+            ema = ckpt.get("ema") or {k: v.detach().clone() for k, v in net.state_dict().items()}
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         torch.set_rng_state(ckpt["rng"])
