@@ -11,9 +11,9 @@ from trainer.schedules import (DataEndStep, GaussianStep, PaperStep, ReverseStep
                                rule_from_checkpoint, step_indices)
 
 
-def _geometric_trajectory(x0: torch.Tensor, template: torch.Tensor, rho: float, K: int) -> torch.Tensor:
-    """(K, V, 3) frames x_k = x0 + rho^(K-1-k)... reversed so frame K-1 is the template and frame 0 is x0."""
-    # remaining share at frame k: (1 - rho^(K-1-k)) ... use c_k = k / (K-1) squared: frame k = x0 + c_k (T - x0)
+def _self_similar_trajectory(x0: torch.Tensor, template: torch.Tensor, K: int) -> torch.Tensor:
+    """(K, V, 3) frames x_k = x0 + c_k (template - x0) with c_k = (k / (K-1))^2: frame 0 is x0, frame
+    K-1 the template, and every frame lies on the straight line between them."""
     c = torch.tensor([(k / (K - 1)) ** 2 for k in range(K)])
     return x0 + c.view(-1, 1, 1) * (template - x0)
 
@@ -51,7 +51,7 @@ def test_data_end_with_the_exact_data_end_retraces_a_self_similar_trajectory():
     torch.manual_seed(0)
     V, K = 7, 6
     template, x0 = torch.randn(V, 3), torch.randn(2, V, 3)
-    frames = torch.stack([_geometric_trajectory(x, template, 0.5, K) for x in x0])  # (2, K, V, 3)
+    frames = torch.stack([_self_similar_trajectory(x, template, K) for x in x0])  # (2, K, V, 3)
     remaining = remaining_distance(f.numpy() for f in frames)
     rule = DataEndStep(template, list(range(0, 10 * K, 10)), 10 * (K - 1), beta=0.0, scale=0.3,
                        remaining=remaining.tolist())

@@ -35,6 +35,16 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
+# A network buffer of checkpoints written before step rules (the paper rule's scale, now in
+# ``step_rule``); `trainer.schedules.rule_from_checkpoint` still reads it from ckpt["model"].
+LEGACY_NETWORK_KEYS = ("offset_scale",)
+
+
+def network_state(ckpt: dict[str, Any], key: str = "model") -> dict[str, Any]:
+    """The state dict ckpt[key] ("model" or "ema") for `DDMNetwork.load_state_dict`, legacy keys dropped."""
+    return {k: v for k, v in ckpt[key].items() if k not in LEGACY_NETWORK_KEYS}
+
+
 def load_checkpoint(path: str | Path, expect_model: dict | None = None, expect_kernel: str | None = None) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():

@@ -123,22 +123,21 @@ class TrajectoryPairs(IterableDataset):
     def pairs_per_epoch(self) -> int:
         return sum(self._visits(u.store, k)[0] for u in self.units for k in range(u.k_start, u.k_stop))
 
+    def _per_shape(self, array: str, max_shapes: int | None = None) -> Iterator[np.ndarray]:
+        """array[shape] for each shape of this split (at most `max_shapes`), one read at a time, in
+        store order (the same on every rank and every resume)."""
+        groups = [zarr.open_group(p, mode="r") for p in self.paths]
+        firsts = [u for u in self.units if u.k_start == 1]  # one unit per shape starts at the first pair
+        for unit in firsts[:max_shapes]:
+            yield np.asarray(groups[unit.store][array][unit.shape])
+
     def training_trajectories(self, max_shapes: int) -> Iterator[np.ndarray]:
-        """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split, one read
-        at a time, in store order (the same on every rank and every resume)."""
-        seen = 0
-        for unit in self.units:
-            if seen >= max_shapes:
-                return
-            if unit.k_start == 1:  # one unit per shape starts at the first pair
-                seen += 1
-                yield np.asarray(zarr.open_group(self.paths[unit.store], mode="r")["frames"][unit.shape])
+        """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split."""
+        return self._per_shape("frames", max_shapes)
 
     def shape_targets(self) -> Iterator[np.ndarray]:
-        """The target points (M, 3) of every shape of this split, one read at a time, in store order."""
-        for unit in self.units:
-            if unit.k_start == 1:
-                yield np.asarray(zarr.open_group(self.paths[unit.store], mode="r")["target_points"][unit.shape])
+        """The target points (M, 3) of every shape of this split."""
+        return self._per_shape("target_points")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch

@@ -96,8 +96,9 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
 
     ckpt = load_checkpoint(checkpoint)
     template = ckpt["template_vertices"].numpy()
-    val, test = (load_clouds(store, s) if _has_split(store, s) else None for s in ("val", "test"))
-    parts = [c for c in (val, test) if c is not None]
+    info = validate_store(store, check_values=False)
+    present = [s for s in ("val", "test") if (info.complete & (info.split == SPLITS[s])).any()]
+    parts = [load_clouds(store, s) for s in present]
     if not parts:
         raise ValueError(f"{store}: no val or test shapes to judge the samples on; give [source] a held-out split")
     heldout = np.concatenate(parts)
@@ -112,8 +113,3 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
         out["reconstruction"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)])
                                       / np.mean([chamfer_distance(template, s) for s in own]))
     return out
-
-
-def _has_split(store: str | Path, split: str) -> bool:
-    info = validate_store(store, check_values=False)
-    return bool((info.complete & (info.split == SPLITS[split])).any())

@@ -21,6 +21,8 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
+from data_specs.spec import LATENT_PATHWAYS
+
 __all__ = [
     "SIZES",
     "CONDITIONINGS",
@@ -42,9 +44,8 @@ __all__ = [
 
 SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")
-# How z reaches the per-point features: "film" only through the FiLM modulations (with the
-# time embedding); "concat" also concatenated to every point's input and to the head's input.
-LATENT_PATHWAYS = ("film", "concat")
+# LATENT_PATHWAYS, how z reaches the per-point features: "film" only through the FiLM modulations
+# (with the time embedding); "concat" also concatenated to every point's input and to the head's.
 
 # Exact distances: the matmul shortcut of cdist has ~1e-3 float32 error, enough to move points
 # across a ball-query radius and to make a centroid's distance to itself non-zero.

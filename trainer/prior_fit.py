@@ -51,7 +51,7 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
                    batch: int = 256) -> list[float]:
     """Maximum likelihood of `prior` on draws z = mu + sigma * eps of the posteriors (S, D).
 
-    Returns the negative log-likelihood per nat-logged step (one value per 100 steps and the last).
+    Returns the mean negative log-likelihood (nats) of every 100th step's batch and of the last.
     """
     if not isinstance(prior, FlowPrior):
         raise ValueError("the staged schedule fits a flow prior ([train] prior = \"flow\")")

@@ -6,6 +6,7 @@ The checkpoint carries the template, its faces, the trained frame times and the 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint
+from .checkpoint import load_checkpoint, network_state
 from .model import ModelConfig
 from .network import DDMNetwork
 from .schedules import StepRule, rule_from_checkpoint, step_indices
@@ -39,10 +40,7 @@ def load_network(checkpoint: str | Path, device: torch.device, weights: str = "e
     """
     ckpt = load_checkpoint(checkpoint)
     net = DDMNetwork(ModelConfig.from_dict(ckpt["model_config"]), ckpt.get("prior", "normal"))
-    state = ckpt["ema"] if weights == "ema" and ckpt.get("ema") is not None else ckpt["model"]
-    # checkpoints written before step rules kept the paper rule's scale as a network buffer
-    state = {k: v for k, v in state.items() if k != "offset_scale"}
-    net.load_state_dict(state)
+    net.load_state_dict(network_state(ckpt, "ema" if weights == "ema" and ckpt.get("ema") is not None else "model"))
     return net.to(device).eval(), ckpt
 
 
@@ -68,8 +66,8 @@ def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, t
     device = torch.device(device)
     net, ckpt = load_network(checkpoint, device, weights)
     rule = rule_from_checkpoint(ckpt)
-    if beta is not None and beta >= 0 and hasattr(rule, "beta"):
-        rule.beta = float(beta)
+    if beta is not None and beta >= 0 and rule.kind.startswith("ddk"):
+        rule = dataclasses.replace(rule, beta=float(beta))
     gen = torch.Generator().manual_seed(seed)
     # GDK samples are point clouds of the target size: the template's faces do not index them
     faces = np.empty((0, 3), np.int64) if rule.kind == "gdk" else ckpt["template_faces"].numpy()

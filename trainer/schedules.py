@@ -38,12 +38,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from data_specs.spec import TARGETS
+
 from .gdk import GaussianSchedule
 
 __all__ = ["TARGETS", "StepRule", "PaperStep", "DataEndStep", "GaussianStep", "TrainingInput", "ReverseStep",
-           "build_rule", "rule_from_checkpoint", "step_indices"]
-
-TARGETS = ("step", "data_end")
+           "build_rule", "remaining_distance", "rule_from_checkpoint", "step_indices"]
 
 Phi = Callable[[Tensor, Tensor], Tensor]  # (x_in (B, N, 3), t (B,)) -> phi (B, N, 3)
 

@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader
 
 from data_specs import TrainSection
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, network_state, save_checkpoint
 from .data import TrajectoryPairs
 from .model import ModelConfig
 from .network import DDMNetwork
@@ -164,7 +164,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         if opts.kernel == "ddk" and trained_sampling != opts.step_sampling:
             raise CheckpointError(f"{opts.checkpoint}: trained with step_sampling '{trained_sampling}', requested "
                                   f"'{opts.step_sampling}'; resume with --step-sampling {trained_sampling}, or use another --output")
-        net.load_state_dict({k: v for k, v in ckpt["model"].items() if k != "offset_scale"})
+        net.load_state_dict(network_state(ckpt))
         rule = rule_from_checkpoint(ckpt)
         if ema is not None:  # a checkpoint written without an average starts it at its own weights
             ema = ckpt.get("ema") or {k: v.detach().clone() for k, v in net.state_dict().items()}
@@ -219,7 +219,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                 continue
             batches_in_epoch += 1
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            loss, recon, kl, identity = _loss(model, rule, batch, opts, noise_rng, step)
+            loss, recon, kl, identity = _loss(model, rule, batch, opts, noise_rng)
             if not torch.isfinite(loss):
                 raise FloatingPointError(
                     f"fit: non-finite loss at step {step + 1} (shapes {batch['shape'].tolist()}); no checkpoint "
@@ -311,7 +311,7 @@ def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Consol
                   f"{r['energy_distance']:.3g} (p = {r['p_value']:.2f}; N(0, I) would give {r['energy_distance_standard_normal']:.3g})")
 
 
-def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch.Generator, step: int = 0):
+def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch.Generator):
     """(total, rule loss, kl, identity) of a batch: the rule's per-pair loss, weighted by the step
     sampling's weights (all 1 for uniform: the weighted mean is unbiased), plus the weighted KL."""
     w = batch["weight"]
@@ -373,10 +373,11 @@ def evaluate_pairs(net: DDMNetwork, stores, rule: StepRule, split: str | None = 
     for batch in DataLoader(data, batch_size=32):
         x_t, x_prev = batch["x_t"], batch["x_prev"]
         z = net.encode(batch["x_data"], sample=False)[0] if net.latent else None
-        pred = torch.stack([
-            rule.reverse_step(x_t[i:i + 1], ReverseStep(int(k), int(k) - 1, float(t)),
-                              net.phi(None if z is None else z[i:i + 1]), gen)[0]
-            for i, (k, t) in enumerate(zip(batch["k"], batch["t"]))])
+        pred = torch.empty_like(x_t)
+        for k in batch["k"].unique().tolist():  # one step (and one network call) per frame index
+            rows = batch["k"] == k
+            step = ReverseStep(k, k - 1, float(batch["t"][rows][0]))
+            pred[rows] = rule.reverse_step(x_t[rows], step, net.phi(None if z is None else z[rows]), gen)
         model_sum += float(((pred - x_prev) ** 2).sum(-1).mean(-1).sum())
         id_sum += float(((x_t - x_prev) ** 2).sum(-1).mean(-1).sum())
         n += x_t.shape[0]
