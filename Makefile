@@ -5,6 +5,7 @@
 #   make precompute  SPEC=...  normalize -> template -> DDK trajectories
 #   make train       SPEC=...  fit the regressor on the spec's trajectory store
 #   make eval        EVAL_SPEC=... (or SPEC=...)  DDK vs the GDK baseline: train both, sample, metrics -> report/
+#   make eval-real   the same on the shared pottery vessels (../shared/data), about an hour -> report_pottery/
 #   make bench       speed/memory benchmarks, printed as ratios to a baseline measured in the same run
 PY ?= python3
 VENV ?= .venv
@@ -17,10 +18,12 @@ SPEC ?= data_specs/specs/demo.toml
 EVAL_SPEC ?= $(if $(filter command line,$(origin SPEC)),$(SPEC),data_specs/specs/eval_cpu.toml)
 REPORT ?= report
 REPORT_ARGS ?=
+REAL_SPEC ?= data_specs/specs/pottery_cpu.toml
+REAL_REPORT ?= report_pottery
 DEMO_OUT := runs/demo
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-slow test-all demo precompute normalize template ddk train sample evaluate eval inspect bench clean
+.PHONY: venv test test-slow test-all demo precompute normalize template ddk train sample evaluate eval eval-real inspect bench clean
 
 venv: $(STAMP)
 
@@ -65,7 +68,7 @@ inspect: $(STAMP)
 	$(BIN)/ddm-pipeline inspect $(STORE)
 
 train: $(STAMP)
-	$(BIN)/ddm-train fit $(SPEC)
+	$(BIN)/ddm-train fit $(SPEC) --resume
 
 sample: $(STAMP)
 	$(BIN)/ddm-train sample $(CHECKPOINT)
@@ -75,8 +78,14 @@ eval: $(STAMP)
 	$(BIN)/ddm-pipeline precompute $(EVAL_SPEC)
 	$(BIN)/ddm-train report $(EVAL_SPEC) --output $(REPORT) $(REPORT_ARGS)
 
+# Real data: two DDK processes, then both models trained at once (one process each).
+# Only the CD metrics (the issue's bar) by default: REPORT_ARGS="--emd approx" adds EMD (hours).
+eval-real: $(STAMP)
+	$(BIN)/ddm-pipeline precompute $(REAL_SPEC) --jobs 2
+	$(BIN)/ddm-train report $(REAL_SPEC) --output $(REAL_REPORT) --jobs 2 --emd none $(REPORT_ARGS)
+
 bench: $(STAMP)
 	$(BIN)/python -m bench
 
 clean:
-	rm -rf runs report
+	rm -rf runs report report_pottery

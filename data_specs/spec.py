@@ -11,6 +11,7 @@ import it cheaply.
 from __future__ import annotations
 
 import dataclasses
+import math
 import hashlib
 import json
 import tomllib
@@ -189,6 +190,7 @@ class TrainSection:
     beta: float = 0.05
     step_sampling: str = "uniform"
     target: str = "step"
+    chamfer_weight: float = 0.0
     latent_pathway: str = "film"
     latent_schedule: str = "joint"
     prior_steps: int = 2000
@@ -203,6 +205,7 @@ class TrainSection:
     output: str = ""
 
     def check(self, where: str) -> None:
+        check_finite(where, self)  # also reached from command-line overrides (FitOptions)
         _choice(where, "kernel", self.kernel, KERNELS)
         _choice(where, "model_size", self.model_size, MODEL_SIZES)
         _choice(where, "conditioning", self.conditioning, CONDITIONINGS)
@@ -216,7 +219,7 @@ class TrainSection:
         for name in ("workers", "warmup_steps", "prior_steps"):
             _at_least(where, name, getattr(self, name), 0)
         _positive(where, "lr", self.lr)
-        for name in ("weight_decay", "beta", "kl_weight", "grad_clip", "ema_decay"):
+        for name in ("weight_decay", "beta", "kl_weight", "grad_clip", "ema_decay", "chamfer_weight"):
             _at_least(where, name, getattr(self, name), 0.0)
         if self.latent_schedule == "staged" and (self.prior != "flow" or self.conditioning != "latent"):
             raise SpecError(f"{where}.latent_schedule: 'staged' fits a flow prior to a latent model's posterior; "
@@ -314,7 +317,19 @@ class Spec:
         where = self.path or "<spec>"
         for f in dataclasses.fields(self):
             if f.name != "path":
+                check_finite(f"{where}: [{f.name}]", getattr(self, f.name))
                 getattr(self, f.name).check(f"{where}: [{f.name}]")
+
+
+def check_finite(where: str, section: Any) -> None:
+    """Every float field (and float list) of a section dataclass is finite: NaN and inf fail every
+    range check silently (``nan < low`` is False), so they are refused here, by name."""
+    for f in dataclasses.fields(section):
+        value = getattr(section, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        for v in items:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise SpecError(f"{where}.{f.name}: must be a finite number, got {value}")
 
 
 # Precompute fields introduced after stores of schema 1 existed, whose defaults reproduce the old

@@ -96,6 +96,12 @@ def test_unknown_spec_field_names_file_section_and_field(tmp_path):
     ('[cooking]\nx = 1\n', r"unknown section \[cooking\]"),
     ('[template]\nkind = "given"\n', r"\[template\]\.path: required when kind = 'given'"),
     ('[ddk\nsteps=1', r"not valid TOML"),
+    # NaN and inf pass every range check (nan < low is False): each float field is refused by name
+    ('[ddk]\nnoise_std_start = nan\n', r"\[ddk\]\.noise_std_start: must be a finite number, got nan"),
+    ('[ddk]\nlambda_c = nan\n', r"\[ddk\]\.lambda_c: must be a finite number"),
+    ('[train]\nbeta = nan\n', r"\[train\]\.beta: must be a finite number"),
+    ('[train]\nlr = inf\n', r"\[train\]\.lr: must be a finite number, got inf"),
+    ('[source]\nsplit_fractions = [0.5, nan, 0.5]\n', r"\[source\]\.split_fractions: must be a finite number"),
 ])
 def test_wrong_spec_values(tmp_path, body, match):
     spec = tmp_path / "s.toml"
@@ -132,3 +138,12 @@ def test_write_shape_refuses_nan(tmp_path):
     with pytest.raises(StoreError, match="non-finite"):
         write_shape(g, 0, frames, 0.0)
     assert not g["complete"][0]
+
+
+def test_non_finite_command_line_override_is_refused(tmp_path):
+    from trainer.train import FitOptions
+
+    from data_specs.spec import TrainSection
+
+    with pytest.raises(SpecError, match=r"command-line options / \[train\]\.kl_weight: must be a finite number"):
+        FitOptions.from_section(TrainSection(), ["s.zarr"], tmp_path, kl_weight=float("nan"))

@@ -73,6 +73,7 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     demo_train = load_spec(spec).train
     assert ddk_budget.pop("step_sampling") == demo_train.step_sampling  # as demo.toml
     assert ddk_budget.pop("target") == demo_train.target
+    assert ddk_budget.pop("chamfer_weight") == demo_train.chamfer_weight
     assert gdk_budget == {**ddk_budget, "gdk_steps": gdk_budget["gdk_steps"]}
     # the yardstick row: training shapes replayed as samples, against the same references
     assert data["replayed"]["n"] >= 1 and math.isfinite(data["replayed"]["metrics"]["MMD-CD"])
@@ -148,3 +149,24 @@ def test_eval_spec_is_a_sized_pointcloud_experiment():
                      for i in range(spec.source.count))
     assert splits["test"] >= 16 and splits["train"] >= 3 * splits["test"], splits
     assert f"{splits['train']} train / {splits['val']} val / {splits['test']} test" in (SPECS_DIR / "eval_cpu.toml").read_text()
+
+
+def test_two_jobs_train_both_kernels_at_once_and_match_one_process(report, tmp_path):
+    """`--jobs 2`: DDK and GDK trained by two child processes, then the report as usual; the
+    models are bit for bit those of the one-process report (training is seeded per kernel)."""
+    import torch
+
+    spec, out, _ = report
+    result = _report(spec, tmp_path / "r2", "--jobs", 2)
+    assert result.exit_code == 0, result.output
+    assert "training ddk and gdk in 2 processes" in " ".join(result.output.split())
+    for kernel in ("ddk", "gdk"):
+        assert (tmp_path / "r2" / kernel / "train" / "report_fit.log").stat().st_size > 0
+        a = torch.load(out / kernel / "train" / "checkpoint.pt", weights_only=False)["model"]
+        b = torch.load(tmp_path / "r2" / kernel / "train" / "checkpoint.pt", weights_only=False)["model"]
+        assert all(torch.equal(a[k], b[k]) for k in a), kernel
+    first = json.loads((out / "metrics.json").read_text())["kernels"]
+    second = json.loads((tmp_path / "r2" / "metrics.json").read_text())["kernels"]
+    for kernel in ("ddk", "gdk"):
+        for key, _, _ in PAPER_SCALES:
+            assert first[kernel]["metrics"][key] == second[kernel]["metrics"][key], (kernel, key)

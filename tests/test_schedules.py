@@ -141,3 +141,42 @@ def test_build_rule_measures_the_store(tmp_path):
     assert isinstance(build_rule("ddk", "step", data, meta, 0.0, 10), PaperStep)
     with pytest.raises(ValueError, match="target"):
         build_rule("ddk", "x0", data, meta, 0.0, 10)
+
+
+def test_set_chamfer_by_hand_and_against_the_metric():
+    from trainer.metrics import chamfer_distance
+    from trainer.schedules import set_chamfer
+
+    a = torch.tensor([[[0.0, 0, 0], [1, 0, 0]]])
+    b = torch.tensor([[[0.0, 0, 0], [0, 2, 0], [1, 0, 1]]])
+    # a->b: 0 and 1 (to (1,0,1)), mean 0.5; b->a: 0, 4, 1, mean 5/3
+    assert set_chamfer(a, b).item() == pytest.approx(0.5 + 5 / 3, rel=1e-5)
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(size=(40, 3)), rng.normal(size=(30, 3))
+    got = set_chamfer(torch.tensor(x[None]), torch.tensor(y[None])).item()
+    assert got == pytest.approx(chamfer_distance(x, y), rel=1e-6)
+
+
+def test_chamfer_weight_adds_the_set_term_and_ignores_point_order():
+    torch.manual_seed(0)
+    template, target = torch.randn(6, 3), torch.randn(2, 6, 3)
+    common = dict(frame_times=[0, 10], steps=10, beta=0.0, scale=0.5, remaining=[0.0, 1.0])
+    plain = DataEndStep(template, **common)
+    with_set = DataEndStep(template, chamfer_weight=2.0, **common)
+    batch = {"x_t": template.expand(2, -1, -1), "x_end": target, "t": torch.ones(2)}
+    gen = torch.Generator().manual_seed(0)
+    inp = with_set.training_input(batch, gen)
+    phi = torch.randn(2, 6, 3)
+    from trainer.schedules import set_chamfer
+
+    pred = inp.x_in + 0.5 * phi
+    assert torch.allclose(with_set.loss(phi, inp),
+                          plain.loss(phi, inp) + 2.0 * set_chamfer(pred, target) / 0.25, rtol=1e-5)
+    # a prediction that is the target with its points permuted pays only the per-point part
+    perm = target[:, torch.randperm(6)]
+    exact_set = (perm - inp.x_in) / 0.5
+    assert torch.allclose(with_set.loss(exact_set, inp), plain.loss(exact_set, inp), atol=1e-5)
+    assert (plain.loss(exact_set, inp) > 0).all()
+    # the weight travels with the checkpoint
+    ckpt = {"template_vertices": template, "step_rule": with_set.to_dict()}
+    assert rule_from_checkpoint(ckpt).chamfer_weight == 2.0

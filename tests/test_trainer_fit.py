@@ -80,6 +80,24 @@ def test_resume_equals_uninterrupted(store, tmp_path, step_sampling):
         assert torch.equal(a[k], b[k]), k
 
 
+@pytest.mark.parametrize("kernel,conditioning,prior,chamfer_weight", [
+    ("ddk", "latent", "normal", 0.0), ("ddk", "latent", "flow", 1.0), ("gdk", "latent", "normal", 0.0), ("gdk", "none", "normal", 0.0)])
+def test_resume_is_bit_identical_for_every_kernel_and_conditioning(store, tmp_path, kernel, conditioning, prior,
+                                                                   chamfer_weight):
+    """z is drawn from a generator the checkpoint stores (not the global RNG, which the DataLoader
+    iterator created on resume also draws from): a latent model resumes bit for bit too."""
+    kw = dict(max_steps=24, checkpoint_every=8, kernel=kernel, conditioning=conditioning, prior=prior, latent_dim=8,
+              chamfer_weight=chamfer_weight)
+    straight = fit(_opts(store, tmp_path / "a", **kw))
+    fit(_opts(store, tmp_path / "b", stop_at=11, **kw))
+    torch.rand(5)  # a caller that draws from the global RNG between runs changes nothing
+    resumed = fit(_opts(store, tmp_path / "b", resume=True, **kw))
+    a = torch.load(straight.checkpoint, weights_only=False)["model"]
+    b = torch.load(resumed.checkpoint, weights_only=False)["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
 def test_resume_equals_uninterrupted_with_the_generator_recipe(store, tmp_path):
     """Data-end target, template step sampling, warm-up, clipping and the weights' average: a resumed
     run ends bit for bit where an uninterrupted one does, EMA included, and samples with the EMA."""
@@ -222,3 +240,45 @@ def test_loss_weights_each_pair():
     first = ((pred[0] - x_prev[0]) ** 2).sum(-1).mean() / 0.25
     assert float(recon) == pytest.approx(float(first) * 2 / 2, rel=1e-5)  # (2 * L0 + 0 * L1) / 2
     assert float(identity) == pytest.approx(float(((x_t[0] - x_prev[0]) ** 2).sum(-1).mean() / 0.25), rel=1e-5)
+
+
+def test_fit_refuses_to_replace_a_finished_run(trained, store, tmp_path):
+    result, out = trained
+    before = result.checkpoint.read_bytes()
+    log = (out / "metrics.jsonl").read_text()
+    with pytest.raises(CheckpointError, match=r"already there; pass --resume .* --overwrite"):
+        fit(_opts(store, out, max_steps=5))
+    assert result.checkpoint.read_bytes() == before and (out / "metrics.jsonl").read_text() == log
+    # --overwrite replaces it
+    other = tmp_path / "copy"
+    other.mkdir()
+    (other / "checkpoint.pt").write_bytes(before)
+    replaced = fit(_opts(store, other, max_steps=5, log_every=5, checkpoint_every=5, overwrite=True))
+    assert load_checkpoint(replaced.checkpoint)["step"] == 5
+
+
+def test_fit_refuses_an_incomplete_store_unless_allowed(tmp_path):
+    import zarr
+
+    from data_specs import StoreError
+
+    path = tmp_path / "half.zarr"
+    mock_trajectory_store(path, n_shapes=6, steps=10, interval=2, n_points=64)
+    zarr.open_group(str(path), mode="r+")["complete"][3:] = False  # a killed ddk: 3 of 6 shapes
+    with pytest.raises(StoreError, match=r"only 3 of 6 shapes are complete.*--allow-incomplete"):
+        fit(_opts(path, tmp_path / "a", max_steps=2))
+    assert not (tmp_path / "a" / "checkpoint.pt").exists()
+    done = fit(_opts(path, tmp_path / "b", max_steps=2, batch_size=4, allow_incomplete=True))
+    assert done.steps == 2
+
+
+def test_resume_on_other_stores_and_oversized_batches_are_refused(store, tmp_path):
+    out = tmp_path / "run"
+    fit(_opts(store, out, max_steps=4, checkpoint_every=2, stop_at=2))
+    bigger = tmp_path / "bigger.zarr"
+    mock_trajectory_store(bigger, n_shapes=12, steps=10, interval=2, n_points=256)
+    with pytest.raises(CheckpointError, match=r"pairs per epoch|other stores"):
+        fit(_opts(bigger, out, max_steps=4, resume=True))
+    # an epoch of the mock store is 8 shapes x 5 pairs = 40 training pairs at most
+    with pytest.raises(ValueError, match=r"batch size 4000 exceeds the \d+ training pairs"):
+        fit(_opts(store, tmp_path / "big", batch_size=4000))

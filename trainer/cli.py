@@ -58,6 +58,7 @@ def fit(
     kl_weight: Annotated[Optional[float], typer.Option("--kl-weight", min=0.0, help="Weight of KL(q(z|x) || prior) in the loss (latent mode).")] = None,
     step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch), motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged) or template (the pair out of the template as often as all others together, weights 1; for --target data_end).")] = None,
     target: Annotated[Optional[str], typer.Option("--target", help="DDK only: what phi regresses. step (the paper: x_{t-1}) or data_end (the trajectory's frame 0; a sampling step covers the DDK's share of the remaining way).")] = None,
+    chamfer_weight: Annotated[Optional[float], typer.Option("--chamfer-weight", min=0.0, help="DDK only: weight of a set term, the chamfer distance of phi's prediction to its target frame, beside the per-point error (0 = the paper's per-point loss alone).")] = None,
     latent_pathway: Annotated[Optional[str], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding) or concat (also concatenated to every point's input and head).")] = None,
     latent_schedule: Annotated[Optional[str], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).")] = None,
     prior_steps: Annotated[Optional[int], typer.Option("--prior-steps", min=0, help="Staged schedule: optimizer steps of the prior fit.")] = None,
@@ -76,6 +77,8 @@ def fit(
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of weights, data order and noise.")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from OUTPUT/checkpoint.pt if present.")] = False,
+    allow_incomplete: Annotated[bool, typer.Option("--allow-incomplete", help="Train on a store whose DDK has not finished (its complete shapes only); without it fit refuses such a store.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run in OUTPUT (checkpoint.pt, metrics.jsonl). Without it or --resume, fit refuses to touch a folder that holds a run.")] = False,
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch (1 is usually fastest on a small, shared CPU).")] = 1,
     stop_at: Annotated[int, typer.Option("--stop-at", min=0, help="Stop after this many steps (checkpointed; --resume continues). The schedule still spans --max-steps.")] = 0,
 ):
@@ -88,11 +91,11 @@ def fit(
     stores = store or s.train_stores
     opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, kernel=kernel, model_size=model_size,
                   conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
-                  step_sampling=step_sampling, target=target, latent_pathway=latent_pathway,
+                  step_sampling=step_sampling, target=target, chamfer_weight=chamfer_weight, latent_pathway=latent_pathway,
                   latent_schedule=latent_schedule, prior_steps=prior_steps, ema_decay=ema_decay, grad_clip=grad_clip,
                   warmup_steps=warmup_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
                   beta=beta, checkpoint_every=checkpoint_every, log_every=log_every, shuffle_buffer=shuffle_buffer, workers=workers, seed=seed, device=device, resume=resume,
-                  stop_at=stop_at, threads=threads)
+                  overwrite=overwrite, allow_incomplete=allow_incomplete, stop_at=stop_at, threads=threads)
     _guard(run_fit, opts, console)
 
 
@@ -214,6 +217,8 @@ def report(
     jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self or dpm3d (DPM3D's compatibility grid).")] = "self",
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda (training and sampling; metrics run on the CPU).")] = "auto",
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
+    jobs: Annotated[int, typer.Option("--jobs", min=1, max=2, help="2: train the DDK and GDK models at once, one process each (two cores), then sample and compare as usual.")] = 1,
+    train_only: Annotated[Optional[str], typer.Option("--train-only", help="Train only this kernel (ddk or gdk) and stop; what --jobs 2 runs in each process.")] = None,
 ):
     """DDK vs the GDK baseline at one budget: train both, sample as many shapes as the reference split, compare.
 
@@ -226,7 +231,19 @@ def report(
                        seed=seed, checkpoint_every=checkpoint_every, log_every=log_every)
     opts = ReportOptions(output=output, split=split, train_overrides=overrides, gdk_steps=gdk_steps,
                          sample_steps=sample_steps, sample_seed=sample_seed, normalization=normalization, emd=emd,
-                         emd_points=emd_points, jsd_mode=jsd_mode, device=device, threads=threads)
+                         emd_points=emd_points, jsd_mode=jsd_mode, device=device, threads=threads,
+                         train_only=train_only)
+    if jobs > 1 and train_only is None:
+        import sys
+
+        from .report import train_kernels_in_parallel
+
+        # the children need only what training depends on
+        command = [sys.executable, "-m", "trainer", "report", str(spec), "--output", str(output), "--gdk-steps",
+                   str(gdk_steps), "--device", device, "--threads", str(threads)]
+        for name, value in overrides.items():
+            command += [f"--{name.replace('_', '-')}", str(value)]
+        _guard(train_kernels_in_parallel, command, output, console)
     _guard(run_report, spec, opts, console)
 
 

@@ -46,7 +46,7 @@ BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior
                  "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "latent_schedule", "prior_steps",
                  "ema_decay", "grad_clip", "warmup_steps")
 # DDK-only fields: what the regressor imitates and which pairs it sees (GDK has no trajectories)
-DDK_FIELDS = ("step_sampling", "target")
+DDK_FIELDS = ("step_sampling", "target", "chamfer_weight")
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -75,6 +75,7 @@ class ReportOptions:
     jsd_mode: str = "self"
     device: str = "auto"
     threads: int = 1
+    train_only: str | None = None  # train this kernel and stop (what `--jobs 2` runs per kernel)
 
 
 def git_commit(root: Path = PROJECT_ROOT) -> str:
@@ -265,6 +266,10 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
                           "set [template].n_vertices = [normalize].n_points in the spec")
     opts.output.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    if opts.train_only is not None:
+        if opts.train_only not in KERNELS:
+            raise ReportError(f"--train-only must be one of {', '.join(KERNELS)}, got {opts.train_only!r}")
+        return {"train": train_kernel(spec, opts.train_only, opts, console)}
     kernels: dict[str, dict] = {}
     for kernel in KERNELS:
         console.rule(f"{kernel.upper()}")
@@ -313,6 +318,35 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
     console.print(f"report: wrote {opts.output}/ (metrics.json, report.md, samples_ddk.png, samples_gdk.png, "
                   f"reference.png, loss.png) in {report['seconds_this_run']:.0f} s")
     return report
+
+
+def train_kernels_in_parallel(command: list[str], output: Path, console: Console) -> None:
+    """Fit both kernels at once, one child process each (`command` + ``--train-only KERNEL``).
+
+    `command`: a ``ddm-train report`` command line with the training options; each child logs to OUTPUT/KERNEL/train/report_fit.log.  The report proper then reuses both models.
+    Raises ReportError naming the log of a child that failed; what it trained is kept.
+    """
+    import subprocess
+
+    children, logs = [], []
+    for kernel in KERNELS:
+        log = output / kernel / "train" / "report_fit.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        logs.append(log)
+        with log.open("a") as f:
+            children.append(subprocess.Popen([*command, "--train-only", kernel], stdout=f,
+                                             stderr=subprocess.STDOUT))
+    console.print(f"report: training {' and '.join(KERNELS)} in {len(children)} processes "
+                  f"(logs: {', '.join(str(p) for p in logs)})")
+    try:
+        codes = [c.wait() for c in children]
+    except BaseException:
+        for c in children:
+            c.terminate()
+        raise
+    failed = [str(log) for log, code in zip(logs, codes) if code != 0]
+    if failed:
+        raise ReportError(f"training failed, see {', '.join(failed)}; what was trained is kept, rerun to continue")
 
 
 def _check_evaluation(opts: ReportOptions) -> None:

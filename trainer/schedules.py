@@ -118,6 +118,7 @@ class _DDKRule(StepRule):
     steps: int  # T
     beta: float  # variance of the noise added to x_t, in training and sampling
     scale: float  # units of phi
+    chamfer_weight: float = 0.0  # weight of the set term: chamfer of the prediction to its target frame
 
     def _time(self, k: int) -> float:
         return self.frame_times[k] / self.steps
@@ -136,14 +137,17 @@ class _DDKRule(StepRule):
         return x + _noise(x.shape, generator, x.device, self.beta**0.5)
 
     def _loss_against(self, prediction: Tensor, target: Tensor) -> Tensor:
-        return ((prediction - target) ** 2).sum(-1).mean(-1) / self.scale**2
+        per_point = ((prediction - target) ** 2).sum(-1).mean(-1)
+        if self.chamfer_weight > 0:
+            per_point = per_point + self.chamfer_weight * set_chamfer(prediction, target)
+        return per_point / self.scale**2
 
     def loss(self, phi: Tensor, inp: TrainingInput) -> Tensor:
         return self._loss_against(inp.x_in + self.scale * phi, inp.target)
 
     def _dict(self) -> dict:
         return {"kind": self.kind, "frame_times": list(self.frame_times), "steps": self.steps, "beta": self.beta,
-                "scale": float(self.scale)}
+                "scale": float(self.scale), "chamfer_weight": float(self.chamfer_weight)}
 
 
 @dataclass
@@ -235,6 +239,13 @@ class GaussianStep(StepRule):
         return {"kind": self.kind, "n_points": self.n_points, "gdk_steps": self.schedule.steps}
 
 
+def set_chamfer(a: Tensor, b: Tensor) -> Tensor:
+    """Chamfer distance of point sets a (B, N, 3) and b (B, M, 3) -> (B,): squared nearest-neighbour
+    distances, averaged per direction and summed (the metric of :mod:`trainer.metrics`)."""
+    d = torch.cdist(a, b).square()  # (B, N, M); the matmul path: its ~1e-3 error is harmless in a loss
+    return d.min(-1).values.mean(-1) + d.min(-2).values.mean(-1)
+
+
 def _rms(pairs: Iterable[dict], key_a: str, key_b: str, limit: int) -> float:
     """RMS per-coordinate difference of item[key_a] - item[key_b] over the first `limit` items."""
     total, count = 0.0, 0
@@ -260,7 +271,7 @@ def remaining_distance(frames_of_shapes: Iterable[np.ndarray]) -> np.ndarray:
 
 
 def build_rule(kernel: str, target: str, dataset, meta: dict, beta: float, gdk_steps: int,
-               measure_pairs: int = 256, measure_shapes: int = 32) -> StepRule:
+               measure_pairs: int = 256, measure_shapes: int = 32, chamfer_weight: float = 0.0) -> StepRule:
     """The rule of a new run, its units measured on the training stream of `dataset`.
 
     meta: the store facts (template_vertices, frame_times, steps, n_target_points).
@@ -270,7 +281,7 @@ def build_rule(kernel: str, target: str, dataset, meta: dict, beta: float, gdk_s
     if kernel != "ddk":
         raise ValueError(f"kernel must be ddk or gdk, got {kernel!r}")
     common = dict(template=meta["template_vertices"].float(), frame_times=list(meta["frame_times"]),
-                  steps=int(meta["steps"]), beta=float(beta))
+                  steps=int(meta["steps"]), beta=float(beta), chamfer_weight=float(chamfer_weight))
     if target == "step":
         return PaperStep(scale=_rms(dataset, "x_t", "x_prev", measure_pairs), **common)
     if target == "data_end":
@@ -291,7 +302,7 @@ def rule_from_checkpoint(ckpt: dict) -> StepRule:
     if d["kind"] == "gdk":
         return GaussianStep(int(d["n_points"]), GaussianSchedule(steps=int(d["gdk_steps"])))
     common = dict(template=template, frame_times=list(d["frame_times"]), steps=int(d["steps"]), beta=float(d["beta"]),
-                  scale=float(d["scale"]))
+                  scale=float(d["scale"]), chamfer_weight=float(d.get("chamfer_weight", 0.0)))
     if d["kind"] == "ddk_step":
         return PaperStep(**common)
     if d["kind"] == "ddk_data_end":

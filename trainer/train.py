@@ -29,7 +29,7 @@ import zarr
 from rich.console import Console
 from torch.utils.data import DataLoader
 
-from data_specs import TrainSection
+from data_specs import StoreError, TrainSection
 
 from .checkpoint import CheckpointError, load_checkpoint, network_state, save_checkpoint
 from .data import TrajectoryPairs
@@ -45,6 +45,8 @@ class FitOptions(TrainSection):
 
     device: str = "auto"
     resume: bool = False
+    allow_incomplete: bool = False  # train on a store whose DDK has not finished (its complete shapes)
+    overwrite: bool = False  # replace an existing run in `output` (without it and --resume, fit refuses)
     gdk_steps: int = 100
     stop_at: int = 0  # stop (with a checkpoint) after this many steps; the schedule still spans max_steps
     threads: int = 1  # CPU threads for torch (2 were rarely faster here, and much slower under load)
@@ -130,6 +132,9 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         torch.set_num_threads(opts.threads)
     is_main = rank == 0
     out = Path(opts.output)
+    if opts.checkpoint.exists() and not (opts.resume or opts.overwrite):
+        raise CheckpointError(f"{opts.checkpoint}: a run is already there; pass --resume to continue (or reuse) it, "
+                              f"--overwrite to replace it, or --output for a new folder")
     out.mkdir(parents=True, exist_ok=True)
 
     if opts.kernel == "gdk" and opts.step_sampling != "uniform":
@@ -139,10 +144,20 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         opts = dataclasses.replace(opts, step_sampling="uniform")
     dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
                               rank=rank, world_size=world)
+    for info in dataset.infos:
+        if info.n_complete < info.n_shapes and not opts.allow_incomplete:
+            raise StoreError(f"{info.path}: only {info.n_complete} of {info.n_shapes} shapes are complete (a killed or "
+                             f"running `ddm-pipeline ddk`?); finish it with `ddm-pipeline ddk SPEC` (it resumes), or pass "
+                             f"--allow-incomplete to train on the complete ones")
+    if opts.batch_size > dataset.pairs_per_epoch:
+        raise ValueError(f"batch size {opts.batch_size} exceeds the {dataset.pairs_per_epoch} training pairs of an epoch "
+                         f"(per process); lower --batch-size to at most {dataset.pairs_per_epoch}")
     resuming = opts.resume and opts.checkpoint.exists()
     meta = _store_meta(opts.stores)
+    meta["pairs_per_epoch"] = dataset.pairs_per_epoch
     # the rule's units come from a uniform stream, whatever the step sampling
-    rule = None if resuming else build_rule(opts.kernel, opts.target, dataset, meta, opts.beta, opts.gdk_steps)
+    rule = None if resuming else build_rule(opts.kernel, opts.target, dataset, meta, opts.beta, opts.gdk_steps,
+                                                chamfer_weight=opts.chamfer_weight)
     if opts.step_sampling != "uniform":
         dataset.set_repeats(store_repeats(dataset.paths, dataset.infos, opts.step_sampling))
     torch.manual_seed(opts.seed)  # same initial weights on every rank
@@ -156,6 +171,10 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     else:  # the schedule of runs before warm-up existed (bit-identical resumes)
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=opts.max_steps)
     noise_rng = torch.Generator().manual_seed(opts.seed * 1009 + rank + 1)
+    # Every random draw of training comes from a generator the checkpoint stores, never the global
+    # RNG (which DataLoader iterators and libraries also draw from), so a resume is bit-identical.
+    latent_rng = torch.Generator().manual_seed(opts.seed * 1013 + rank + 7)
+    loader_rng = torch.Generator().manual_seed(opts.seed * 1019 + rank + 3)
     ema = {k: v.detach().clone() for k, v in net.state_dict().items()} if opts.ema_decay > 0 else None
     step, epoch, skip = 0, 0, 0
     if resuming:
@@ -164,6 +183,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         if opts.kernel == "ddk" and trained_sampling != opts.step_sampling:
             raise CheckpointError(f"{opts.checkpoint}: trained with step_sampling '{trained_sampling}', requested "
                                   f"'{opts.step_sampling}'; resume with --step-sampling {trained_sampling}, or use another --output")
+        _check_same_stores(opts.checkpoint, ckpt, meta)
         net.load_state_dict(network_state(ckpt))
         rule = rule_from_checkpoint(ckpt)
         if ema is not None:  # a checkpoint written without an average starts it at its own weights
@@ -172,6 +192,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         scheduler.load_state_dict(ckpt["scheduler"])
         torch.set_rng_state(ckpt["rng"])
         noise_rng.set_state(ckpt["noise_rng"][rank] if isinstance(ckpt["noise_rng"], list) else ckpt["noise_rng"])
+        if ckpt.get("latent_rng") is not None:  # checkpoints before it drew z from the global RNG
+            latent_rng.set_state(ckpt["latent_rng"][rank])
         # each rank's own stream position (ranks can hold a different number of batches per epoch)
         positions = ckpt.get("positions") or [(ckpt["epoch"], ckpt["batches_in_epoch"])] * world
         if len(positions) != world:
@@ -184,7 +206,9 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
 
-    loader_kwargs = dict(batch_size=opts.batch_size, num_workers=opts.workers, pin_memory=device.type == "cuda")
+    # the loader's generator only seeds worker processes; the stream order is the dataset's own
+    loader_kwargs = dict(batch_size=opts.batch_size, num_workers=opts.workers, pin_memory=device.type == "cuda",
+                         generator=loader_rng)
     dataset.set_epoch(epoch)
     batches = iter(DataLoader(dataset, **loader_kwargs))
     for _ in range(skip):  # replay the stream position of the checkpoint (same seeds -> same batches)
@@ -197,7 +221,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     if is_main:
         console.print(f"fit: {opts.kernel} {opts.model_size}/{opts.conditioning} on {dataset.pairs_per_epoch} training pairs "
                       f"per epoch ({', '.join(opts.stores)}), device {device}, world {world}, batch {opts.batch_size}")
-    window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
+    window_loss, window_id, window_n, window_samples, t_window = 0.0, 0.0, 0, 0, time.perf_counter()
     last_loss = logged_loss = float("nan")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -219,7 +243,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                 continue
             batches_in_epoch += 1
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            loss, recon, kl, identity = _loss(model, rule, batch, opts, noise_rng)
+            loss, recon, kl, identity = _loss(model, rule, batch, opts, noise_rng, latent_rng)
             if not torch.isfinite(loss):
                 raise FloatingPointError(
                     f"fit: non-finite loss at step {step + 1} (shapes {batch['shape'].tolist()}); no checkpoint "
@@ -236,10 +260,11 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
             window_loss += float(recon)
             window_id += float(identity)
             window_n += 1
+            window_samples += int(batch["weight"].shape[0])
             last_loss = float(loss.detach())
             if step % opts.log_every == 0 or step == opts.max_steps:
                 dt = time.perf_counter() - t_window
-                rate = window_n * opts.batch_size * world / max(dt, 1e-9)
+                rate = window_samples * world / max(dt, 1e-9)
                 record = {"step": step, "epoch": epoch, "loss": window_loss / window_n, "identity_loss": window_id / window_n,
                           "kl": float(kl), "lr": scheduler.get_last_lr()[0], "samples_per_s": rate}
                 if is_main:
@@ -247,9 +272,10 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                         f.write(json.dumps(record) + "\n")
                 logged_loss = record["loss"]
                 progress.update(task, completed=step, loss=f"{record['loss']:.3e}", rate=f"{rate:.0f}")
-                window_loss, window_id, window_n, t_window = 0.0, 0.0, 0, time.perf_counter()
+                window_loss, window_id, window_n, window_samples, t_window = 0.0, 0.0, 0, 0, time.perf_counter()
             if step % opts.checkpoint_every == 0 or step == end:
                 noise_states = _gather(noise_rng.get_state(), world)
+                latent_states = _gather(latent_rng.get_state(), world)
                 positions = _gather((epoch, batches_in_epoch), world)
                 if is_main:
                     save_checkpoint(opts.checkpoint, {
@@ -258,7 +284,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                         "model": net.state_dict(), "ema": ema, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                         "step": step, "epoch": epoch, "batches_in_epoch": batches_in_epoch,
                         "positions": positions if world > 1 else [positions],
-                        "rng": torch.get_rng_state(), "noise_rng": noise_states,
+                        "rng": torch.get_rng_state(), "noise_rng": noise_states, "latent_rng": latent_states if world > 1 else [latent_states],
                     })
     if is_main and opts.latent_schedule == "staged" and step >= opts.max_steps:
         _fit_prior_stage(opts, dataset, console)
@@ -311,12 +337,14 @@ def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Consol
                   f"{r['energy_distance']:.3g} (p = {r['p_value']:.2f}; N(0, I) would give {r['energy_distance_standard_normal']:.3g})")
 
 
-def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch.Generator):
+def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch.Generator,
+          latent_rng: torch.Generator | None = None):
     """(total, rule loss, kl, identity) of a batch: the rule's per-pair loss, weighted by the step
-    sampling's weights (all 1 for uniform: the weighted mean is unbiased), plus the weighted KL."""
+    sampling's weights (all 1 for uniform: the weighted mean is unbiased), plus the weighted KL.
+    noise_rng draws the rule's noise, latent_rng the reparameterisation of z."""
     w = batch["weight"]
     inp = rule.training_input(batch, noise_rng)
-    phi, kl = model(inp.x_in, inp.t, batch["x_data"])
+    phi, kl = model(inp.x_in, inp.t, batch["x_data"], generator=latent_rng)
     recon = (rule.loss(phi, inp) * w).mean()
     identity = (inp.identity * w).mean()
     kl_mean = kl.mean()
@@ -340,6 +368,18 @@ def _gather(value, world: int):
     values = [None] * world
     torch.distributed.all_gather_object(values, value)
     return values
+
+
+def _check_same_stores(path: Path, ckpt: dict, meta: dict) -> None:
+    """A resumed run must stream the stores it was trained on: same stores, same specs, same pairs."""
+    trained, now = ckpt.get("store_specs"), meta["store_specs"]
+    if trained is not None and sorted(trained.values()) != sorted(now.values()):
+        raise CheckpointError(f"{path}: trained on other stores ({', '.join(trained)}) than given ({', '.join(now)}), "
+                              f"or on stores since rebuilt; resume with the same --store, or use another --output")
+    pairs = ckpt.get("pairs_per_epoch")
+    if pairs is not None and pairs != meta["pairs_per_epoch"]:
+        raise CheckpointError(f"{path}: trained on {pairs} pairs per epoch, the stores now give {meta['pairs_per_epoch']} "
+                              f"(shapes added or removed since); resume on the same stores, or use another --output")
 
 
 def _store_meta(stores) -> dict:
