@@ -32,6 +32,8 @@ PRIORS = ("normal", "flow")
 KERNELS = ("ddk", "gdk")
 STEP_SAMPLINGS = ("uniform", "motion", "template")
 TARGETS = ("step", "data_end")
+# What the data-end rule feeds phi: the stored DDK frames, or the states its sampler passes through
+DATA_END_INPUTS = ("frames", "sampler")
 LATENT_PATHWAYS = ("film", "concat")
 LATENT_SCHEDULES = ("joint", "staged")
 
@@ -191,6 +193,7 @@ class TrainSection:
     step_sampling: str = "uniform"
     target: str = "step"
     chamfer_weight: float = 0.0
+    inputs: str = "frames"
     latent_pathway: str = "film"
     latent_schedule: str = "joint"
     prior_steps: int = 2000
@@ -212,6 +215,10 @@ class TrainSection:
         _choice(where, "prior", self.prior, PRIORS)
         _choice(where, "step_sampling", self.step_sampling, STEP_SAMPLINGS)
         _choice(where, "target", self.target, TARGETS)
+        _choice(where, "inputs", self.inputs, DATA_END_INPUTS)
+        if self.inputs != "frames" and self.target != "data_end":
+            raise SpecError(f"{where}.inputs: {self.inputs!r} applies to target = \"data_end\" only (got target "
+                            f"{self.target!r}); set inputs = \"frames\"")
         _choice(where, "latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
         _choice(where, "latent_schedule", self.latent_schedule, LATENT_SCHEDULES)
         for name in ("latent_dim", "batch_size", "max_steps", "checkpoint_every", "log_every", "shuffle_buffer"):

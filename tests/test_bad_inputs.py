@@ -101,6 +101,7 @@ def test_unknown_spec_field_names_file_section_and_field(tmp_path):
     ('[ddk]\nlambda_c = nan\n', r"\[ddk\]\.lambda_c: must be a finite number"),
     ('[train]\nbeta = nan\n', r"\[train\]\.beta: must be a finite number"),
     ('[train]\nlr = inf\n', r"\[train\]\.lr: must be a finite number, got inf"),
+    ('[train]\ninputs = "sampler"\n', r"\[train\]\.inputs: 'sampler' applies to target = \"data_end\" only"),
     ('[source]\nsplit_fractions = [0.5, nan, 0.5]\n', r"\[source\]\.split_fractions: must be a finite number"),
 ])
 def test_wrong_spec_values(tmp_path, body, match):
@@ -147,3 +148,21 @@ def test_non_finite_command_line_override_is_refused(tmp_path):
 
     with pytest.raises(SpecError, match=r"command-line options / \[train\]\.kl_weight: must be a finite number"):
         FitOptions.from_section(TrainSection(), ["s.zarr"], tmp_path, kl_weight=float("nan"))
+
+
+def test_evaluate_names_the_file_with_nan_or_no_points(tmp_path):
+    from trainer.cli import app as trainer_app
+    from trainer.evaluate import load_clouds
+
+    good = np.random.default_rng(0).normal(size=(3, 16, 3)).astype(np.float32)
+    nan = good.copy()
+    nan[1, 4, 2] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    np.save(tmp_path / "empty.npy", np.zeros((0, 16, 3), np.float32))
+    np.save(tmp_path / "good.npy", good)
+    with pytest.raises(ValueError, match=r"nan\.npy: 1 of 3 clouds hold NaN or inf coordinates \(first: cloud 1\)"):
+        load_clouds(tmp_path / "nan.npy")
+    with pytest.raises(ValueError, match=r"empty\.npy: no points"):
+        load_clouds(tmp_path / "empty.npy")
+    result = runner.invoke(trainer_app, ["evaluate", str(tmp_path / "nan.npy"), str(tmp_path / "good.npy")])
+    assert result.exit_code == 2 and "nan.npy" in result.output and "NaN" in result.output

@@ -180,3 +180,36 @@ def test_chamfer_weight_adds_the_set_term_and_ignores_point_order():
     # the weight travels with the checkpoint
     ckpt = {"template_vertices": template, "step_rule": with_set.to_dict()}
     assert rule_from_checkpoint(ckpt).chamfer_weight == 2.0
+
+
+def test_sampler_inputs_are_the_states_the_reverse_steps_visit():
+    """inputs = "sampler": phi is trained at frame k on exactly the state that the reverse steps
+    reach there from the template when every prediction is the data end (any trajectory shape)."""
+    from trainer.sample import reverse
+
+    torch.manual_seed(0)
+    V, K = 9, 5
+    template, x0 = torch.randn(V, 3), torch.randn(3, V, 3)
+    remaining = [0.0, 0.3, 0.45, 0.8, 1.3]  # not self-similar: the DDK frames are off the line
+    rule = DataEndStep(template, [0, 10, 20, 30, 40], 40, beta=0.0, scale=0.5, remaining=remaining, inputs="sampler")
+    phi = lambda x, t: (x0 - x) / 0.5  # noqa: E731  the exact data end
+
+    class Net:
+        def phi(self, z):
+            return phi
+
+    gen = torch.Generator().manual_seed(0)
+    path = reverse(Net(), rule, rule.start(3, gen, "cpu"), None, gen)  # frames K-1 .. 0
+    for k in range(1, K):
+        batch = {"x_t": torch.zeros(3, V, 3), "x_end": x0, "t": torch.full((3,), k / 4), "k": torch.full((3,), k)}
+        inp = rule.training_input(batch, gen)
+        assert torch.allclose(inp.x_in, path[K - 1 - k], atol=1e-5), k
+    assert torch.allclose(path[-1], x0, atol=1e-5)
+    # the stored frames are what "frames" feeds, and the choice round-trips through a checkpoint
+    frames_rule = DataEndStep(template, [0, 10, 20, 30, 40], 40, beta=0.0, scale=0.5, remaining=remaining)
+    x_t = torch.randn(3, V, 3)
+    assert torch.equal(frames_rule.training_input({**batch, "x_t": x_t}, gen).x_in, x_t)
+    back = rule_from_checkpoint({"template_vertices": template, "step_rule": rule.to_dict()})
+    assert back.inputs == "sampler"
+    with pytest.raises(ValueError, match="inputs must be one of"):
+        DataEndStep(template, [0, 10], 10, beta=0.0, scale=1.0, remaining=[0.0, 1.0], inputs="line")

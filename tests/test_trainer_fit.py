@@ -282,3 +282,24 @@ def test_resume_on_other_stores_and_oversized_batches_are_refused(store, tmp_pat
     # an epoch of the mock store is 8 shapes x 5 pairs = 40 training pairs at most
     with pytest.raises(ValueError, match=r"batch size 4000 exceeds the \d+ training pairs"):
         fit(_opts(store, tmp_path / "big", batch_size=4000))
+
+
+class _Payload:
+    """Unpickling this runs `touch MARKER`: what a crafted checkpoint would do."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_checkpoint_that_carries_code_is_refused_without_running_it(tmp_path):
+    marker = tmp_path / "ran"
+    bad = tmp_path / "checkpoint.pt"
+    torch.save({"format": "ddm.checkpoint.v1", "payload": _Payload(marker)}, bad)
+    with pytest.raises(CheckpointError, match="refused, since loading it would run its code"):
+        load_checkpoint(bad)
+    assert not marker.exists()

@@ -50,8 +50,15 @@ def load_checkpoint(path: str | Path, expect_model: dict | None = None, expect_k
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint here (train one with `ddm-train fit SPEC`)")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        # weights_only: tensors and plain containers only. A checkpoint is a pickle, and a full
+        # unpickle of one from elsewhere would run whatever code it carries.
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except PermissionError as exc:
+        raise CheckpointError(f"{path}: not readable (permission denied); fix its permissions") from exc
     except Exception as exc:
+        if "weights_only" in str(exc) or "Unsupported global" in str(exc):
+            raise CheckpointError(f"{path}: holds Python objects besides tensors and plain data, which a DDM "
+                                  f"checkpoint never does; refused, since loading it would run its code") from exc
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a DDM checkpoint of format {CHECKPOINT_FORMAT!r}")

@@ -59,6 +59,7 @@ def fit(
     step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch), motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged) or template (the pair out of the template as often as all others together, weights 1; for --target data_end).")] = None,
     target: Annotated[Optional[str], typer.Option("--target", help="DDK only: what phi regresses. step (the paper: x_{t-1}) or data_end (the trajectory's frame 0; a sampling step covers the DDK's share of the remaining way).")] = None,
     chamfer_weight: Annotated[Optional[float], typer.Option("--chamfer-weight", min=0.0, help="DDK only: weight of a set term, the chamfer distance of phi's prediction to its target frame, beside the per-point error (0 = the paper's per-point loss alone).")] = None,
+    inputs: Annotated[Optional[str], typer.Option("--inputs", help="--target data_end only: what phi sees at frame k. frames (the stored DDK frames) or sampler (the state the reverse steps reach there when every prediction is the data end: x_0 + (r_k / r_K)(template - x_0), so training and sampling see the same states).")] = None,
     latent_pathway: Annotated[Optional[str], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding) or concat (also concatenated to every point's input and head).")] = None,
     latent_schedule: Annotated[Optional[str], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).")] = None,
     prior_steps: Annotated[Optional[int], typer.Option("--prior-steps", min=0, help="Staged schedule: optimizer steps of the prior fit.")] = None,
@@ -91,7 +92,7 @@ def fit(
     stores = store or s.train_stores
     opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, kernel=kernel, model_size=model_size,
                   conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
-                  step_sampling=step_sampling, target=target, chamfer_weight=chamfer_weight, latent_pathway=latent_pathway,
+                  step_sampling=step_sampling, target=target, chamfer_weight=chamfer_weight, inputs=inputs, latent_pathway=latent_pathway,
                   latent_schedule=latent_schedule, prior_steps=prior_steps, ema_decay=ema_decay, grad_clip=grad_clip,
                   warmup_steps=warmup_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
                   beta=beta, checkpoint_every=checkpoint_every, log_every=log_every, shuffle_buffer=shuffle_buffer, workers=workers, seed=seed, device=device, resume=resume,

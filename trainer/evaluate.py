@@ -16,8 +16,19 @@ def load_clouds(path: str | Path, split: str = "all") -> np.ndarray:
     """(S, N, 3) float32 clouds from an .npy array, a folder of point files, or a trajectory store.
 
     From a store, the target points of the complete shapes of `split` (train/val/test/all) are used.
+    Raises ValueError naming the file for an empty set, empty clouds or non-finite coordinates.
     """
-    path = Path(path)
+    clouds = _load_clouds(Path(path), split)
+    if clouds.shape[0] == 0 or clouds.shape[1] == 0:
+        raise ValueError(f"{path}: no points ({clouds.shape[0]} clouds of {clouds.shape[1]} points)")
+    bad = np.flatnonzero(~np.isfinite(clouds).all(axis=(1, 2)))
+    if bad.size:
+        raise ValueError(f"{path}: {bad.size} of {len(clouds)} clouds hold NaN or inf coordinates (first: cloud "
+                         f"{bad[0]}); regenerate them (a broken model or an unfinished file)")
+    return clouds
+
+
+def _load_clouds(path: Path, split: str) -> np.ndarray:
     if not path.exists():
         raise FileNotFoundError(f"{path}: not found")
     if path.suffix == ".zarr" or (path / "zarr.json").exists():

@@ -46,7 +46,7 @@ BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior
                  "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "latent_schedule", "prior_steps",
                  "ema_decay", "grad_clip", "warmup_steps")
 # DDK-only fields: what the regressor imitates and which pairs it sees (GDK has no trajectories)
-DDK_FIELDS = ("step_sampling", "target", "chamfer_weight")
+DDK_FIELDS = ("step_sampling", "target", "chamfer_weight", "inputs")
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from data_specs.spec import TARGETS
+from data_specs.spec import DATA_END_INPUTS, TARGETS
 
 from .gdk import GaussianSchedule
 
@@ -181,14 +181,30 @@ class DataEndStep(PaperStep):
     """phi predicts the data end x_0; a step moves the DDK's share of the remaining way to it."""
 
     remaining: list[float] = field(default_factory=list)  # (K,) RMS distance of frame k to frame 0
+    inputs: str = "frames"  # "frames": phi sees the DDK frames; "sampler": the states reverse_step reaches
     kind: str = "ddk_data_end"
     target_key = "x_end"
 
     def __post_init__(self) -> None:
+        if self.inputs not in DATA_END_INPUTS:
+            raise ValueError(f"inputs must be one of {DATA_END_INPUTS}, got {self.inputs!r}")
         r = np.asarray(self.remaining, dtype=np.float64)
         if r.shape != (len(self.frame_times),) or not np.isfinite(r).all() or (r[1:] <= 0).any():
             raise ValueError(f"remaining must hold {len(self.frame_times)} finite distances, positive after the "
                              f"first, got {self.remaining}")
+
+    def sampler_state(self, x_end: Tensor, k: Tensor) -> Tensor:
+        """(B, V, 3) the state the reverse steps reach at frame k (B,) when every prediction is the
+        data end x_end (B, V, 3): x_end + (r_k / r_{K-1}) (template - x_end), whatever the plan."""
+        r = torch.as_tensor(self.remaining, dtype=x_end.dtype, device=x_end.device)
+        c = (r[k.to(x_end.device)] / r[-1]).view(-1, 1, 1)
+        return x_end + c * (self.template.to(x_end) - x_end)
+
+    def training_input(self, batch: dict, generator: torch.Generator) -> TrainingInput:
+        if self.inputs == "frames":
+            return super().training_input(batch, generator)
+        x_t = self.sampler_state(batch[self.target_key], batch["k"])
+        return super().training_input({**batch, "x_t": x_t}, generator)
 
     def fraction(self, k: int, j: int) -> float:
         """Share of the remaining displacement a step from frame k to frame j < k covers: 1 - r_j / r_k."""
@@ -198,7 +214,7 @@ class DataEndStep(PaperStep):
         return self.fraction(step.index, step.next_index)
 
     def to_dict(self) -> dict:
-        return {**self._dict(), "remaining": [float(r) for r in self.remaining]}
+        return {**self._dict(), "remaining": [float(r) for r in self.remaining], "inputs": self.inputs}
 
 
 @dataclass
@@ -271,7 +287,8 @@ def remaining_distance(frames_of_shapes: Iterable[np.ndarray]) -> np.ndarray:
 
 
 def build_rule(kernel: str, target: str, dataset, meta: dict, beta: float, gdk_steps: int,
-               measure_pairs: int = 256, measure_shapes: int = 32, chamfer_weight: float = 0.0) -> StepRule:
+               measure_pairs: int = 256, measure_shapes: int = 32, chamfer_weight: float = 0.0,
+               inputs: str = "frames") -> StepRule:
     """The rule of a new run, its units measured on the training stream of `dataset`.
 
     meta: the store facts (template_vertices, frame_times, steps, n_target_points).
@@ -286,7 +303,8 @@ def build_rule(kernel: str, target: str, dataset, meta: dict, beta: float, gdk_s
         return PaperStep(scale=_rms(dataset, "x_t", "x_prev", measure_pairs), **common)
     if target == "data_end":
         remaining = remaining_distance(dataset.training_trajectories(measure_shapes))
-        return DataEndStep(scale=_rms(dataset, "x_t", "x_end", measure_pairs), remaining=remaining.tolist(), **common)
+        return DataEndStep(scale=_rms(dataset, "x_t", "x_end", measure_pairs), remaining=remaining.tolist(),
+                           inputs=inputs, **common)
     raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
 
 
@@ -306,5 +324,5 @@ def rule_from_checkpoint(ckpt: dict) -> StepRule:
     if d["kind"] == "ddk_step":
         return PaperStep(**common)
     if d["kind"] == "ddk_data_end":
-        return DataEndStep(remaining=list(d["remaining"]), **common)
+        return DataEndStep(remaining=list(d["remaining"]), inputs=d.get("inputs", "frames"), **common)
     raise ValueError(f"unknown step rule {d['kind']!r} in the checkpoint")

@@ -157,7 +157,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     meta["pairs_per_epoch"] = dataset.pairs_per_epoch
     # the rule's units come from a uniform stream, whatever the step sampling
     rule = None if resuming else build_rule(opts.kernel, opts.target, dataset, meta, opts.beta, opts.gdk_steps,
-                                                chamfer_weight=opts.chamfer_weight)
+                                                chamfer_weight=opts.chamfer_weight, inputs=opts.inputs)
     if opts.step_sampling != "uniform":
         dataset.set_repeats(store_repeats(dataset.paths, dataset.infos, opts.step_sampling))
     torch.manual_seed(opts.seed)  # same initial weights on every rank
