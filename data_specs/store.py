@@ -46,6 +46,11 @@ complete              bool       (S,)          (1,)  written last, per shape
 `final_chamfer` and `complete` are chunked one shape per chunk so that parallel writers
 (`--shard I/N`) never share a chunk.  A shape counts only once `complete[s]` is true; the
 writer sets it after its frames are on disk, so a killed run never leaves a half shape counted.
+
+Integrity: the per-shape arrays (frames, target points and normals) carry a CRC-32C checksum per
+chunk (zarr's ``crc32c`` codec), verified by zarr on every read, and `frames` are filled with
+NaN where a chunk is missing, which the writer never stores.  `read_shape` turns either into a
+StoreError naming the shape and the fix; `verify_store` reads every complete shape.
 """
 
 from __future__ import annotations
@@ -84,6 +89,63 @@ ARRAYS: dict[str, tuple[str, str]] = {
 
 class StoreError(ValueError):
     """A trajectory store is missing, malformed or from another schema version."""
+
+
+def _checksummed() -> dict:
+    """Codecs of the per-shape arrays: zstd, then a CRC-32C of each chunk (checked on every read)."""
+    from zarr.codecs import Crc32cCodec, ZstdCodec
+
+    return {"compressors": [ZstdCodec(), Crc32cCodec()]}
+
+
+def _fix_hint(group: zarr.Group, name: str) -> str:
+    if name == "frames":
+        return "recompute it with `ddm-pipeline ddk SPEC --redo SHAPE_ID` (the other shapes are kept)"
+    return "the targets come from the normalize stage: rebuild the store with `ddm-pipeline precompute SPEC --force`"
+
+
+def read_shape(group: zarr.Group, name: str, shape: int, frames: slice | int = slice(None), where: str = "") -> np.ndarray:
+    """group[name][shape] (with `frames`, a frame index or range, for name = "frames"), verified.
+
+    Raises StoreError naming the store, the shape index and id, and the fix when the chunk is
+    unreadable (truncated, bit-flipped: its checksum or decompression fails) or missing (zarr
+    fills a missing chunk with NaN, which the writer never stores).
+    """
+    where = where or str(group.store)
+    try:
+        arr = group[name]
+        data = np.asarray(arr[shape, frames] if name == "frames" else arr[shape])
+    except Exception as exc:  # zarr raises ValueError / RuntimeError / codec errors for a damaged chunk
+        sid = _shape_id(group, shape)
+        raise StoreError(f"{where}: shape {shape} ({sid}): {name} cannot be read, the chunk is truncated or corrupt "
+                         f"({type(exc).__name__}: {exc}); {_fix_hint(group, name).replace('SHAPE_ID', sid)}") from exc
+    if not np.isfinite(data).all():
+        sid = _shape_id(group, shape)
+        raise StoreError(f"{where}: shape {shape} ({sid}): {name} hold NaN, a chunk file is missing; "
+                         f"{_fix_hint(group, name).replace('SHAPE_ID', sid)}")
+    return data
+
+
+def _shape_id(group: zarr.Group, shape: int) -> str:
+    try:
+        return str(group["shape_id"][shape])
+    except Exception:  # the id array itself damaged: the index is all we have
+        return str(shape)
+
+
+def verify_store(path: str | Path) -> list[str]:
+    """Read every complete shape's frames and targets in full; the problems found (empty = sound)."""
+    group = open_store(path)
+    info = validate_store(group, check_values=False)
+    problems = []
+    for s in np.flatnonzero(info.complete):
+        for name in ("frames", "target_points", "target_normals"):
+            try:
+                read_shape(group, name, int(s), where=str(path))
+            except StoreError as exc:
+                problems.append(str(exc))
+                break
+    return problems
 
 
 def frames_chunk(n_frames: int, n_vertices: int) -> int:
@@ -184,9 +246,7 @@ def validate_store(path_or_group: str | Path | zarr.Group, require_complete: boo
     if check_values and complete.any():
         template = np.asarray(group["template_vertices"][:])
         for s in np.flatnonzero(complete)[:4]:
-            last = np.asarray(group["frames"][s, -1])
-            if not np.isfinite(last).all():
-                raise StoreError(f"{where}: shape {s} has non-finite frames")
+            last = read_shape(group, "frames", int(s), -1, where)
             if not np.array_equal(last, template):
                 raise StoreError(f"{where}: shape {s}: frame t=T differs from the template (frame order reversed?)")
     return StoreInfo(
@@ -225,14 +285,15 @@ def create_store(
     K = steps // interval + 1
     group = zarr.open_group(str(path), mode="w-")
     group.create_array("frames", shape=(S, K, V, 3), chunks=(1, frames_chunk(K, V), V, 3), dtype="float32", fill_value=np.nan,
-                       dimension_names=("shape", "frame", "vertex", "xyz"))
+                       dimension_names=("shape", "frame", "vertex", "xyz"), **_checksummed())
     group.create_array("template_vertices", data=np.asarray(template_vertices, np.float32))
     faces = np.asarray(template_faces, np.int32).reshape(-1, 3)
     group.create_array("template_faces", shape=faces.shape, dtype="int32", chunks=(max(1, faces.shape[0]), 3))
     if faces.size:
         group["template_faces"][:] = faces
     for name, data in (("target_points", target_points), ("target_normals", target_normals)):
-        arr = group.create_array(name, shape=(S, M, 3), chunks=(1, M, 3), dtype="float32")
+        arr = group.create_array(name, shape=(S, M, 3), chunks=(1, M, 3), dtype="float32", fill_value=np.nan,
+                                 **_checksummed())
         arr[:] = np.asarray(data, np.float32)
     for name, values in (("shape_id", shape_id), ("source_path", source_path), ("source_sha256", source_sha256)):
         arr = group.create_array(name, shape=(S,), dtype=str, chunks=(max(S, 1),))

@@ -87,6 +87,7 @@ def ddk(
     shard: Annotated[str, typer.Option("--shard", help="I/N: compute only shard I of N (disjoint shapes, same store; run N processes in parallel).")] = "0/1",
     resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Skip shapes already complete (default) or recompute them.")] = True,
     limit: Annotated[int, typer.Option("--limit", min=0, help="Compute at most this many shapes (0 = all).")] = 0,
+    redo: Annotated[Optional[list[str]], typer.Option("--redo", help="Recompute this shape (id or index) although it is complete, e.g. one that `inspect --verify` found damaged; repeatable. The other shapes are kept.")] = None,
     device: DeviceOpt = "auto",
     workers: WorkersOpt = 1,
     force: ForceOpt = False,
@@ -96,7 +97,7 @@ def ddk(
 
     s = _load(spec)
     _guard(lambda: run_ddk(s, Shard.parse(shard), resume=resume, limit=limit, device=device, workers=workers,
-                           force=force, console=console))
+                           force=force, console=console, redo=tuple(redo or ())))
 
 
 @app.command()
@@ -124,8 +125,11 @@ def inspect(
     shape: Annotated[str, typer.Option("--shape", help="Shape id (or index) for --export/--render.")] = "",
     export: Annotated[Path | None, typer.Option("--export", help="Write every frame of --shape as PLY/OBJ into this folder.")] = None,
     render: Annotated[Path | None, typer.Option("--render", help="Draw a template-to-shape strip of --shape into this PNG.")] = None,
+    verify: Annotated[bool, typer.Option("--verify", help="Read every complete shape in full (chunk checksums, missing chunks); exit 1 naming each damaged shape and the fix.")] = False,
 ):
     """Summarise a trajectory store (shapes, frames, chunking, size, chamfer); export or render one shape."""
+    from data_specs import verify_store
+
     from .inspect_store import describe, export_frames, print_description, render_shape_strip
 
     d = _guard(describe, store)
@@ -140,6 +144,13 @@ def inspect(
         console.print(f"exported {len(files)} frames of shape {shape} to {export}")
     if render:
         console.print(f"rendered {_guard(render_shape_strip, store, shape, render)}")
+    if verify:
+        problems = _guard(verify_store, store)
+        for p in problems:
+            console.print(f"[red]damaged[/red] {p}", soft_wrap=True)
+        if problems:
+            raise typer.Exit(1)
+        console.print(f"verify: all {d.get('complete', '')} complete shapes read back whole (checksums and values)")
 
 
 @app.command()

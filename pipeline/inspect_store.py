@@ -9,7 +9,7 @@ import zarr
 from rich.console import Console
 from rich.table import Table
 
-from data_specs import validate_store
+from data_specs import read_shape, validate_store
 
 
 def _disk_bytes(path: Path) -> int:
@@ -85,7 +85,7 @@ def export_frames(path: str | Path, shape: str, out_dir: str | Path) -> list[Pat
     s = _shape_index(g, shape)
     if not g["complete"][s]:
         raise ValueError(f"shape {shape!r} is not complete yet; finish it with `ddm-pipeline ddk SPEC --resume`")
-    frames = np.asarray(g["frames"][s])
+    frames = read_shape(g, "frames", s, where=str(path))
     faces = np.asarray(g["template_faces"][:])
     times = g.attrs["frame_times"]
     out_dir = Path(out_dir)
@@ -106,7 +106,7 @@ def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: in
 
     g = zarr.open_group(str(path), mode="r")
     s = _shape_index(g, shape)
-    frames = np.asarray(g["frames"][s])
+    frames = read_shape(g, "frames", s, where=str(path))
     times = list(g.attrs["frame_times"])
     faces = np.asarray(g["template_faces"][:])
     pick = np.unique(np.linspace(len(times) - 1, 0, min(panels, len(times))).round().astype(int))[::-1]

@@ -211,3 +211,41 @@ def test_precompute_jobs_writes_the_one_process_store(tmp_path):
     assert np.array_equal(_frames(spec), _frames(ref))
     validate_store(load_spec(spec).trajectory_store, require_complete=True)
     assert (load_spec(spec).output_dir / "ddk_shard_1.log").stat().st_size > 0
+
+
+def _chunk_files(store: Path, shape: int) -> list[Path]:
+    """The chunk files of one shape's frames (zarr v3 default key layout frames/c/S/K/0/0)."""
+    return sorted((store / "frames" / "c" / str(shape)).rglob("*"), key=lambda p: str(p))
+
+
+def test_a_damaged_or_missing_chunk_is_found_named_and_redone(tmp_path):
+    """A deleted chunk (zarr would fill NaN) and a truncated one (its CRC fails): `inspect
+    --verify` names both shapes and exits 1, the trainer's reader refuses them by name, and
+    `ddk --redo` recomputes exactly those shapes, bit for bit, keeping the others."""
+    from data_specs import StoreError
+    from trainer.data import TrajectoryPairs
+
+    spec = _prepared(tmp_path, "s", count=6)
+    assert invoke("ddk", spec, "--device", "cpu").exit_code == 0
+    store = load_spec(spec).trajectory_store
+    good = _frames(spec)
+    ids = [str(i) for i in zarr.open_group(str(store), mode="r")["shape_id"][:]]
+    assert invoke("inspect", store, "--verify").exit_code == 0
+    missing = [p for p in _chunk_files(store, 1) if p.is_file()][0]
+    missing.unlink()
+    truncated = [p for p in _chunk_files(store, 4) if p.is_file()][0]
+    truncated.write_bytes(truncated.read_bytes()[:-9])
+    result = invoke("inspect", store, "--verify")
+    text = " ".join(result.output.split())
+    assert result.exit_code == 1
+    assert f"shape 1 ({ids[1]}): frames hold NaN, a chunk file is missing" in text
+    assert f"shape 4 ({ids[4]}): frames cannot be read" in text and f"--redo {ids[4]}" in text
+    with pytest.raises(StoreError, match=r"shape (1|4) \("):
+        for _ in TrajectoryPairs([store], split=None, shuffle_buffer=1):
+            pass
+    redo = invoke("ddk", spec, "--device", "cpu", "--redo", ids[1], "--redo", "4")
+    assert redo.exit_code == 0, redo.output
+    assert "recomputing 2 shape(s)" in redo.output and "2 to compute" in " ".join(redo.output.split())
+    assert invoke("inspect", store, "--verify").exit_code == 0
+    assert np.array_equal(_frames(spec), good)
+    assert invoke("ddk", spec, "--device", "cpu", "--redo", "no_such_shape").exit_code != 0

@@ -22,7 +22,7 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from data_specs import SPLITS, StoreError, StoreInfo, validate_store
+from data_specs import SPLITS, StoreError, StoreInfo, read_shape, validate_store
 
 
 @dataclass(frozen=True)
@@ -129,7 +129,7 @@ class TrajectoryPairs(IterableDataset):
         groups = [zarr.open_group(p, mode="r") for p in self.paths]
         firsts = [u for u in self.units if u.k_start == 1]  # one unit per shape starts at the first pair
         for unit in firsts[:max_shapes]:
-            yield np.asarray(groups[unit.store][array][unit.shape])
+            yield read_shape(groups[unit.store], array, unit.shape, where=self.paths[unit.store])
 
     def training_trajectories(self, max_shapes: int) -> Iterator[np.ndarray]:
         """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split."""
@@ -175,10 +175,12 @@ class TrajectoryPairs(IterableDataset):
     def _read(self, groups: list[zarr.Group], unit: Unit) -> Iterator[dict]:
         g = groups[unit.store]
         info = self.infos[unit.store]
-        frames = np.asarray(g["frames"][unit.shape, unit.k_start - 1 : unit.k_stop])  # (n+1, V, 3)
+        where = self.paths[unit.store]
+        # verified reads: a damaged or missing chunk is an error naming the shape, never NaN pairs
+        frames = read_shape(g, "frames", unit.shape, slice(unit.k_start - 1, unit.k_stop), where)  # (n+1, V, 3)
         # frame 0 is in this unit's read unless the trajectory spans several chunks
-        x_end = torch.from_numpy(frames[0] if unit.k_start == 1 else np.asarray(g["frames"][unit.shape, 0]))
-        x_data = torch.from_numpy(np.asarray(g["target_points"][unit.shape]))
+        x_end = torch.from_numpy(frames[0] if unit.k_start == 1 else read_shape(g, "frames", unit.shape, 0, where))
+        x_data = torch.from_numpy(read_shape(g, "target_points", unit.shape, where=where))
         T = float(info.steps)
         for k in range(unit.k_start, unit.k_stop):
             row = k - unit.k_start + 1

@@ -118,12 +118,17 @@ def run_ddk(
     workers: int = 1,
     force: bool = False,
     console: Console | None = None,
+    redo: tuple[str, ...] = (),
 ) -> DeformReport:
+    """Deform the template toward the shapes of `shard` that are not complete; `redo`: shape ids
+    (or indices) to recompute although complete (a damaged chunk), the others are kept."""
     console = console or Console()
     dev = resolve_device(device)
     torch.set_num_threads(max(1, workers))
     group = open_or_create_store(spec, force, console)
     S = int(group.attrs["n_shapes"])
+    if redo:
+        _mark_for_redo(group, redo, console)
     complete = np.asarray(group["complete"][:], dtype=bool)
     if not resume:
         complete[:] = False
@@ -166,6 +171,23 @@ def run_ddk(
     seconds = time.perf_counter() - t0
     console.print(f"ddk: wrote {n_todo} shapes in {seconds:.1f} s -> {spec.trajectory_store}")
     return DeformReport(spec.trajectory_store, n_todo, n_mine - n_todo, seconds)
+
+
+def _mark_for_redo(group: zarr.Group, redo: tuple[str, ...], console: Console) -> None:
+    """Clear the completion flag of the shapes `redo` names (ids or indices); unknown names fail."""
+    ids = [str(i) for i in group["shape_id"][:]]
+    index = {sid: i for i, sid in enumerate(ids)}
+    picked = []
+    for name in redo:
+        if name in index:
+            picked.append(index[name])
+        elif name.isdigit() and int(name) < len(ids):
+            picked.append(int(name))
+        else:
+            raise StageError(f"ddk --redo: no shape {name!r} in {group.store}; shape ids start {ids[:5]} (an index works too)")
+    for i in sorted(set(picked)):
+        group["complete"][i] = False
+    console.print(f"ddk: recomputing {len(set(picked))} shape(s) on request: {', '.join(ids[i] for i in sorted(set(picked)))}")
 
 
 def _rows(array: zarr.Array, members: list[int]) -> torch.Tensor:
