@@ -249,3 +249,22 @@ def test_a_damaged_or_missing_chunk_is_found_named_and_redone(tmp_path):
     assert invoke("inspect", store, "--verify").exit_code == 0
     assert np.array_equal(_frames(spec), good)
     assert invoke("ddk", spec, "--device", "cpu", "--redo", "no_such_shape").exit_code != 0
+
+
+def test_leftovers_of_killed_store_creations_are_removed(tmp_path):
+    import os
+
+    from pipeline.stages.deform import STALE_CREATION_SECONDS
+
+    spec = _prepared(tmp_path, "left", count=2)
+    store = load_spec(spec).trajectory_store
+    stale = store.with_name(store.name + ".creating-deadbeef")
+    fresh = store.with_name(store.name + ".creating-0badcafe")  # another shard, creating right now
+    for d in (stale, fresh):
+        (d / "frames").mkdir(parents=True)
+    old = time.time() - STALE_CREATION_SECONDS - 5
+    os.utime(stale, (old, old))
+    result = invoke("ddk", spec, "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    assert not stale.exists() and fresh.exists()
+    assert "removed 1 leftover folder" in result.output

@@ -69,9 +69,31 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+# A `.creating-*` folder older than this is a killed run's leftover, not a shard creating the store now.
+STALE_CREATION_SECONDS = 600
+
+
+def remove_stale_creations(store: Path, console: Console | None = None) -> list[Path]:
+    """Delete `<store>.creating-*` folders left by runs killed while creating the store."""
+    now, removed = time.time(), []
+    for tmp in store.parent.glob(f"{store.name}.creating-*"):
+        try:
+            stale = now - tmp.stat().st_mtime > STALE_CREATION_SECONDS
+        except FileNotFoundError:  # a concurrent shard just renamed it into place
+            continue
+        if stale:
+            shutil.rmtree(tmp, ignore_errors=True)
+            removed.append(tmp)
+    if removed and console is not None:
+        console.print(f"ddk: removed {len(removed)} leftover folder(s) of killed runs: {', '.join(p.name for p in removed)}")
+    return removed
+
+
 def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Group:
     store = spec.trajectory_store
     sha = spec.precompute_sha256()
+    if store.parent.exists():
+        remove_stale_creations(store, console)
     if store.exists():
         try:
             info = validate_store(store, check_values=False)
