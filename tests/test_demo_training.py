@@ -32,7 +32,8 @@ N_REPLAYED = 32
 @pytest.fixture(scope="module")
 def demo_fit(demo_full, tmp_path_factory):
     demo = demo_full
-    opts = FitOptions.from_section(demo.train, demo.train_stores, tmp_path_factory.mktemp("demo_fit"), device="cpu")
+    opts = FitOptions.from_section(demo.train, demo.train_stores, tmp_path_factory.mktemp("demo_fit"), device="cpu",
+                                   sample_steps=demo.sample.steps)  # as `ddm-train fit SPEC` records it
     return fit(opts)
 
 

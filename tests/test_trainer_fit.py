@@ -303,3 +303,11 @@ def test_a_checkpoint_that_carries_code_is_refused_without_running_it(tmp_path):
     with pytest.raises(CheckpointError, match="refused, since loading it would run its code"):
         load_checkpoint(bad)
     assert not marker.exists()
+
+
+def test_the_checkpoint_carries_the_specs_sampling_steps(store, tmp_path):
+    done = fit(_opts(store, tmp_path / "r", max_steps=4, checkpoint_every=4, log_every=4, sample_steps=2,
+                     target="data_end"))
+    assert load_checkpoint(done.checkpoint)["sample_steps"] == 2
+    assert len(sample(done.checkpoint, n=2).times) == 3  # the default: 2 steps, start included
+    assert len(sample(done.checkpoint, n=2, steps=0).times) == 6  # every trained frame

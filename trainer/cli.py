@@ -90,7 +90,8 @@ def fit(
 
     s = _guard(load_spec, spec)
     stores = store or s.train_stores
-    opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, kernel=kernel, model_size=model_size,
+    opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, sample_steps=s.sample.steps,
+                  kernel=kernel, model_size=model_size,
                   conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
                   step_sampling=step_sampling, target=target, chamfer_weight=chamfer_weight, inputs=inputs, latent_pathway=latent_pathway,
                   latent_schedule=latent_schedule, prior_steps=prior_steps, ema_decay=ema_decay, grad_clip=grad_clip,
@@ -104,7 +105,7 @@ def fit(
 def sample(
     checkpoint: Annotated[Path, typer.Argument(help="checkpoint.pt written by `ddm-train fit`.", show_default=False)],
     n: Annotated[int, typer.Option("--n", min=1, help="Number of shapes.")] = 16,
-    steps: Annotated[int, typer.Option("--steps", min=0, help="Reverse steps: 0 = every trained frame (10 pcl, 40 mesh); fewer = an evenly spaced subsequence.")] = 0,
+    steps: Annotated[Optional[int], typer.Option("--steps", min=0, help="Reverse steps: 0 = every trained frame (10 pcl, 40 mesh); fewer = an evenly spaced subsequence. Default: the \\[sample].steps of the spec the checkpoint was trained from.", show_default=False)] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the noise and latent draws.")] = 0,
     trajectory: Annotated[bool, typer.Option("--trajectory", help="Also keep every step (trajectory.npy).")] = False,
     output: Annotated[Optional[Path], typer.Option("--output", help="Output folder (default: next to the checkpoint, samples/).")] = None,
@@ -257,6 +258,7 @@ def score(
     samples: Annotated[int, typer.Option("--samples", min=0, help="Also draw this many shapes and judge them on the val + test shapes of the first store: coverage, fidelity, diversity, extent-ratio spread (see trainer/heldout.py). 0 = skip.")] = 0,
     replayed: Annotated[int, typer.Option("--replayed", min=1, help="With --samples: training shapes replayed as samples, the fidelity yardstick.")] = 32,
     seed: Annotated[int, typer.Option("--seed", help="With --samples: seed of the samples.")] = 1,
+    steps: Annotated[Optional[int], typer.Option("--steps", min=0, help="With --samples: reverse steps (0 = every trained frame). Default: the checkpoint's, the \\[sample].steps of its spec.", show_default=False)] = None,
     output: Annotated[Optional[Path], typer.Option("--output", help="With --samples: also write the figures to this JSON file.")] = None,
 ):
     """How good is a checkpoint?  The error of one reverse step against the identity step
@@ -285,7 +287,7 @@ def score(
         from .evaluate import generation_figures
         from .heldout import HeldOutFigures
 
-        d = _guard(generation_figures, checkpoint, store[0], n=samples, n_replayed=replayed, seed=seed)
+        d = _guard(generation_figures, checkpoint, store[0], n=samples, n_replayed=replayed, seed=seed, steps=steps)
         fields = {k: v for k, v in d.items() if k in HeldOutFigures.__dataclass_fields__}
         console.print("held-out: " + HeldOutFigures(**fields).summary(), soft_wrap=True)
         if "reconstruction" in d:

@@ -92,7 +92,7 @@ def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: s
 
 
 def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n_replayed: int = 32, seed: int = 1,
-                       n_reconstruct: int = 8, device: str = "cpu") -> dict:
+                       n_reconstruct: int = 8, device: str = "cpu", steps: int | None = None) -> dict:
     """The held-out figures of :mod:`trainer.heldout` for `n` samples of a checkpoint.
 
     Held-out shapes: the val and test splits of `store`; yardsticks: the checkpoint's template and
@@ -114,13 +114,13 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
         raise ValueError(f"{store}: no val or test shapes to judge the samples on; give [source] a held-out split")
     heldout = np.concatenate(parts)
     replayed = load_clouds(store, "train")[:n_replayed]
-    generated = sample(checkpoint, n=n, seed=seed, device=device).samples
+    generated = sample(checkpoint, n=n, seed=seed, device=device, steps=steps).samples
     if not np.isfinite(generated).all():
         raise ValueError(f"{checkpoint}: the samples hold non-finite coordinates; the model is broken (retrain it)")
     out = heldout_figures(generated, heldout, replayed, template).to_dict()
     if ckpt["model_config"]["conditioning"] == "latent" and n_reconstruct > 0:
         own = heldout[:n_reconstruct]
-        recon = sample(checkpoint, n=len(own), seed=seed, condition=own, device=device).samples
+        recon = sample(checkpoint, n=len(own), seed=seed, condition=own, device=device, steps=steps).samples
         out["reconstruction"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)])
                                       / np.mean([chamfer_distance(template, s) for s in own]))
     return out

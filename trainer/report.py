@@ -150,6 +150,7 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
     """
     out = opts.output / kernel / "train"
     fo = FitOptions.from_section(spec.train, spec.train_stores, out, kernel=kernel, device=opts.device, resume=True,
+                                 sample_steps=spec.sample.steps,
                                  threads=opts.threads, gdk_steps=opts.gdk_steps, **opts.train_overrides)
     budget = {name: getattr(fo, name) for name in BUDGET_FIELDS}
     if kernel == "gdk":  # the DDK model does not depend on the DDPM step count

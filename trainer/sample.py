@@ -56,16 +56,20 @@ def reverse(net: DDMNetwork, rule: StepRule, x: torch.Tensor, z: torch.Tensor | 
 
 
 @torch.no_grad()
-def sample(checkpoint: str | Path, n: int = 16, steps: int = 0, seed: int = 0, trajectory: bool = False,
+def sample(checkpoint: str | Path, n: int = 16, steps: int | None = None, seed: int = 0, trajectory: bool = False,
            device: str | torch.device = "cpu", condition: np.ndarray | None = None, beta: float | None = None,
            batch_size: int = 32, weights: str = "ema") -> SampleResult:
     """Generate n shapes. `condition` (n, M, 3): reconstruct these shapes through the encoder (latent mode).
 
-    beta: the sampling noise variance of a DDK rule (None or < 0: the training beta).
+    steps: reverse steps (0 = every trained frame); None = the checkpoint's default, the [sample].steps
+    of the spec it was trained from. beta: the sampling noise variance of a DDK rule (None or < 0:
+    the training beta).
     """
     device = torch.device(device)
     net, ckpt = load_network(checkpoint, device, weights)
     rule = rule_from_checkpoint(ckpt)
+    if steps is None:
+        steps = int(ckpt.get("sample_steps", 0))
     if beta is not None and beta >= 0 and rule.kind.startswith("ddk"):
         rule = dataclasses.replace(rule, beta=float(beta))
     gen = torch.Generator().manual_seed(seed)

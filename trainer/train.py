@@ -49,6 +49,7 @@ class FitOptions(TrainSection):
     overwrite: bool = False  # replace an existing run in `output` (without it and --resume, fit refuses)
     gdk_steps: int = 100
     stop_at: int = 0  # stop (with a checkpoint) after this many steps; the schedule still spans max_steps
+    sample_steps: int = 0  # the spec's [sample].steps: the checkpoint's default reverse steps (0 = every frame)
     threads: int = 1  # CPU threads for torch (2 were rarely faster here, and much slower under load)
 
     @classmethod
@@ -281,6 +282,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                     save_checkpoint(opts.checkpoint, {
                         **meta, "model_config": net.config.to_dict(), "prior": opts.prior, "kernel": opts.kernel,
                         "train": dataclasses.asdict(opts), "gdk_steps": opts.gdk_steps, "step_rule": rule.to_dict(),
+                        "sample_steps": opts.sample_steps,
                         "model": net.state_dict(), "ema": ema, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                         "step": step, "epoch": epoch, "batches_in_epoch": batches_in_epoch,
                         "positions": positions if world > 1 else [positions],
