@@ -57,6 +57,10 @@ def _guard(fn, *args, **kwargs):
         return fn(*args, **kwargs)
     except (SpecError, StoreError, InputError, StageError, ValueError) as exc:
         _fail(str(exc))
+    except OSError as exc:  # permission, read-only or full disk: one line naming the path and the fix
+        from data_specs.errors import os_error_message
+
+        _fail(os_error_message(exc))
 
 
 @app.command()

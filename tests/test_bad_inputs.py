@@ -1,5 +1,6 @@
 """Bad inputs get a clear message naming the file and the fix, and nothing written is lost."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -166,3 +167,44 @@ def test_evaluate_names_the_file_with_nan_or_no_points(tmp_path):
         load_clouds(tmp_path / "empty.npy")
     result = runner.invoke(trainer_app, ["evaluate", str(tmp_path / "nan.npy"), str(tmp_path / "good.npy")])
     assert result.exit_code == 2 and "nan.npy" in result.output and "NaN" in result.output
+
+
+@pytest.mark.parametrize("exc, match", [
+    (PermissionError(13, "Permission denied", "/out/store.zarr"), r"/out/store\.zarr: permission denied; make it"),
+    (OSError(28, "No space left on device", "/out/x"), r"/out/x: no space left on the device"),
+    (OSError(30, "Read-only file system", "/ro/x"), r"/ro/x: the file system is read-only"),
+])
+def test_os_errors_become_one_line_with_the_path_and_the_fix(exc, match, monkeypatch, tmp_path):
+    """Permission denied, a read-only folder and a full disk: one line, exit 2, no traceback
+    (tested through the CLI by making the stage raise; as root, chmod cannot provoke them)."""
+    from data_specs.errors import os_error_message
+    from pipeline.stages import normalize as stage
+
+    assert re.search(match, os_error_message(exc)) and "rerun the same command" in os_error_message(exc)
+
+    def boom(*a, **k):
+        raise exc
+
+    monkeypatch.setattr(stage, "run_normalize", boom)
+    spec = tmp_path / "s.toml"
+    spec.write_text('[source]\npath = "synthetic:primitives"\ncount = 4\n')
+    result = runner.invoke(app, ["normalize", str(spec)])
+    assert result.exit_code == 2 and re.search(match, " ".join(result.output.split()))
+    assert "Traceback" not in result.output
+
+
+def test_an_unreadable_mesh_is_reported_as_unreadable_not_corrupt(tmp_path, monkeypatch):
+    from pipeline.io.meshes import InputError, check_input_file
+
+    mesh = tmp_path / "m.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    real_open = Path.open
+
+    def denied(self, *a, **k):  # as root chmod cannot deny a read, so the open is made to fail
+        if self == mesh:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_open(self, *a, **k)
+
+    monkeypatch.setattr(Path, "open", denied)
+    with pytest.raises(InputError, match=r"m\.obj.*permission denied.*chmod u\+r"):
+        check_input_file(mesh, (".obj",), "mesh")

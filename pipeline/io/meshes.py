@@ -110,6 +110,11 @@ def check_input_file(path: Path, suffixes: tuple[str, ...], kind: str) -> None:
         raise InputError(path, f"unsupported {kind} format {path.suffix!r}", f"use one of {', '.join(suffixes)}")
     if path.stat().st_size == 0:
         raise InputError(path, "empty file (0 bytes)", "the export or download probably failed; re-create it")
+    try:  # an unreadable file would otherwise be reported by the loaders as corrupt
+        with path.open("rb") as f:
+            f.read(1)
+    except PermissionError:
+        raise InputError(path, "permission denied", "make it readable for you (chmod u+r)") from None
 
 
 def _load_with_pymeshlab(path: Path) -> tuple[np.ndarray, np.ndarray]:
