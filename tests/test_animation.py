@@ -135,3 +135,13 @@ def test_mp4_when_imageio_ffmpeg_is_installed(tmp_path):
     traj, faces, _ = _sphere_trajectory(steps=3)
     out = write_animation(traj, faces, tmp_path / "mp4", SMALL)
     assert out["mp4"].stat().st_size > 0 and out["mp4"].read_bytes()[4:8] == b"ftyp"
+
+
+def test_points_that_do_not_move_still_show_on_white():
+    """The first frame (zero displacement) is drawn in the colour map's lowest colour: it must
+    stand out from the white background (it was near-white yellow)."""
+    from trainer.animation import displacement_cmap
+
+    r, g, b, _ = displacement_cmap()(0.0)
+    luminance = 0.2126 * r + 0.7152 * g + 0.0722 * b
+    assert luminance < 0.85, (r, g, b)

@@ -29,6 +29,16 @@ from .render import Camera, draw_mesh, draw_points, is_closed  # noqa: E402
 
 # light at zero, so the shading of still regions stays readable; dark red at the scale top
 CMAP = "YlOrRd"
+# The colour map's first 35% (near-white yellows) is dropped: points that do not move (the
+# first frame) must still show on the white background.
+CMAP_START = 0.35
+
+
+def displacement_cmap():
+    """The colour map of per-step displacement: CMAP from CMAP_START to its dark end."""
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(colormaps[CMAP](np.linspace(CMAP_START, 1.0, 256)), name=f"{CMAP}_visible")
 # Faces look toward +z: a near-frontal view; other shapes get a three-quarter view.
 DEFAULT_VIEWS = {"face": (5.0, 20.0)}
 DEFAULT_VIEW = (20.0, 30.0)
@@ -101,7 +111,7 @@ def render_frames(trajectory: np.ndarray, faces: np.ndarray | None, style: Anima
         faces = _as_faces(faces, traj.shape[1])
     disp = step_displacements(traj)
     norm = Normalize(0.0, colour_limit(disp))
-    cmap = colormaps[CMAP]
+    cmap = displacement_cmap()
     camera = Camera.framing(traj, *style.view)
     cull = mesh and is_closed(faces)
     dpi = 100
