@@ -61,10 +61,10 @@ def test_colour_scale_is_fixed_across_frames():
     bar = [im[:, int(0.82 * SMALL.width):] for im in images]
     assert all(np.array_equal(bar[0], b) for b in bar[1:])
     mesh_area = [im[:, : int(0.78 * SMALL.width)].astype(float) for im in images]
-    # the blue channel of YlOrRd falls from 204 (zero) to 38 (top): lit mesh pixels only (not the white background)
-    blue = [a[..., 2][a.sum(-1) < 3 * 250].mean() for a in mesh_area]
-    assert all(b2 > b1 for b1, b2 in zip(blue[1:], blue[2:])), blue
-    assert blue[0] > blue[1]  # the template frame (no motion) is the lightest of the moving start
+    # YlOrRd's luminance falls from light (zero) to dark red (top): lit mesh pixels only (not the white background)
+    light = [(a @ np.array([0.2126, 0.7152, 0.0722]))[a.sum(-1) < 3 * 250].mean() for a in mesh_area]
+    assert all(b2 > b1 for b1, b2 in zip(light[1:], light[2:])), light
+    assert light[0] > light[1]  # the template frame (no motion) is the lightest of the moving start
 
 
 def test_point_cloud_gif_only(tmp_path):
