@@ -112,6 +112,7 @@ def run() -> list[dict]:
             label = f"B={ours['batch']} x 2048 pts" if kind == "pointcloud" else "5k-vertex sphere vs 10k pts"
             rows.append({
                 "name": f"DDK step, {label}, {threads} thread(s)",
+                "baseline": f"naive DDK step (dense distances, plain autograd), {threads} thread(s)",
                 "baseline_s": 1.0 / base["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
                 "ratio": ours["steps_per_s"] / base["steps_per_s"],
                 "note": (f"target >= {target:g}x; steps/s {ours['steps_per_s']:.2f} vs {base['steps_per_s']:.2f}; "

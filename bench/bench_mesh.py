@@ -57,7 +57,7 @@ def _ddk_row(name: str, spec, full_steps: int, measured: int, source: str) -> di
     per_shape = {n: _ddk_seconds(spec, n) * full_steps / measured for n in THREADS}
     one, two = per_shape[1], per_shape[2]
     solver = getattr(spec.ddk, "solver", "gradient")
-    return {"name": f"{name}, s/shape, 1 vs 2 threads", "baseline_s": one, "ours_s": two, "ratio": one / two,
+    return {"name": f"{name}, s/shape, 1 vs 2 threads", "baseline": "the same on 1 thread", "baseline_s": one, "ours_s": two, "ratio": one / two,
             "note": (f"{source}; solver {solver}; {measured} of {full_steps} steps measured, x{full_steps / measured:g} extrapolated; "
                      f"{60 / one:.2f} shapes/min on 1 thread, {60 / two:.2f} on 2")}
 
@@ -118,6 +118,7 @@ def _sampling_row() -> dict:
     n = 1 if QUICK else 4
     per = {t: _sampling_seconds(t, n) for t in THREADS}
     return {"name": "sampling, tiny latent model, 5k-vertex sphere template, 40 steps, s/mesh, 1 vs 2 threads",
+            "baseline": "the same on 1 thread",
             "baseline_s": per[1], "ours_s": per[2], "ratio": per[1] / per[2],
             "note": f"batch of {n} mesh(es); {1 / per[1]:.2f} meshes/s on 1 thread"}
 

@@ -95,6 +95,7 @@ def bench_cd_set() -> dict:
     baseline = rate * peer_pairs + t_jsd
     return {
         "name": f"CD metric set (MMD/COV/1-NNA + JSD), {S}x{R} shapes, {N} points",
+        "baseline": "dense torch chamfer per pair (the peers' loop), same JSD",
         "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
         "note": (f"ours measured in full: CD matrix {t_cd:.1f} s ({(S + R) ** 2} directional KD-tree "
                  f"queries) + JSD {t_jsd:.2f} s; baseline EXTRAPOLATED: naive torch cdist+min "
@@ -151,6 +152,7 @@ def bench_emd_set() -> dict:
     baseline = rate * peer_pairs
     return {
         "name": f"EMD metric set (MMD/COV/1-NNA), {S_full}x{S_full} shapes, {N} points",
+        "baseline": "exact assignment (linear_sum_assignment) per pair",
         "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
         "note": (f"BOTH EXTRAPOLATED: ours = emd_approx on {s_sub}x{s_sub} shapes ({n_pairs} pairs, "
                  f"{t_sub:.0f} s, {t_sub / n_pairs * 1e3:.0f} ms/pair) x {full_pairs} pairs (symmetric "
@@ -186,6 +188,7 @@ def bench_emd_subsample(n: int) -> dict:
     ours, solver = (approx_s, "approx") if approx_s <= exact_s else (exact_s, "exact")
     return {
         "name": f"EMD metric set at --emd-points {n} --emd {solver}, {S_FULL}x{S_FULL} shapes of {N_EMD} points",
+        "baseline": "the same set at all points (approx)",
         "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
         "note": (f"BOTH EXTRAPOLATED from the same {S_SUB}x{S_SUB} shapes ({n_pairs} pairs) x {full_pairs} pairs: "
                  f"ours = the faster solver on a seeded {n}-point subsample per cloud: --emd approx "
@@ -215,6 +218,7 @@ def bench_emd_pair() -> dict:
     err = max((res.emd[p].item() - e) / e for p, e in enumerate(exact))
     return {
         "name": f"EMD of one pair, {N} random points (uniform cube)",
+        "baseline": "exact assignment (linear_sum_assignment)",
         "baseline_s": base, "ours_s": ours, "ratio": base / ours,
         "note": (f"baseline emd_exact (linear_sum_assignment) on {n_exact} pairs; ours emd_approx "
                  f"per pair when {P} pairs are solved together (one thread); rel. error vs exact max "

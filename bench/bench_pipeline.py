@@ -122,7 +122,7 @@ def _reader_vs_trainer(store: Path) -> dict:
         loss.backward()
         opt.step()
     train_rate = steps * 8 / (time.perf_counter() - t0)
-    return {"name": "reader vs tiny trainer, 2048 points, 1 thread", "baseline_s": 1 / train_rate, "ours_s": 1 / read_rate,
+    return {"name": "reader vs tiny trainer, 2048 points, 1 thread", "baseline": "tiny trainer's consumption", "baseline_s": 1 / train_rate, "ours_s": 1 / read_rate,
             "ratio": read_rate / train_rate,
             "note": f"target >= 10x; reader {read_rate:.0f} pairs/s vs trainer {train_rate:.1f} samples/s"}
 

@@ -73,19 +73,30 @@ def run() -> list[dict]:
     rows = []
     tiny1 = None
     for size in ("tiny", "paper"):
+        one = None
         for threads in (1, 2):
             r = _sub(size, threads)
             tiny1 = tiny1 or r
+            one = one or r
+            # 2 threads against the same model on 1; the paper model on 1 thread against the tiny one
+            if threads == 2:
+                base, base_name = one, f"{size}, 1 thread"
+            elif size != "tiny":
+                base, base_name = tiny1, "tiny, 1 thread (a smaller model: the cost of the paper's width)"
+            else:
+                base, base_name = None, ""
             rows.append({
-                "name": f"train step, {size}, 2048 points, {threads} thread(s)", "baseline_s": 1 / tiny1["train_rate"],
-                "ours_s": 1 / r["train_rate"], "ratio": r["train_rate"] / tiny1["train_rate"],
-                "note": (f"{r['train_rate']:.1f} samples/s (baseline: tiny, 1 thread); "
+                "name": f"train step, {size}, 2048 points, {threads} thread(s)", "baseline": base_name,
+                "baseline_s": None if base is None else 1 / base["train_rate"],
+                "ours_s": 1 / r["train_rate"], "ratio": None if base is None else r["train_rate"] / base["train_rate"],
+                "note": (f"{r['train_rate']:.1f} samples/s; "
                          + (f"sampling 10 steps {r['sample_s_per_shape_10']:.3f} s/shape; " if "sample_s_per_shape_10" in r else "")
                          + f"peak RSS {r['peak_mib']:.0f} MiB"),
             })
     # DDK samples in 10 network evaluations, GDK (DPM3D) in 100: the ratio at equal network.
     ddk, gdk = tiny1["sample_s_per_shape_10"], tiny1["gdk_s_per_shape_100"]
-    rows.append({"name": "sampling per shape, DDK 10 steps vs GDK 100 steps (tiny, 1 thread)", "baseline_s": gdk,
+    rows.append({"name": "sampling per shape, DDK 10 steps vs GDK 100 steps (tiny, 1 thread)",
+                 "baseline": "GDK (DDPM) 100 steps, same network", "baseline_s": gdk,
                  "ours_s": ddk, "ratio": gdk / ddk, "note": "same network; DDK batch 16, GDK batch 4"})
     return rows
 
