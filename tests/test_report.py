@@ -170,3 +170,13 @@ def test_two_jobs_train_both_kernels_at_once_and_match_one_process(report, tmp_p
     for kernel in ("ddk", "gdk"):
         for key, _, _ in PAPER_SCALES:
             assert first[kernel]["metrics"][key] == second[kernel]["metrics"][key], (kernel, key)
+
+
+def test_the_real_data_spec_trains_on_pottery_train_and_judges_on_its_test_split():
+    spec = load_spec(SPECS_DIR / "pottery_cpu.toml")
+    assert spec.experiment.task == "pointcloud" and spec.source.path.endswith("pointclouds/pottery")
+    assert spec.template.n_vertices == spec.normalize.n_points == 1024  # the yardstick size
+    assert spec.ddk.n_frames - 1 == 10
+    assert spec.train.target == "data_end" and spec.train.kernel == "ddk"  # the generator recipe
+    makefile = (ROOT / "Makefile").read_text()
+    assert "REAL_SPEC ?= data_specs/specs/pottery_cpu.toml" in makefile and "--jobs 2" in makefile
