@@ -255,11 +255,32 @@ class GaussianStep(StepRule):
         return {"kind": self.kind, "n_points": self.n_points, "gdk_steps": self.schedule.steps}
 
 
+def nearest_indices(a: Tensor, b: Tensor) -> Tensor:
+    """(B, N) index into b (B, M, 3) of the nearest point of each point of a (B, N, 3).
+
+    CPU: an exact KD-tree per cloud (scipy; a dense B x N x M matrix costs ~50x more here);
+    CUDA: the dense distances, which a GPU computes faster than it transfers points.
+    """
+    if a.device.type == "cpu":
+        from scipy.spatial import cKDTree
+
+        an, bn = a.detach().numpy(), b.detach().numpy()
+        idx = np.stack([cKDTree(bn[i]).query(an[i], k=1)[1] for i in range(len(an))])
+        return torch.from_numpy(idx.astype(np.int64))
+    return torch.cdist(a.detach(), b.detach()).argmin(-1)
+
+
 def set_chamfer(a: Tensor, b: Tensor) -> Tensor:
     """Chamfer distance of point sets a (B, N, 3) and b (B, M, 3) -> (B,): squared nearest-neighbour
-    distances, averaged per direction and summed (the metric of :mod:`trainer.metrics`)."""
-    d = torch.cdist(a, b).square()  # (B, N, M); the matmul path: its ~1e-3 error is harmless in a loss
-    return d.min(-1).values.mean(-1) + d.min(-2).values.mean(-1)
+    distances, averaged per direction and summed (the metric of :mod:`trainer.metrics`).
+
+    Differentiable in a and b: the neighbours are found without gradient, the distances to them
+    carry it (the chamfer gradient wherever the nearest neighbour is unique).
+    """
+    i, j = nearest_indices(a, b), nearest_indices(b, a)
+    a_to_b = torch.gather(b, 1, i.unsqueeze(-1).expand(-1, -1, 3))
+    b_to_a = torch.gather(a, 1, j.unsqueeze(-1).expand(-1, -1, 3))
+    return (a - a_to_b).square().sum(-1).mean(-1) + (b - b_to_a).square().sum(-1).mean(-1)
 
 
 def _rms(pairs: Iterable[dict], key_a: str, key_b: str, limit: int) -> float:
