@@ -59,7 +59,8 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     n_test = data["data"]["splits"]["test"]
     assert n_test == data["data"]["n_references"] >= 2
     assert set(data["kernels"]) == {"ddk", "gdk"}
-    for kernel, nfe in (("ddk", load_spec(spec).ddk.n_frames - 1), ("gdk", 100)):
+    demo = load_spec(spec)
+    for kernel, nfe in (("ddk", demo.sample.steps or demo.ddk.n_frames - 1), ("gdk", 100)):  # [sample].steps
         k = data["kernels"][kernel]
         for key, _, _ in PAPER_SCALES:
             assert math.isfinite(k["metrics"][key]), (kernel, key, k["metrics"][key])
@@ -74,6 +75,7 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     assert ddk_budget.pop("step_sampling") == demo_train.step_sampling  # as demo.toml
     assert ddk_budget.pop("target") == demo_train.target
     assert ddk_budget.pop("chamfer_weight") == demo_train.chamfer_weight
+    assert ddk_budget.pop("inputs") == demo_train.inputs
     assert gdk_budget == {**ddk_budget, "gdk_steps": gdk_budget["gdk_steps"]}
     # the yardstick row: training shapes replayed as samples, against the same references
     assert data["replayed"]["n"] >= 1 and math.isfinite(data["replayed"]["metrics"]["MMD-CD"])
