@@ -43,10 +43,11 @@ test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # The main job on the embedded dataset: precompute, train, sample, evaluate, pictures.
-# The DDK runs as two shards, one per core, into the same store (each shape is written once).
+# The DDK runs as two shards, one per core, into the same store (each shape is written once);
+# training runs as two DDP processes (torchrun, gloo), 8 pairs each per step.
 demo: $(STAMP)
 	$(BIN)/ddm-pipeline precompute data_specs/specs/demo.toml --jobs 2
-	$(BIN)/ddm-train fit data_specs/specs/demo.toml --resume
+	$(BIN)/torchrun --standalone --nproc_per_node 2 -m trainer fit data_specs/specs/demo.toml --resume
 	$(BIN)/ddm-train sample $(DEMO_OUT)/train/checkpoint.pt --n 16 --output $(DEMO_OUT)/samples
 	$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split test --output $(DEMO_OUT)/metrics.json
 	$(BIN)/ddm-train score $(DEMO_OUT)/train/checkpoint.pt $(DEMO_OUT)/trajectories.zarr --samples 48 --output $(DEMO_OUT)/heldout.json

@@ -21,7 +21,7 @@ from data_specs import SPLITS
 from trainer.heldout import heldout_figures
 from trainer.sample import load_network, sample
 from trainer.schedules import rule_from_checkpoint
-from trainer.train import FitOptions, evaluate_pairs, fit
+from trainer.train import FitResult, evaluate_pairs
 
 pytestmark = pytest.mark.slow
 
@@ -31,10 +31,17 @@ N_REPLAYED = 32
 
 @pytest.fixture(scope="module")
 def demo_fit(demo_full, tmp_path_factory):
-    demo = demo_full
-    opts = FitOptions.from_section(demo.train, demo.train_stores, tmp_path_factory.mktemp("demo_fit"), device="cpu",
-                                   sample_steps=demo.sample.steps)  # as `ddm-train fit SPEC` records it
-    return fit(opts)
+    """Trained as `make demo` trains: two DDP processes (torchrun) on the shipped spec."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path_factory.mktemp("demo_fit")
+    torchrun = Path(sys.executable).with_name("torchrun")
+    subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "trainer", "fit", demo_full.path,
+                    "--store", str(demo_full.trajectory_store), "--output", str(out), "--device", "cpu"],
+                   check=True, cwd=Path(__file__).resolve().parents[1])
+    return FitResult(out / "checkpoint.pt", float("nan"), out / "metrics.jsonl", demo_full.train.max_steps)
 
 
 @pytest.fixture(scope="module")

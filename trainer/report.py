@@ -423,7 +423,7 @@ def render_markdown(report: dict) -> str:
         f"- **budget (both kernels)**: model {b['model_size']}, conditioning {b['conditioning']} "
         f"(latent {b['latent_dim']}, prior {b['prior']}, KL weight {b['kl_weight']:g}), batch {b['batch_size']}, "
         f"{b['max_steps']} steps, lr {b['lr']:g}, weight decay {b['weight_decay']:g}; DDK training noise beta "
-        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}, target {ddk['train']['budget'].get('target', 'step')}; both: latent pathway {b.get('latent_pathway', 'film')}, latent schedule {b.get('latent_schedule', 'joint')}, EMA {b.get('ema_decay', 0):g}, gradient clip {b.get('grad_clip', 0):g}, warm-up {b.get('warmup_steps', 0)}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
+        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}, target {ddk['train']['budget'].get('target', 'step')}, set term {ddk['train']['budget'].get('chamfer_weight', 0):g}, inputs {ddk['train']['budget'].get('inputs', 'frames')}; both: latent pathway {b.get('latent_pathway', 'film')}, latent schedule {b.get('latent_schedule', 'joint')}, EMA {b.get('ema_decay', 0):g}, gradient clip {b.get('grad_clip', 0):g}, warm-up {b.get('warmup_steps', 0)}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
         f"{GaussianSchedule.beta_start:g} .. {GaussianSchedule.beta_end:g}",
         f"- **training**: DDK {ddk['train']['wall_seconds']:.0f} s, GDK {gdk['train']['wall_seconds']:.0f} s wall "
         f"(median {_rate(ddk)} / {_rate(gdk)} samples/s; device {env['device']}, {env['threads']} thread(s))",
