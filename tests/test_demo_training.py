@@ -66,8 +66,6 @@ def test_demo_samples_are_as_close_to_unseen_shapes_as_real_shapes_are(figures):
     assert figures.fidelity <= 1.3, figures
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12, open: the shipped demo's samples reach diversity 0.375 of the goal's "
-                   "0.5 (README, Known limits); strict, so the day it passes this marker must go")
 def test_demo_samples_differ_from_each_other(figures):
     assert figures.diversity >= 0.5, figures
 
