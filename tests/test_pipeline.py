@@ -268,3 +268,36 @@ def test_leftovers_of_killed_store_creations_are_removed(tmp_path):
     assert result.exit_code == 0, result.output
     assert not stale.exists() and fresh.exists()
     assert "removed 1 leftover folder" in result.output
+
+
+def test_changed_inputs_are_seen_and_force_means_rebuild(tmp_path):
+    """Edit a source mesh or add one: normalize rebuilds (not "up to date"), the template follows,
+    the DDK refuses a store of the old inputs with the fix, and `precompute --force` rebuilds all."""
+    import trimesh
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for i, r in enumerate((0.3, 0.4, 0.5)):
+        trimesh.creation.icosphere(subdivisions=2, radius=r).export(meshes / f"m{i}.obj")
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "out", n_points=64, steps=20, interval=10, batch=1)
+    spec.write_text(spec.read_text().replace('path = "synthetic:blobs"\ncount = 6',
+                                             f'path = "{meshes}"\nsplit_fractions = [1.0, 0.0, 0.0]'))
+    first = invoke("precompute", spec, "--device", "cpu")
+    assert first.exit_code == 0, first.output
+    again = invoke("normalize", spec)
+    assert "up to date" in again.output
+    # an edited source: a box where a sphere was
+    trimesh.creation.box(extents=(0.2, 0.9, 0.4)).export(meshes / "m1.obj")
+    edited = invoke("normalize", spec)
+    assert edited.exit_code == 0 and "up to date" not in edited.output and "input files changed" in edited.output
+    assert "up to date" not in invoke("template", spec, "--device", "cpu").output
+    refused = invoke("ddk", spec, "--device", "cpu")
+    text = " ".join(refused.output.split())
+    assert refused.exit_code != 0 and "inputs changed since it was written" in text and "--force" in text
+    # an added source, then --force: every stage rebuilt, the new shapes in the store
+    trimesh.creation.icosphere(subdivisions=2, radius=0.45).export(meshes / "m3.obj")
+    rebuilt = invoke("precompute", spec, "--device", "cpu", "--force")
+    assert rebuilt.exit_code == 0, rebuilt.output
+    g = zarr.open_group(str(load_spec(spec).trajectory_store), mode="r")
+    assert len(g["shape_id"][:]) == 4 and np.asarray(g["complete"][:]).all()
+    assert "already complete, 4 to compute" in " ".join(rebuilt.output.split())

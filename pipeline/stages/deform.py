@@ -11,6 +11,7 @@ process touches (see data_specs/store.py).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import time
@@ -89,6 +90,14 @@ def remove_stale_creations(store: Path, console: Console | None = None) -> list[
     return removed
 
 
+def upstream_sha256(spec: Spec) -> str:
+    """Fingerprint of the DDK's inputs: the normalized shapes' and the template's content hashes."""
+    norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
+    tmpl = zarr.open_group(str(spec.template_store), mode="r") if spec.template_store.exists() else None
+    parts = [str(g.attrs.get("content_sha256", "")) if g is not None else "" for g in (norm, tmpl)]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()
+
+
 def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Group:
     store = spec.trajectory_store
     sha = spec.precompute_sha256()
@@ -101,9 +110,16 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
             if not force:
                 raise StageError(f"{exc}\n(use --force to discard it and start again)") from exc
             info = None
-        if info is not None and info.spec_sha256 == sha:
-            return zarr.open_group(str(store), mode="r+")
-        if not force:
+        upstream = upstream_sha256(spec)
+        if info is not None and info.spec_sha256 == sha and not force:
+            recorded = zarr.open_group(str(store), mode="r").attrs.get("upstream_sha256")
+            if recorded is None or recorded == upstream:  # stores before provenance: trusted as before
+                return zarr.open_group(str(store), mode="r+")
+            raise StageError(
+                f"{store}: its inputs changed since it was written (the normalized shapes or the template "
+                f"differ); its {info.n_complete} finished shapes are of the old inputs. Rebuild it with "
+                f"`ddm-pipeline ddk {spec.path or 'SPEC'} --force` (or `precompute --force`)")
+        if info is not None and info.spec_sha256 != sha and not force:
             raise StageError(
                 f"{store}: written by another spec (spec hash {info.spec_sha256[:12]}, this spec {sha[:12]}); "
                 f"its {info.n_complete} finished shapes would not match. Use another [experiment].output, "
@@ -114,7 +130,7 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
     norm = read_normalized(spec)
     tmpl = read_template(spec)
     tmp = store.with_name(f"{store.name}.creating-{uuid.uuid4().hex[:8]}")
-    create_store(
+    created = create_store(
         tmp, task=spec.experiment.task, template_vertices=tmpl.vertices, template_faces=tmpl.faces,
         target_points=np.asarray(norm["points"][:]), target_normals=np.asarray(norm["normals"][:]),
         shape_id=list(norm["shape_id"][:]), source_path=list(norm["source_path"][:]),
@@ -122,6 +138,7 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
         steps=spec.ddk.steps, interval=spec.ddk.interval, normalization=spec.normalize.convention,
         spec=spec.to_dict(), spec_sha256=sha, pipeline_version=pipeline_version(),
     )
+    created.attrs["upstream_sha256"] = upstream_sha256(spec)  # provenance: what the shapes were made from
     try:
         os.rename(tmp, store)  # atomic; fails if a concurrent shard created it first
     except OSError:

@@ -3,9 +3,12 @@ opening, and publishing a finished store atomically."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import zarr
 
 
@@ -13,12 +16,41 @@ class StageError(RuntimeError):
     """A stage cannot run; the message says why and what to do."""
 
 
-def is_up_to_date(store: Path, sha: str) -> bool:
-    """The store exists, was completed, and was written for this spec hash."""
+def is_up_to_date(store: Path, sha: str, upstream: str | None = None) -> bool:
+    """The store exists, was completed, and was written for this spec hash (and, when given,
+    from these inputs: `upstream` is the fingerprint of the files or stores it was built from)."""
     if not store.exists():
         return False
     attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+    if upstream is not None and attrs.get("upstream_sha256") != upstream:
+        return False
     return attrs.get("spec_sha256") == sha and bool(attrs.get("complete"))
+
+
+def files_fingerprint(paths) -> str:
+    """sha256 of (path, size, mtime) of each existing file in `paths` (others: the name only):
+    an edited, added or removed input changes it, without reading the files."""
+    items = []
+    for p in paths:
+        path = Path(p)
+        if path.is_file():
+            st = path.stat()
+            items.append([str(p), st.st_size, st.st_mtime_ns])
+        else:
+            items.append([str(p)])
+    return hashlib.sha256(json.dumps(items).encode()).hexdigest()
+
+
+def content_fingerprint(*parts) -> str:
+    """sha256 of arrays and strings, in order: what a downstream stage records as its input."""
+    h = hashlib.sha256()
+    for part in parts:
+        if isinstance(part, np.ndarray):
+            h.update(str(part.dtype).encode() + str(part.shape).encode())
+            h.update(np.ascontiguousarray(part).tobytes())
+        else:
+            h.update(str(part).encode())
+    return h.hexdigest()
 
 
 def open_checked(store: Path, sha: str, rerun: str) -> zarr.Group:

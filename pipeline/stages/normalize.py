@@ -25,7 +25,7 @@ from ..geometry.normalize import normalize_vertices
 from ..io.meshes import InputError, clean_mesh, decimate, load_mesh, sample_surface
 from ..progress import progress_bar
 from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
-from .interim import StageError, is_up_to_date, open_checked, partial_path, publish
+from .interim import StageError, content_fingerprint, files_fingerprint, is_up_to_date, open_checked, partial_path, publish
 
 
 @dataclass
@@ -49,12 +49,16 @@ def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console
     store = spec.normalized_store
     report = NormalizeReport(store)
     sha = normalize_sha256(spec)
-    if not force and is_up_to_date(store, sha):
+    sources = discover_sources(spec)
+    inputs = inputs_sha256(spec, sources)
+    if not force and is_up_to_date(store, sha, inputs):
         report.up_to_date = True
         report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
         console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes); --force rebuilds it")
         return report
-    sources = discover_sources(spec)
+    if store.exists() and not force and is_up_to_date(store, sha):
+        console.print(f"normalize: the input files changed since {store} was written (edited, added or removed); "
+                      f"rebuilding it")
     reference = _shared_frame(spec, sources) if spec.normalize.shared else None
     rows = []
     with progress_bar(console) as bar:
@@ -72,7 +76,7 @@ def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console
     _print_summary(console, report, len(sources))
     if not rows:
         raise StageError(f"normalize: no usable shape among {len(sources)} inputs of {spec.source.path}; see the table above")
-    _write(store, spec, sha, rows)
+    _write(store, spec, sha, rows, inputs)
     return report
 
 
@@ -145,7 +149,20 @@ def _print_summary(console: Console, report: NormalizeReport, total: int) -> Non
         console.print(f"normalize: all {total} inputs kept, none needed cleaning")
 
 
-def _write(store: Path, spec: Spec, sha: str, rows: list[dict]) -> None:
+def inputs_sha256(spec: Spec, sources) -> str:
+    """Fingerprint of the files normalize reads: every source (path, size, mtime) and a given template."""
+    paths = [s.path for s in sources]
+    if spec.template.kind == "given":
+        paths.append(spec.template.path)
+    return files_fingerprint(paths)
+
+
+def content_sha256(g: zarr.Group) -> str:
+    """What the normalized store holds, for the stages downstream: ids, sources and their hashes, points."""
+    return str(g.attrs.get("content_sha256", ""))
+
+
+def _write(store: Path, spec: Spec, sha: str, rows: list[dict], inputs: str = "") -> None:
     partial = partial_path(store)
     g = zarr.open_group(str(partial), mode="w")
     S = len(rows)
@@ -164,8 +181,11 @@ def _write(store: Path, spec: Spec, sha: str, rows: list[dict]) -> None:
             sub = meshes.create_group(str(i))
             sub.create_array("vertices", data=r["vertices"])
             sub.create_array("faces", data=np.asarray(r["faces"], np.int32))
+    content = content_fingerprint(sha, *[r["shape_id"] for r in rows], *[r["sha256"] for r in rows],
+                                  np.stack([r["points"] for r in rows]))
     g.attrs.update({"stage": "normalize", "spec_sha256": sha, "task": spec.experiment.task,
-                    "convention": spec.normalize.convention, "shared": spec.normalize.shared, "complete": True})
+                    "convention": spec.normalize.convention, "shared": spec.normalize.shared, "complete": True,
+                    "upstream_sha256": inputs, "content_sha256": content})
     publish(partial, store)
 
 

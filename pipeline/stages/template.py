@@ -18,8 +18,8 @@ from ..geometry.ddk import DDKConfig
 from ..geometry.template import average_shape, gaussian_points, sphere_mesh
 from ..io.meshes import load_mesh, vertex_normals, write_obj, write_ply_points
 from ..progress import progress_bar
-from .interim import StageError, is_up_to_date, open_checked, partial_path, publish
-from .normalize import normalize_sha256, read_normalized
+from .interim import StageError, content_fingerprint, is_up_to_date, open_checked, partial_path, publish
+from .normalize import content_sha256, normalize_sha256, read_normalized
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,9 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     console = console or Console()
     store = spec.template_store
     sha = template_sha256(spec)
-    if not force and is_up_to_date(store, sha):
+    # the average and a given template are built from the normalized shapes: rebuilt when they change
+    upstream = content_sha256(read_normalized(spec)) if spec.template.kind in ("average", "given") else ""
+    if not force and is_up_to_date(store, sha, upstream):
         console.print(f"template: {store} is up to date; --force rebuilds it")
         return store
     tmpl = build_template(spec, console, device, workers)
@@ -89,7 +91,8 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     g.create_array("faces", shape=faces.shape, dtype="int32", chunks=(max(1, len(faces)), 3))
     if faces.size:
         g["faces"][:] = faces
-    g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True})
+    g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True,
+                    "upstream_sha256": upstream, "content_sha256": content_fingerprint(tmpl.vertices, faces)})
     publish(partial, store)
     _export(spec, tmpl, console)
     return store
