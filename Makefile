@@ -48,9 +48,13 @@ test-all: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ddm-pipeline precompute data_specs/specs/demo.toml --jobs 2
 	$(BIN)/torchrun --standalone --nproc_per_node 2 -m trainer fit data_specs/specs/demo.toml --resume
-	$(BIN)/ddm-train sample $(DEMO_OUT)/train/checkpoint.pt --n 16 --output $(DEMO_OUT)/samples
-	$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split test --output $(DEMO_OUT)/metrics.json
-	$(BIN)/ddm-train score $(DEMO_OUT)/train/checkpoint.pt $(DEMO_OUT)/trajectories.zarr --samples 48 --output $(DEMO_OUT)/heldout.json
+	@# sampling and the figures are redone only when the checkpoint is newer than them
+	@[ $(DEMO_OUT)/samples/samples.npy -nt $(DEMO_OUT)/train/checkpoint.pt ] && echo "sample: $(DEMO_OUT)/samples is up to date" || \
+		$(BIN)/ddm-train sample $(DEMO_OUT)/train/checkpoint.pt --n 16 --output $(DEMO_OUT)/samples
+	@[ $(DEMO_OUT)/metrics.json -nt $(DEMO_OUT)/samples/samples.npy ] && echo "evaluate: $(DEMO_OUT)/metrics.json is up to date" || \
+		$(BIN)/ddm-train evaluate $(DEMO_OUT)/samples/samples.npy $(DEMO_OUT)/trajectories.zarr --split test --output $(DEMO_OUT)/metrics.json
+	@[ $(DEMO_OUT)/heldout.json -nt $(DEMO_OUT)/train/checkpoint.pt ] && echo "score: $(DEMO_OUT)/heldout.json is up to date" || \
+		$(BIN)/ddm-train score $(DEMO_OUT)/train/checkpoint.pt $(DEMO_OUT)/trajectories.zarr --samples 48 --output $(DEMO_OUT)/heldout.json
 	@echo "demo outputs in $(DEMO_OUT)/: trajectories.zarr, template.png, ddk_strip.png, train/loss.png, train/checkpoint.pt, samples/samples.png, samples/samples.npy, samples/shapes/, metrics.json, heldout.json"
 
 precompute: $(STAMP)
