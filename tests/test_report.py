@@ -87,10 +87,11 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
             for line in md.splitlines() if line.startswith(("| DDK |", "| GDK |"))}
     assert set(rows) == {"DDK", "GDK"}
     nfe = cols.index("NFE / shape")
-    assert (rows["DDK"][nfe], rows["GDK"][nfe]) == ("10", "100")
+    assert (rows["DDK"][nfe], rows["GDK"][nfe]) == (str(demo.sample.steps or demo.ddk.n_frames - 1), "100")
     mmd = cols.index("MMD-CD (x10^3)")
     assert float(rows["DDK"][mmd]) == pytest.approx(data["kernels"]["ddk"]["metrics"]["MMD-CD"] * 1e3, abs=0.006)
-    for word in ("synthetic:primitives", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds", f"step sampling {demo_train.step_sampling}", f"target {demo_train.target}"):
+    for word in ("synthetic:primitives", "shape_bbox", "unit_bbox", f"{STEPS} steps", "seeds", f"step sampling {demo_train.step_sampling}", f"target {demo_train.target}",
+                 f"set term {demo_train.chamfer_weight:g}", f"inputs {demo_train.inputs}"):
         assert word in md, word
 
     for png in ("samples_ddk.png", "samples_gdk.png", "reference.png", "loss.png"):
