@@ -324,7 +324,8 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
 def train_kernels_in_parallel(command: list[str], output: Path, console: Console) -> None:
     """Fit both kernels at once, one child process each (`command` + ``--train-only KERNEL``).
 
-    `command`: a ``ddm-train report`` command line with the training options; each child logs to OUTPUT/KERNEL/train/report_fit.log.  The report proper then reuses both models.
+    `command`: a ``ddm-train report`` command line with the training options; each child logs to
+    OUTPUT/KERNEL/train/report_fit.log.  The report proper then reuses both models.
     Raises ReportError naming the log of a child that failed; what it trained is kept.
     """
     import subprocess

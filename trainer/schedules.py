@@ -258,7 +258,7 @@ class GaussianStep(StepRule):
 def nearest_indices(a: Tensor, b: Tensor) -> Tensor:
     """(B, N) index into b (B, M, 3) of the nearest point of each point of a (B, N, 3).
 
-    CPU: an exact KD-tree per cloud (scipy; a dense B x N x M matrix costs ~50x more here);
+    CPU: an exact KD-tree per cloud (scipy; a dense B x N x M matrix cost about 10x more here);
     CUDA: the dense distances, which a GPU computes faster than it transfers points.
     """
     if a.device.type == "cpu":

@@ -31,7 +31,7 @@ from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
 from ..sources import shape_seed
 from ..version import pipeline_version
-from .interim import StageError
+from .interim import StageError, content_sha256
 from .normalize import read_normalized
 from .template import read_template
 
@@ -92,9 +92,8 @@ def remove_stale_creations(store: Path, console: Console | None = None) -> list[
 
 def upstream_sha256(spec: Spec) -> str:
     """Fingerprint of the DDK's inputs: the normalized shapes' and the template's content hashes."""
-    norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
-    tmpl = zarr.open_group(str(spec.template_store), mode="r") if spec.template_store.exists() else None
-    parts = [str(g.attrs.get("content_sha256", "")) if g is not None else "" for g in (norm, tmpl)]
+    parts = [content_sha256(zarr.open_group(str(p), mode="r")) if p.exists() else ""
+             for p in (spec.normalized_store, spec.template_store)]
     return hashlib.sha256("|".join(parts).encode()).hexdigest()
 
 

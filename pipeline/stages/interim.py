@@ -27,6 +27,11 @@ def is_up_to_date(store: Path, sha: str, upstream: str | None = None) -> bool:
     return attrs.get("spec_sha256") == sha and bool(attrs.get("complete"))
 
 
+def content_sha256(g: zarr.Group) -> str:
+    """The content hash a stage recorded in its store when it wrote it ("" for older stores)."""
+    return str(g.attrs.get("content_sha256", ""))
+
+
 def files_fingerprint(paths) -> str:
     """sha256 of (path, size, mtime) of each existing file in `paths` (others: the name only):
     an edited, added or removed input changes it, without reading the files."""

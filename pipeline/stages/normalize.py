@@ -157,11 +157,6 @@ def inputs_sha256(spec: Spec, sources) -> str:
     return files_fingerprint(paths)
 
 
-def content_sha256(g: zarr.Group) -> str:
-    """What the normalized store holds, for the stages downstream: ids, sources and their hashes, points."""
-    return str(g.attrs.get("content_sha256", ""))
-
-
 def _write(store: Path, spec: Spec, sha: str, rows: list[dict], inputs: str = "") -> None:
     partial = partial_path(store)
     g = zarr.open_group(str(partial), mode="w")

@@ -18,8 +18,8 @@ from ..geometry.ddk import DDKConfig
 from ..geometry.template import average_shape, gaussian_points, sphere_mesh
 from ..io.meshes import load_mesh, vertex_normals, write_obj, write_ply_points
 from ..progress import progress_bar
-from .interim import StageError, content_fingerprint, is_up_to_date, open_checked, partial_path, publish
-from .normalize import content_sha256, normalize_sha256, read_normalized
+from .interim import StageError, content_fingerprint, content_sha256, is_up_to_date, open_checked, partial_path, publish
+from .normalize import normalize_sha256, read_normalized
 
 
 @dataclass(frozen=True)
