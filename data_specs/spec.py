@@ -197,6 +197,8 @@ class TrainSection:
     latent_pathway: str = "film"
     latent_schedule: str = "joint"
     prior_steps: int = 2000
+    prior_layers: int = 4
+    prior_hidden: int = 128
     ema_decay: float = 0.0
     grad_clip: float = 0.0
     warmup_steps: int = 0
@@ -221,7 +223,8 @@ class TrainSection:
                             f"{self.target!r}); set inputs = \"frames\"")
         _choice(where, "latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
         _choice(where, "latent_schedule", self.latent_schedule, LATENT_SCHEDULES)
-        for name in ("latent_dim", "batch_size", "max_steps", "checkpoint_every", "log_every", "shuffle_buffer"):
+        for name in ("latent_dim", "prior_layers", "prior_hidden", "batch_size", "max_steps", "checkpoint_every",
+                     "log_every", "shuffle_buffer"):
             _at_least(where, name, getattr(self, name), 1)
         for name in ("workers", "warmup_steps", "prior_steps"):
             _at_least(where, name, getattr(self, name), 0)

@@ -342,3 +342,76 @@ def test_build_prior():
     assert build_prior("normal", 4).sample(3).shape == (3, 4)
     with pytest.raises(ValueError, match="flow"):
         build_prior("vamp", 4)
+
+
+def _standardized_flow(dim: int, seed: int = 0) -> FlowPrior:
+    flow = _random_flow(dim, seed)
+    gen = torch.Generator().manual_seed(seed + 10)
+    flow.standardize(torch.randn(dim, generator=gen), torch.rand(dim, generator=gen) + 0.5)
+    return flow
+
+
+def test_standardized_identity_flow_is_the_affine_gaussian():
+    # With identity couplings the flow is z = loc + scale * u: log N(z; loc, scale^2) by hand.
+    flow = FlowPrior(2)
+    flow.standardize(torch.tensor([1.0, -2.0]), torch.tensor([2.0, 0.5]))
+    z = torch.tensor([[3.0, -2.5]])  # (z - loc) / scale = (1, -1)
+    expected = -math.log(2 * math.pi) - 1.0 - math.log(2.0) - math.log(0.5)
+    assert math.isclose(flow.log_prob(z).item(), expected, rel_tol=1e-6)
+    draws = flow.sample(20_000, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(draws.mean(0), torch.tensor([1.0, -2.0]), atol=0.05)
+    assert torch.allclose(draws.std(0), torch.tensor([2.0, 0.5]), rtol=0.03)
+    with pytest.raises(ValueError, match="scale > 0"):
+        flow.standardize(torch.zeros(2), torch.tensor([1.0, 0.0]))
+
+
+def test_standardized_flow_log_prob_matches_jacobian_and_integrates_to_one():
+    flow = _standardized_flow(2, seed=3).double()
+    for z in torch.randn(4, 2, dtype=torch.float64):
+        u, _ = flow(z[None])
+        jac = torch.autograd.functional.jacobian(lambda v: flow(v[None])[0][0], z)
+        assert torch.allclose(flow.log_prob(z[None]), gaussian_log_prob(u) + torch.slogdet(jac)[1], atol=1e-8)
+        assert torch.allclose(flow.inverse(u), z[None], atol=1e-8)
+    h = 0.04
+    ax = torch.arange(-10, 10, h, dtype=torch.float64) + h / 2
+    grid = torch.stack(torch.meshgrid(ax, ax, indexing="ij"), dim=-1).reshape(-1, 2)
+    with torch.no_grad():
+        assert abs(float(flow.log_prob(grid).exp().sum() * h * h) - 1.0) < 1e-2
+
+
+def test_prior_fit_reaches_the_spread_of_wide_codes():
+    # Codes a few units apart with sharp posteriors (what a lightly regularised encoder gives):
+    # the fitted prior's draws must spread as widely as the codes, not huddle in their middle.
+    from trainer.prior_fit import fit_flow_prior
+
+    gen = torch.Generator().manual_seed(0)
+    spread = torch.linspace(0.3, 4.0, 8)
+    mu = torch.randn(300, 8, generator=gen) * spread + 2.0
+    logvar = torch.full_like(mu, 2 * math.log(0.05))
+    flow = FlowPrior(8, n_layers=4, hidden=32)
+    history = fit_flow_prior(flow, mu, logvar, steps=300, seed=0)
+    assert history[-1] < history[0]
+    with torch.no_grad():
+        z = flow.sample(4000, generator=torch.Generator().manual_seed(1))
+    ratio = z.std(0) / mu.std(0)
+    # (without the data-end affine map: the narrowest coordinate 2.5x too wide, the mean 0.5 off)
+    assert ((ratio > 0.85) & (ratio < 1.15)).all(), ratio
+    assert torch.allclose(z.mean(0), mu.mean(0), atol=0.25)
+
+
+def test_checkpoints_without_the_flow_affine_map_load_as_before():
+    # Checkpoints written before FlowPrior.standardize hold no prior.loc/log_scale and no
+    # prior_layers/prior_hidden in their model config: they load, with the identity map.
+    from trainer.checkpoint import model_config_dict, network_state
+    from trainer.network import DDMNetwork
+
+    config = ModelConfig.from_size("tiny", "latent", latent_dim=4)
+    net = DDMNetwork(config, "flow")
+    state = {k: v for k, v in net.state_dict().items() if k not in ("prior.loc", "prior.log_scale")}
+    old_config = {k: v for k, v in config.to_dict().items() if k not in ("prior_layers", "prior_hidden")}
+    ckpt = {"model": state, "model_config": old_config}
+    again = DDMNetwork(ModelConfig.from_dict(model_config_dict(ckpt)), "flow")
+    again.load_state_dict(network_state(ckpt))
+    z = torch.randn(3, 4)
+    assert torch.equal(again.prior.log_prob(z), net.prior.log_prob(z))
+    assert model_config_dict(ckpt) == config.to_dict()

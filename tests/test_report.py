@@ -79,6 +79,16 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     assert gdk_budget == {**ddk_budget, "gdk_steps": gdk_budget["gdk_steps"]}
     # the yardstick row: training shapes replayed as samples, against the same references
     assert data["replayed"]["n"] >= 1 and math.isfinite(data["replayed"]["metrics"]["MMD-CD"])
+    # ... a seeded random subset of the training split, not its first shapes (source order)
+    from trainer.report import replayed_training_shapes
+
+    rows = data["replayed"]["rows"]
+    n_train = data["data"]["splits"]["train"]
+    assert len(rows) == data["replayed"]["n"] == min(n_test, n_train) < n_train
+    assert rows == sorted(set(rows)) and 0 <= rows[0] and rows[-1] < n_train and rows != list(range(len(rows)))
+    clouds, again = replayed_training_shapes(demo.trajectory_store, n_test, data["replayed"]["seed"])
+    assert again.tolist() == rows and clouds.shape[0] == len(rows)
+    assert replayed_training_shapes(demo.trajectory_store, n_test, data["replayed"]["seed"] + 1)[1].tolist() != rows
 
     md = (out / "report.md").read_text()
     head = next(line for line in md.splitlines() if line.startswith("| kernel"))

@@ -41,8 +41,20 @@ LEGACY_NETWORK_KEYS = ("offset_scale",)
 
 
 def network_state(ckpt: dict[str, Any], key: str = "model") -> dict[str, Any]:
-    """The state dict ckpt[key] ("model" or "ema") for `DDMNetwork.load_state_dict`, legacy keys dropped."""
-    return {k: v for k, v in ckpt[key].items() if k not in LEGACY_NETWORK_KEYS}
+    """The state dict ckpt[key] ("model" or "ema") for `DDMNetwork.load_state_dict`, legacy keys
+    dropped, and the flow prior's data-end affine map (added later) set to the identity it was."""
+    state = {k: v for k, v in ckpt[key].items() if k not in LEGACY_NETWORK_KEYS}
+    if "prior.layers.0.mask" in state and "prior.loc" not in state:
+        dim = state["prior.layers.0.mask"].shape[0]
+        state["prior.loc"], state["prior.log_scale"] = torch.zeros(dim), torch.zeros(dim)
+    return state
+
+
+def model_config_dict(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """ckpt["model_config"] with the fields added since it was written at their defaults then."""
+    from .model import ModelConfig
+
+    return ModelConfig.from_dict(ckpt["model_config"]).to_dict()
 
 
 def load_checkpoint(path: str | Path, expect_model: dict | None = None, expect_kernel: str | None = None) -> dict[str, Any]:
@@ -67,8 +79,9 @@ def load_checkpoint(path: str | Path, expect_model: dict | None = None, expect_k
             f"{path}: trained on trajectory schema version {ckpt.get('schema_version')}, this code uses "
             f"{SCHEMA_VERSION}; retrain on stores rewritten by this version"
         )
-    if expect_model is not None and ckpt["model_config"] != expect_model:
-        diff = sorted(k for k in expect_model if ckpt["model_config"].get(k) != expect_model.get(k))
+    if expect_model is not None and model_config_dict(ckpt) != expect_model:
+        trained = model_config_dict(ckpt)
+        diff = sorted(k for k in expect_model if trained.get(k) != expect_model.get(k))
         raise CheckpointError(
             f"{path}: model differs from the requested one in {diff} "
             f"(checkpoint size {ckpt['model_config'].get('size')!r}, requested {expect_model.get('size')!r}); "

@@ -67,6 +67,8 @@ def fit(
     latent_pathway: Annotated[Optional[str], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding) or concat (also concatenated to every point's input and head).")] = None,
     latent_schedule: Annotated[Optional[str], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).")] = None,
     prior_steps: Annotated[Optional[int], typer.Option("--prior-steps", min=0, help="Staged schedule: optimizer steps of the prior fit.")] = None,
+    prior_layers: Annotated[Optional[int], typer.Option("--prior-layers", min=1, help="Flow prior: coupling layers (DPM3D uses 14).")] = None,
+    prior_hidden: Annotated[Optional[int], typer.Option("--prior-hidden", min=1, help="Flow prior: width of each coupling's MLP.")] = None,
     ema_decay: Annotated[Optional[float], typer.Option("--ema-decay", min=0.0, max=0.999999, help="Decay of the weights' moving average used for sampling (0 = off).")] = None,
     grad_clip: Annotated[Optional[float], typer.Option("--grad-clip", min=0.0, help="Clip the gradient norm to this (0 = off).")] = None,
     warmup_steps: Annotated[Optional[int], typer.Option("--warmup-steps", min=0, help="Linear learning-rate warm-up steps before the cosine decay (0 = none).")] = None,
@@ -98,7 +100,8 @@ def fit(
                   kernel=kernel, model_size=model_size,
                   conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
                   step_sampling=step_sampling, target=target, chamfer_weight=chamfer_weight, inputs=inputs, latent_pathway=latent_pathway,
-                  latent_schedule=latent_schedule, prior_steps=prior_steps, ema_decay=ema_decay, grad_clip=grad_clip,
+                  latent_schedule=latent_schedule, prior_steps=prior_steps, prior_layers=prior_layers,
+                  prior_hidden=prior_hidden, ema_decay=ema_decay, grad_clip=grad_clip,
                   warmup_steps=warmup_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
                   beta=beta, checkpoint_every=checkpoint_every, log_every=log_every, shuffle_buffer=shuffle_buffer, workers=workers, seed=seed, device=device, resume=resume,
                   overwrite=overwrite, allow_incomplete=allow_incomplete, stop_at=stop_at, threads=threads)

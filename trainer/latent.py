@@ -135,21 +135,39 @@ class FlowPrior(nn.Module):
     alternating masks. log p(z) = log N(f(z); 0, I) + log|det df/dz| exactly.
 
     log_prob (B, D) -> (B,); sample(n) -> (n, D); forward z (B, D) -> (u (B, D), logdet (B,));
-    inverse u (B, D) -> z (B, D).
+    inverse u (B, D) -> z (B, D). f starts with the fixed affine map of `standardize`.
     """
 
     def __init__(self, dim: int, n_layers: int = 4, hidden: int = 128):
         super().__init__()
         if dim < 2:
             raise ValueError(f"FlowPrior needs dim >= 2 (couplings split the coordinates), got {dim}")
+        if n_layers < 1 or hidden < 1:
+            raise ValueError(f"FlowPrior needs n_layers >= 1 and hidden >= 1, got {n_layers}, {hidden}")
         self.dim = dim
         parity = torch.arange(dim) % 2
         self.layers = nn.ModuleList(
             AffineCoupling(dim, hidden, parity if i % 2 == 0 else 1 - parity) for i in range(n_layers)
         )
+        # A fixed affine map at the data end, z = loc + exp(log_scale) * y (identity until
+        # `standardize`): Glow's data-initialised ActNorm.  A posterior whose codes spread over a
+        # few units per coordinate is then a unit-scale problem for the couplings, whose
+        # tanh-bounded log-scales otherwise fit it too narrowly (measured: prior samples in the
+        # middle of the codes, decoded to one average shape).
+        self.register_buffer("loc", torch.zeros(dim))
+        self.register_buffer("log_scale", torch.zeros(dim))
+
+    @torch.no_grad()
+    def standardize(self, loc: Tensor, scale: Tensor) -> None:
+        """Set the data-end affine map: loc (D,) and scale (D,) > 0, the codes' mean and spread."""
+        if loc.shape != (self.dim,) or scale.shape != (self.dim,) or not bool((scale > 0).all()):
+            raise ValueError(f"standardize needs loc and scale of shape ({self.dim},), scale > 0")
+        self.loc.copy_(loc)
+        self.log_scale.copy_(scale.log())
 
     def forward(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        logdet = torch.zeros(z.shape[0], dtype=z.dtype, device=z.device)
+        z = (z - self.loc) * torch.exp(-self.log_scale)
+        logdet = (-self.log_scale.sum()).expand(z.shape[0]).to(z.dtype)
         for layer in self.layers:
             z, ld = layer(z)
             logdet = logdet + ld
@@ -158,7 +176,7 @@ class FlowPrior(nn.Module):
     def inverse(self, u: Tensor) -> Tensor:
         for layer in reversed(self.layers):
             u = layer.inverse(u)
-        return u
+        return self.loc + u * torch.exp(self.log_scale)
 
     def log_prob(self, z: Tensor) -> Tensor:
         u, logdet = self(z)
@@ -170,10 +188,11 @@ class FlowPrior(nn.Module):
         return self.inverse(_randn(n, self.dim, generator, device))
 
 
-def build_prior(kind: str, dim: int) -> StandardNormalPrior | FlowPrior:
-    """Prior over the latent codes: kind in PRIORS ("normal" | "flow")."""
+def build_prior(kind: str, dim: int, layers: int = 4, hidden: int = 128) -> StandardNormalPrior | FlowPrior:
+    """Prior over the latent codes: kind in PRIORS ("normal" | "flow"); `layers` couplings of
+    `hidden` units for the flow."""
     if kind == "normal":
         return StandardNormalPrior(dim)
     if kind == "flow":
-        return FlowPrior(dim)
+        return FlowPrior(dim, layers, hidden)
     raise ValueError(f"prior kind must be one of {PRIORS}, got {kind!r}")

@@ -331,6 +331,8 @@ class ModelConfig:
     n_heads: int = 2
     transformer_mlp_ratio: int = 2
     latent_pathway: str = "film"
+    prior_layers: int = 4  # flow prior (latent mode, prior "flow"): coupling layers
+    prior_hidden: int = 128  # and the width of their MLPs
 
     def __post_init__(self) -> None:
         _check_choice("size", self.size, SIZES)
@@ -351,16 +353,17 @@ class ModelConfig:
             raise ValueError(f"transformer width {width} is not divisible by n_heads={self.n_heads}")
         if self.time_dim % 2:
             raise ValueError(f"time_dim must be even, got {self.time_dim}")
-        if self.latent_dim < 1:
-            raise ValueError(f"latent_dim must be positive, got {self.latent_dim}")
+        for name in ("latent_dim", "prior_layers", "prior_hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
     @classmethod
     def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64,
-                  latent_pathway: str = "film") -> "ModelConfig":
+                  latent_pathway: str = "film", prior_layers: int = 4, prior_hidden: int = 128) -> "ModelConfig":
         """Preset widths for size in SIZES ("tiny" | "small" | "paper")."""
         _check_choice("size", size, SIZES)
         return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, latent_pathway=latent_pathway,
-                   **_PRESETS[size])
+                   prior_layers=prior_layers, prior_hidden=prior_hidden, **_PRESETS[size])
 
     @property
     def cond_dim(self) -> int:

@@ -30,7 +30,7 @@ class DDMNetwork(nn.Module):
             # The tiny size is for CPUs: a narrower encoder (the full one costs as much as phi).
             widths = (3, 64, 128, 256) if config.size == "tiny" else (3, 128, 128, 256, 512)
             self.encoder = PointNetEncoder(config.latent_dim, widths)
-            self.prior = build_prior(prior, config.latent_dim)
+            self.prior = build_prior(prior, config.latent_dim, config.prior_layers, config.prior_hidden)
 
     def encode(self, x_data: Tensor, generator: torch.Generator | None = None, sample: bool = True) -> tuple[Tensor, Tensor]:
         mu, logvar = self.encoder(x_data)

@@ -49,7 +49,8 @@ def encode_shapes(net: DDMNetwork, clouds: Iterable[Tensor], batch: int = 32) ->
 
 def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, seed: int = 0, lr: float = 1e-3,
                    batch: int = 256) -> list[float]:
-    """Maximum likelihood of `prior` on draws z = mu + sigma * eps of the posteriors (S, D).
+    """Maximum likelihood of `prior` on draws z = mu + sigma * eps of the posteriors (S, D), after
+    setting the prior's data-end affine map to the aggregate posterior's mean and spread.
 
     Returns the mean negative log-likelihood (nats) of every 100th step's batch and of the last.
     """
@@ -58,6 +59,9 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
     gen = torch.Generator().manual_seed(seed)
     device = next(prior.parameters()).device
     mu, std = mu.to(device), (0.5 * logvar).exp().to(device)
+    # the aggregate posterior's mean and per-coordinate spread (law of total variance)
+    spread = (mu.var(0, unbiased=False) + std.square().mean(0)).sqrt() if mu.shape[0] > 1 else std.mean(0)
+    prior.standardize(mu.mean(0), spread.clamp(min=1e-6))
     opt = torch.optim.Adam(prior.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps))
     history = []

@@ -44,6 +44,7 @@ KERNELS = ("ddk", "gdk")
 # The [train] fields that make up the shared budget: a model trained under other values is not reused.
 BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior", "batch_size", "max_steps", "lr",
                  "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "latent_schedule", "prior_steps",
+                 "prior_layers", "prior_hidden",
                  "ema_decay", "grad_clip", "warmup_steps")
 # DDK-only fields: what the regressor imitates and which pairs it sees (GDK has no trajectories)
 DDK_FIELDS = ("step_sampling", "target", "chamfer_weight", "inputs")
@@ -227,6 +228,14 @@ def sample_kernel(kernel: str, train: dict, n: int, opts: ReportOptions, spec: S
     return result.samples, record
 
 
+def replayed_training_shapes(store: str | Path, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(clouds (n', M, 3), rows (n',)): a seeded random subset of n training shapes of the store,
+    in store order (n' = min(n, training shapes))."""
+    train = load_clouds(store, split="train")
+    rows = np.sort(np.random.default_rng(seed).choice(len(train), size=min(n, len(train)), replace=False))
+    return train[rows], rows
+
+
 def evaluate_kernel(kernel: str, samples: np.ndarray, refs: np.ndarray, opts: ReportOptions, console: Console) -> dict:
     """The PointFlow metrics of samples against refs (reused when samples, refs and settings match)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -283,11 +292,13 @@ def run_report(spec_path: str | Path, opts: ReportOptions, console: Console | No
         kernels[kernel] = {"metrics": metrics, "train": train, "sampling": sampling}
 
     # The yardstick: real training shapes replayed as samples (train and reference splits are
-    # different shapes, so even real data is told apart; see the README)
+    # different shapes, so even real data is told apart; see the README).  A seeded random subset:
+    # the store keeps shapes in source order, so its first ones are a few vessel groups.
     console.rule("training shapes replayed")
-    replayed_clouds = load_clouds(spec.trajectory_store, split="train")[:len(refs)]
+    replay_seed = spec.sample.seed if opts.sample_seed is None else opts.sample_seed
+    replayed_clouds, replayed_rows = replayed_training_shapes(spec.trajectory_store, len(refs), replay_seed)
     replayed = {"metrics": evaluate_kernel("replayed", replayed_clouds, refs, opts, console),
-                "n": int(len(replayed_clouds))}
+                "n": int(len(replayed_clouds)), "seed": replay_seed, "rows": replayed_rows.tolist()}
 
     counts = {name: int((info.split == code).sum()) for name, code in SPLITS.items()}
     report = {
@@ -369,7 +380,7 @@ def render_table(report: dict) -> str:
         lines.append(f"| {kernel.upper()} | " + " | ".join(cells) + " |")
     if report.get("replayed"):
         cells = [paper_scale_cell(report["replayed"]["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
-        lines.append(f"| {report['replayed']['n']} training shapes replayed | " + " | ".join(cells + ["-"] * 4) + " |")
+        lines.append(f"| {report['replayed']['n']} training shapes replayed (seeded random subset) | " + " | ".join(cells + ["-"] * 4) + " |")
     return "\n".join(lines)
 
 

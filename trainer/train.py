@@ -98,8 +98,8 @@ def _distributed(device_name: str) -> tuple[int, int, int]:
 
 
 def build_network(opts: FitOptions) -> DDMNetwork:
-    return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway),
-                      opts.prior)
+    return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway,
+                                            opts.prior_layers, opts.prior_hidden), opts.prior)
 
 
 def lr_lambda(warmup_steps: int, max_steps: int):
