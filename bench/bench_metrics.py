@@ -1,4 +1,4 @@
-"""Generation metrics (trainer.metrics) against the rate of the peers' code, same run.
+"""Generation metrics (trainer.metrics, trainer.emd) against the rate of the peers' code, same run.
 
 1. CD metric set (MMD, COV, 1-NNA, JSD) for 100 samples x 100 references of 2048 points: ours
    (KD-trees, the symmetric (S+R)^2 matrix) timed in full; the baseline is a naive per-pair
@@ -28,6 +28,7 @@ import time
 import numpy as np
 import torch
 
+from trainer import emd as E
 from trainer import metrics as M
 
 QUICK = os.environ.get("DDM_BENCH_QUICK") == "1"
@@ -126,7 +127,7 @@ def _emd_subgrid() -> tuple[np.ndarray, np.ndarray, float, float]:
     samples, refs = _mixed(S_SUB, N_EMD, seed=2), _mixed(S_SUB, N_EMD, seed=12)
     both = np.concatenate([M.normalize_clouds(samples), M.normalize_clouds(refs)])
     t0 = time.perf_counter()
-    D, bound = M.pairwise_emd(both, return_bound=True)
+    D, bound = E.pairwise_emd(both, return_bound=True)
     _set_metrics(D, S_SUB)
     return both, D, bound, time.perf_counter() - t0
 
@@ -144,7 +145,7 @@ def bench_emd_set() -> dict:
     for p in pick:
         i, j = iu[0][p], iu[1][p]
         t1 = time.perf_counter()
-        e = M.emd_exact(both[i], both[j])
+        e = E.emd_exact(both[i], both[j])
         t_ex += time.perf_counter() - t1
         errs.append((D[i, j] - e) / e)
     rate = t_ex / len(pick)
@@ -168,7 +169,7 @@ def bench_emd_subsample(n: int) -> dict:
     full_pairs = 2 * S_FULL * (2 * S_FULL - 1) // 2
     sub = M.subsample_points(both, n, seed=0)
     t0 = time.perf_counter()
-    Dn, bound = M.pairwise_emd(sub, return_bound=True)
+    Dn, bound = E.pairwise_emd(sub, return_bound=True)
     sub_vals = _set_metrics(Dn, S_SUB)
     t_sub = time.perf_counter() - t0
     iu = np.triu_indices(len(both), k=1)
@@ -177,7 +178,7 @@ def bench_emd_subsample(n: int) -> dict:
     pick = np.linspace(0, n_pairs - 1, 4 if QUICK else 8).astype(int)
     t1 = time.perf_counter()
     for p in pick:
-        M.emd_exact(sub[iu[0][p]], sub[iu[1][p]])
+        E.emd_exact(sub[iu[0][p]], sub[iu[1][p]])
     exact_rate = (time.perf_counter() - t1) / len(pick)
     full_vals = _set_metrics(D, S_SUB)
     off = ~np.eye(len(both), dtype=bool)
@@ -210,10 +211,10 @@ def bench_emd_pair() -> dict:
     g = torch.Generator().manual_seed(5)
     a, b = torch.rand(P, N, 3, generator=g), torch.rand(P, N, 3, generator=g)
     t0 = time.perf_counter()
-    res = M.emd_approx(a, b)
+    res = E.emd_approx(a, b)
     ours = (time.perf_counter() - t0) / P
     t0 = time.perf_counter()
-    exact = [M.emd_exact(a[p], b[p]) for p in range(n_exact)]
+    exact = [E.emd_exact(a[p], b[p]) for p in range(n_exact)]
     base = (time.perf_counter() - t0) / n_exact
     err = max((res.emd[p].item() - e) / e for p, e in enumerate(exact))
     return {

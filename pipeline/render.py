@@ -1,13 +1,14 @@
 """Headless PNG figures of point clouds and meshes (matplotlib, Agg backend).
 
-Shapes are drawn with their ``y`` axis pointing up (the convention of the synthetic data and
-of most mesh files).  Projection is orthographic and done here in numpy, then drawn as 2D
-collections: faces are back-face culled and painted far to near, points are painted far to
-near.  That is much faster than ``mplot3d`` (which re-projects and re-sorts on draw) and
+Projection is orthographic, done in numpy by the shared `data_specs.camera.Camera`, then drawn
+as 2D collections: faces are back-face culled and painted far to near, points are painted far
+to near.  That is much faster than ``mplot3d`` (which re-projects and re-sorts on draw) and
 keeps 10 panels of 2048 points or 5k-face meshes well under 2 s.
 
-A view is ``(elevation, azimuth)`` in degrees, as in matplotlib's ``Axes3D.view_init``:
-azimuth turns about the vertical axis, elevation lifts the camera above the horizon.
+A view is ``(elevation, azimuth)`` in degrees in the project's one convention (documented in
+`data_specs/camera.py`, the same as the trainer's animations): +y is up, azimuth 0 looks from
++z, positive azimuth moves the camera toward +x, elevation lifts it above the horizon.  The
+default three-quarter view (20, 120) looks from between +x and -z.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from matplotlib import colormaps  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-View = tuple[float, float]
+from data_specs.camera import Camera, View, shade_faces  # noqa: E402
 
 _PANEL_INCHES = 2.2
 _DPI = 100
@@ -33,12 +34,13 @@ _MAX_FACES_PER_PANEL = 12000
 _MESH_COLOR = np.array([0.62, 0.72, 0.86])
 _AMBIENT = 0.28
 _POINTS_CMAP = "viridis"
-# data (x, y, z) -> display (x, -z, y): a proper rotation that puts data y up
-_DATA_TO_DISPLAY = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+# Three-quarter views from between +x and -z (the pictures' look before the shared convention)
+DEFAULT_VIEW: View = (20.0, 120.0)
+DEFAULT_MESH_VIEWS: tuple[View, ...] = ((20.0, 120.0), (20.0, 210.0))
 
 
 def render_points(points_list: Sequence[np.ndarray], path: str | Path, titles: Sequence[str] | None = None,
-                  cols: int = 5, views: Sequence[View] = ((20, 30),)) -> Path:
+                  cols: int = 5, views: Sequence[View] = (DEFAULT_VIEW,)) -> Path:
     """Write a PNG grid of point clouds, coloured by height, one panel per (cloud, view).
 
     Args:
@@ -46,31 +48,31 @@ def render_points(points_list: Sequence[np.ndarray], path: str | Path, titles: S
         path: output .png path (parent folders are created).
         titles: one per cloud, shown above its first view.
         cols: clouds per row.
-        views: (elevation, azimuth) pairs in degrees.
+        views: (elevation, azimuth) pairs in degrees (`data_specs.camera` convention).
     """
     items = [_as_points(p) for p in points_list]
-    frames = [_frame_of(p) for p in items]
+    frames = [Camera.framing(p) for p in items]
     return _grid(items, None, frames, path, titles, cols, views)
 
 
 def render_meshes(meshes: Sequence[tuple[np.ndarray, np.ndarray]], path: str | Path,
                   titles: Sequence[str] | None = None, cols: int = 5,
-                  views: Sequence[View] = ((20, 30), (20, 120))) -> Path:
+                  views: Sequence[View] = DEFAULT_MESH_VIEWS) -> Path:
     """Write a PNG grid of Lambert-shaded triangle meshes, one panel per (mesh, view).
 
     Args:
         meshes: (vertices (V, 3), faces (F, 3)) pairs; meshes over 12000 faces are decimated
             for display only.
         path: output .png path; titles: one per mesh; cols: meshes per row;
-        views: (elevation, azimuth) pairs in degrees.
+        views: (elevation, azimuth) pairs in degrees (`data_specs.camera` convention).
     """
     items = [_decimated_for_display(_as_points(v), _display_faces(v, f)) for v, f in meshes]
-    frames = [_frame_of(v) for v, _ in items]
+    frames = [Camera.framing(v) for v, _ in items]
     return _grid([v for v, _ in items], [f for _, f in items], frames, path, titles, cols, views)
 
 
 def render_strip(frames: Sequence[np.ndarray], faces_or_None: np.ndarray | None, path: str | Path,
-                 titles: Sequence[str] | None = None, view: View = (20, 30)) -> Path:
+                 titles: Sequence[str] | None = None, view: View = DEFAULT_VIEW) -> Path:
     """Write one row of frames, e.g. the progressive deformation of a template into a shape.
 
     All frames share one scale and centre, so growth and motion between frames show.
@@ -78,7 +80,8 @@ def render_strip(frames: Sequence[np.ndarray], faces_or_None: np.ndarray | None,
     Args:
         frames: (V, 3) vertex positions (or points) per frame.
         faces_or_None: (F, 3) faces shared by every frame (meshes), or None (point clouds).
-        path: output .png path; titles: one per frame; view: (elevation, azimuth) in degrees.
+        path: output .png path; titles: one per frame; view: (elevation, azimuth) in degrees
+            (`data_specs.camera` convention).
     """
     items = [_as_points(v) for v in frames]
     faces = None
@@ -88,7 +91,7 @@ def render_strip(frames: Sequence[np.ndarray], faces_or_None: np.ndarray | None,
             # a random subset of a shared connectivity keeps frames comparable (decimation would not)
             keep = np.random.default_rng(0).choice(len(faces), _MAX_FACES_PER_PANEL, replace=False)
             faces = faces[np.sort(keep)]
-    shared = _frame_of(np.concatenate(items))
+    shared = Camera.framing(np.concatenate(items))
     return _grid(items, None if faces is None else [faces] * len(items), [shared] * len(items),
                  path, titles, len(items), (view,))
 
@@ -96,7 +99,7 @@ def render_strip(frames: Sequence[np.ndarray], faces_or_None: np.ndarray | None,
 # ----------------------------------------------------------------------------- layout
 
 
-def _grid(items: list[np.ndarray], faces: list[np.ndarray | None] | None, frames: list[tuple[np.ndarray, float]],
+def _grid(items: list[np.ndarray], faces: list[np.ndarray | None] | None, frames: list[Camera],
           path: str | Path, titles: Sequence[str] | None, cols: int, views: Sequence[View]) -> Path:
     if not items:
         raise ValueError("nothing to render: the list of shapes is empty")
@@ -111,7 +114,7 @@ def _grid(items: list[np.ndarray], faces: list[np.ndarray | None] | None, frames
         for v_index, view in enumerate(views):
             ax = figure.add_subplot(rows, n_cols, (index // cols) * n_cols + (index % cols) * len(views) + v_index + 1)
             mesh_faces = None if faces is None else faces[index]
-            _draw(ax, vertices, mesh_faces, frames[index], view)
+            _draw(ax, vertices, mesh_faces, frames[index].looking(*view))
             if titles is not None and v_index == 0:
                 ax.set_title(str(titles[index]), fontsize=8)
     figure.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.92 if titles is not None else 0.99,
@@ -122,66 +125,43 @@ def _grid(items: list[np.ndarray], faces: list[np.ndarray | None] | None, frames
     return path
 
 
-def _draw(ax, vertices: np.ndarray, faces: np.ndarray | None, frame: tuple[np.ndarray, float], view: View) -> None:
-    centre, radius = frame
-    right, up, towards = _camera(*view)
-    display = (vertices - centre) @ _DATA_TO_DISPLAY.T
-    screen = np.stack([display @ right, display @ up], axis=1)
-    depth = display @ towards
+def _draw(ax, vertices: np.ndarray, faces: np.ndarray | None, camera: Camera):
+    """One panel: points coloured by height (data y) or a shaded mesh, seen by `camera`."""
     if faces is None:
-        _draw_points(ax, screen, depth, display[:, 2], radius)
+        artist = _draw_points(ax, vertices, camera)
     else:
-        _draw_mesh(ax, display, faces, screen, depth, towards, up, right)
-    limit = 1.05 * radius
+        artist = _draw_mesh(ax, vertices, faces, camera)
+    limit = camera.limit()
     ax.set_xlim(-limit, limit)
     ax.set_ylim(-limit, limit)
     ax.set_aspect("equal")
     ax.set_axis_off()
+    return artist
 
 
-def _draw_points(ax, screen: np.ndarray, depth: np.ndarray, height: np.ndarray, radius: float) -> None:
+def _draw_points(ax, vertices: np.ndarray, camera: Camera):
+    screen, depth = camera.project(vertices)
     order = np.argsort(depth, kind="stable")  # far first
+    height = vertices[:, 1]
     span = max(float(np.ptp(height)), 1e-12)
     colours = colormaps[_POINTS_CMAP]((height - height.min()) / span)
     size = float(np.clip(2.0 * math.sqrt(2048 / len(screen)), 0.2, 4.0))
-    ax.scatter(screen[order, 0], screen[order, 1], c=colours[order], s=size, linewidths=0)
+    return ax.scatter(screen[order, 0], screen[order, 1], c=colours[order], s=size, linewidths=0)
 
 
-def _draw_mesh(ax, display: np.ndarray, faces: np.ndarray, screen: np.ndarray, depth: np.ndarray,
-               towards: np.ndarray, up: np.ndarray, right: np.ndarray) -> None:
-    tri = display[faces]
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(normals, axis=1)
-    facing = normals @ towards
+def _draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> PolyCollection:
     # outward faces whose normal points away are hidden behind the front of a closed surface
-    visible = np.flatnonzero((facing > 0) & (length > 0))
-    order = visible[np.argsort(depth[faces[visible]].mean(axis=1), kind="stable")]
-    light = towards + 0.6 * up + 0.4 * right
-    light /= np.linalg.norm(light)
-    lambert = np.clip((normals[order] @ light) / length[order], 0.0, 1.0)
+    screen, _ = camera.project(vertices)
+    order, lambert = shade_faces(vertices, faces, camera, cull=True)
     shade = _AMBIENT + (1.0 - _AMBIENT) * lambert
     colours = np.clip(_MESH_COLOR[None, :] * shade[:, None], 0.0, 1.0)
     # edges in the face colour hide the hairline seams antialiasing leaves between polygons
-    ax.add_collection(PolyCollection(screen[faces[order]], facecolors=colours, edgecolors=colours, linewidths=0.3))
+    collection = PolyCollection(screen[faces[order]], facecolors=colours, edgecolors=colours, linewidths=0.3)
+    ax.add_collection(collection)
+    return collection
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def _camera(elevation: float, azimuth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Screen-right, screen-up and towards-camera unit vectors (display coordinates, z up)."""
-    e, a = math.radians(elevation), math.radians(azimuth)
-    towards = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
-    right = np.array([-math.sin(a), math.cos(a), 0.0])
-    up = np.cross(towards, right)
-    return right, up, towards
-
-
-def _frame_of(vertices: np.ndarray) -> tuple[np.ndarray, float]:
-    """(bbox centre (3,), bounding radius about it) used to centre and scale a panel."""
-    centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
-    radius = float(np.max(np.linalg.norm(vertices - centre, axis=1)))
-    return centre, radius if radius > 0 else 1.0
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:

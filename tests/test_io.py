@@ -412,7 +412,7 @@ def _assert_png(path: Path) -> None:
 
 def test_render_points(tmp_path, blob):
     clouds = [sample_surface(*blob, 2048, seed=s)[0] for s in range(3)]
-    path = render_points(clouds, tmp_path / "points.png", titles=["a", "b", "c"], cols=2, views=((20, 30), (60, 200)))
+    path = render_points(clouds, tmp_path / "points.png", titles=["a", "b", "c"], cols=2, views=((20, 120), (60, 290)))
     _assert_png(path)
 
 

@@ -1,4 +1,4 @@
-"""Tests of trainer.metrics (PointFlow-protocol generation metrics).
+"""Tests of trainer.metrics, trainer.emd and trainer.tables (PointFlow-protocol generation metrics).
 
 The reference implementations here are written from the definitions (brute-force numpy loops
 and torch.cdist) and share no code with the module.
@@ -10,7 +10,9 @@ import pytest
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from trainer import emd as E
 from trainer import metrics as M
+from trainer import tables as T
 
 # ----------------------------------------------------------------------------- shape sets
 
@@ -124,7 +126,7 @@ def test_tiny_clouds_by_hand():
     a = np.array([[0.0, 0, 0], [1, 0, 0]])
     b = np.array([[0.0, 0, 0], [0, 2, 0]])
     assert M.chamfer_distance(a, b) == pytest.approx(2.5)
-    assert M.emd_exact(a, b) == pytest.approx(math.sqrt(5) / 2)
+    assert E.emd_exact(a, b) == pytest.approx(math.sqrt(5) / 2)
     # a = {0, 1, 2} and b = {1, 2, 3} on the x axis (b is a shifted by 1).
     # CD: a->b squared distances 1, 0, 0 (mean 1/3); b->a 0, 0, 1 (mean 1/3); CD = 2/3.
     # EMD: on a line the sorted matching is optimal, every distance is 1: EMD = 1 (the matching
@@ -132,11 +134,11 @@ def test_tiny_clouds_by_hand():
     a3 = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
     b3 = a3 + [1.0, 0, 0]
     assert M.chamfer_distance(a3, b3) == pytest.approx(2 / 3)
-    assert M.emd_exact(a3, b3) == pytest.approx(1.0)
-    res = M.emd_approx(torch.tensor(np.stack([a, a]), dtype=torch.float32)[:1],
+    assert E.emd_exact(a3, b3) == pytest.approx(1.0)
+    res = E.emd_approx(torch.tensor(np.stack([a, a]), dtype=torch.float32)[:1],
                        torch.tensor(np.stack([b, b]), dtype=torch.float32)[:1])
     assert res.emd.item() == pytest.approx(math.sqrt(5) / 2, rel=1e-6)
-    res3 = M.emd_approx(torch.tensor(a3[None]), torch.tensor(b3[None]))
+    res3 = E.emd_approx(torch.tensor(a3[None]), torch.tensor(b3[None]))
     assert res3.emd.item() == pytest.approx(1.0, rel=1e-6)
     assert res3.lower_bound.item() <= 1.0 + 1e-6
 
@@ -163,14 +165,14 @@ def test_emd_approx_within_one_percent_of_exact(kind):
     g = torch.Generator().manual_seed(1 if kind == "uniform" else 2)
     draw = torch.rand if kind == "uniform" else torch.randn
     a, b = draw(6, 256, 3, generator=g), draw(6, 256, 3, generator=g)
-    res = M.emd_approx(a, b)
-    exact = np.array([M.emd_exact(a[p], b[p]) for p in range(len(a))])
+    res = E.emd_approx(a, b)
+    exact = np.array([E.emd_exact(a[p], b[p]) for p in range(len(a))])
     rel = (res.emd.numpy() - exact) / exact
     assert rel.max() < 1e-2
     assert rel.min() > -1e-6  # a permutation's cost is never below the optimum
     # The certificate brackets the exact value and is itself within the default tolerance.
     assert (res.lower_bound.numpy() <= exact * (1 + 1e-6)).all()
-    assert res.rel_error_bound.max().item() <= M.EMD_APPROX_TOL * (1 + 1e-6)
+    assert res.rel_error_bound.max().item() <= E.EMD_APPROX_TOL * (1 + 1e-6)
     assert res.emd.dtype == torch.float64 and res.exact.dtype == torch.bool
 
 
@@ -178,9 +180,9 @@ def test_emd_approx_streams_pairs_through_a_small_pool():
     g = torch.Generator().manual_seed(4)
     a, b = torch.randn(7, 96, 3, generator=g), torch.rand(7, 96, 3, generator=g)
     threads = torch.get_num_threads()
-    res, stats = M.emd_approx(a, b, memory_mb=0.16, return_stats=True)  # room for 2 pairs
+    res, stats = E.emd_approx(a, b, memory_mb=0.16, return_stats=True)  # room for 2 pairs
     assert stats["pool"] == 2 and torch.get_num_threads() == threads
-    exact = np.array([M.emd_exact(a[p], b[p]) for p in range(7)])
+    exact = np.array([E.emd_exact(a[p], b[p]) for p in range(7)])
     np.testing.assert_array_less(res.lower_bound.numpy(), exact * (1 + 1e-6))
     np.testing.assert_array_less(exact * (1 - 1e-6), res.emd.numpy())
     assert ((res.emd.numpy() - exact) / exact).max() < 1e-2
@@ -188,30 +190,30 @@ def test_emd_approx_streams_pairs_through_a_small_pool():
 
 def test_emd_approx_degenerate_inputs():
     x = torch.rand(3, 20, 3)
-    same = M.emd_approx(x, x)
+    same = E.emd_approx(x, x)
     assert torch.all(same.emd == 0) and bool(same.exact.all())
     # Duplicated points: every point has an exact twin, yet the EMD is not zero.
     a = torch.tensor([[[0.0, 0, 0], [0, 0, 0], [1, 0, 0]]])
     b = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [1, 0, 0]]])
-    assert M.emd_approx(a, b).emd.item() == pytest.approx(1 / 3, rel=1e-5)
-    one = M.emd_approx(torch.zeros(2, 1, 3), torch.ones(2, 1, 3))
+    assert E.emd_approx(a, b).emd.item() == pytest.approx(1 / 3, rel=1e-5)
+    one = E.emd_approx(torch.zeros(2, 1, 3), torch.ones(2, 1, 3))
     np.testing.assert_allclose(one.emd.numpy(), math.sqrt(3))
     with pytest.raises(ValueError):
-        M.emd_approx(torch.rand(2, 5, 3), torch.rand(2, 6, 3))
+        E.emd_approx(torch.rand(2, 5, 3), torch.rand(2, 6, 3))
 
 
 def test_pairwise_emd_exact_and_approx_agree():
     rng = np.random.default_rng(3)
     A = rng.normal(size=(4, 64, 3))
     B = rng.normal(size=(3, 64, 3))
-    De = M.pairwise_emd(A, B, exact=True)
-    Da, bound = M.pairwise_emd(A, B, batch=5, return_bound=True)
+    De = E.pairwise_emd(A, B, exact=True)
+    Da, bound = E.pairwise_emd(A, B, batch=5, return_bound=True)
     assert De.shape == Da.shape == (4, 3)
     assert np.all(Da >= De * (1 - 1e-6)) and np.all(Da <= De * (1 + 1e-2))
     assert 0 <= bound <= 1e-2
-    Ds = M.pairwise_emd(A)
+    Ds = E.pairwise_emd(A)
     assert np.allclose(Ds, Ds.T) and np.all(np.diag(Ds) == 0)
-    np.testing.assert_allclose(Ds[0, 1], M.emd_exact(A[0], A[1]), rtol=1e-2)
+    np.testing.assert_allclose(Ds[0, 1], E.emd_exact(A[0], A[1]), rtol=1e-2)
 
 
 # ----------------------------------------------------------------------------- set metrics
@@ -242,8 +244,8 @@ def test_different_distributions_are_separated():
     approx, exact = M.compute_all_metrics(X, Y), M.compute_all_metrics(X, Y, emd="exact")
     assert approx["1-NNA-EMD"] == exact["1-NNA-EMD"] >= 0.75
     assert approx["COV-EMD"] == exact["COV-EMD"]
-    assert exact["MMD-EMD"] <= approx["MMD-EMD"] <= exact["MMD-EMD"] * (1 + M.EMD_APPROX_TOL)
-    assert approx["protocol"]["emd_certified_rel_error_max"] <= M.EMD_APPROX_TOL
+    assert exact["MMD-EMD"] <= approx["MMD-EMD"] <= exact["MMD-EMD"] * (1 + E.EMD_APPROX_TOL)
+    assert approx["protocol"]["emd_certified_rel_error_max"] <= E.EMD_APPROX_TOL
     assert exact["protocol"]["emd_certified_rel_error_max"] == 0.0
 
 
@@ -325,7 +327,7 @@ def test_format_table_and_protocol():
     assert proto["name"] == "PointFlow" and proto["normalization"] == "shape_bbox"
     assert (proto["n_samples"], proto["n_references"], proto["n_points"]) == (6, 6, 64)
     assert proto["emd_exact"] and proto["jsd_mode"] == "dpm3d" and proto["jsd_resolution"] == 28
-    table = M.format_table(out)
+    table = T.format_table(out)
     assert "MMD-CD (x10^3)" in table and "JSD (x10^2)" in table
     assert f"{out['MMD-CD'] * 1e3:.2f}" in table and f"{out['1-NNA-EMD'] * 100:.2f}" in table
     with pytest.raises(ValueError):

@@ -16,7 +16,7 @@ from data_specs import SPECS_DIR, load_spec
 from pipeline.cli import app as pipeline_app
 from pipeline.sources import hashed_split
 from trainer.cli import app as trainer_app
-from trainer.metrics import PAPER_SCALES
+from trainer.tables import PAPER_SCALES
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]

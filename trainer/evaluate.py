@@ -77,7 +77,8 @@ def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: s
     emd_points > 0: EMD on a seeded random subsample of that many points per cloud (recorded in
     the result's protocol); progress: None or a rich Progress that gets one task per matrix.
     """
-    from .metrics import compute_all_metrics, format_table
+    from .metrics import compute_all_metrics
+    from .tables import format_table
 
     console = console or Console()
     if samples.shape[1] != references.shape[1]:

@@ -37,7 +37,8 @@ from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
 from .gdk import GaussianSchedule
-from .metrics import JSD_MODES, NORMALIZATIONS, PAPER_SCALES, format_table, paper_scale_cell
+from .metrics import JSD_MODES, NORMALIZATIONS
+from .tables import PAPER_SCALES, format_table, paper_scale_cell
 from .train import FitOptions, fit, resolve_device
 
 KERNELS = ("ddk", "gdk")
