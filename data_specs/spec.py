@@ -30,7 +30,7 @@ MODEL_SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")
 PRIORS = ("normal", "flow")
 KERNELS = ("ddk", "gdk")
-STEP_SAMPLINGS = ("uniform", "motion", "template")
+STEP_SAMPLINGS = ("uniform", "motion", "template", "template_only")
 TARGETS = ("step", "data_end")
 # What the data-end rule feeds phi: the stored DDK frames, or the states its sampler passes through
 DATA_END_INPUTS = ("frames", "sampler")

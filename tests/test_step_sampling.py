@@ -137,3 +137,17 @@ def test_template_repeats_give_the_template_pair_half_of_every_epoch(tmp_path):
     ds = TrajectoryPairs([str(path)], split=None, repeats=store_repeats([str(path)], [validate_store(path)], "template"))
     ks = Counter(int(item["k"]) for item in ds)
     assert ks == {1: 3, 2: 3, 3: 3, 4: 3, 5: 12}
+
+
+def test_template_only_repeats_visit_the_template_pair_alone(tmp_path):
+    from trainer.step_sampling import template_only_repeats
+
+    m, w = template_only_repeats(6)  # pairs k = 1..5: only k = 5, as often as a uniform epoch's pairs
+    assert m.tolist() == [0, 0, 0, 0, 0, 5] and w.tolist() == [0, 1, 1, 1, 1, 1]
+    assert template_only_repeats(2)[0].tolist() == [0, 1]
+    path = tmp_path / "m.zarr"
+    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
+    ds = TrajectoryPairs([str(path)], split=None,
+                         repeats=store_repeats([str(path)], [validate_store(path)], "template_only"))
+    assert Counter(int(item["k"]) for item in ds) == {5: 15}
+    assert ds.pairs_per_epoch == 15

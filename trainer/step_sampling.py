@@ -14,6 +14,10 @@ mean over pairs (the paper's objective, unbiased), only with less variance where
 as all the other pairs together, and every pair keeps weight 1.  Not unbiased on purpose: with
 the ``data_end`` target that pair alone must produce the whole shape from z (every later frame
 already carries it), so it gets half of every epoch.
+
+``template_only``: that pair alone, K-1 times per epoch (an epoch as long as a uniform one),
+weight 1: the limit of ``template`` for a model sampled in one step from the template, where
+no other pair is ever visited by the sampler.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ import zarr
 
 from data_specs import SPLITS, StoreInfo
 
-__all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "template_repeats", "store_repeats"]
+__all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "template_repeats",
+           "template_only_repeats", "store_repeats"]
 
 # Epochs of `motion` hold about this many times the pairs of a uniform epoch.
 EPOCH_FACTOR = 2.0
@@ -77,6 +82,14 @@ def template_repeats(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     return repeats, weights
 
 
+def template_only_repeats(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The template pair (frame K-1) K-1 times, no other pair; all weights 1."""
+    repeats, weights = uniform_repeats(n_frames)
+    repeats[1:-1] = 0
+    repeats[-1] = max(1, n_frames - 1)
+    return repeats, weights
+
+
 def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
                   max_shapes: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
     """(repeats, weights) per store for `mode` ("uniform" | "motion").
@@ -91,8 +104,10 @@ def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
         return [uniform_repeats(info.n_frames) for info in infos]
     if mode == "template":
         return [template_repeats(info.n_frames) for info in infos]
+    if mode == "template_only":
+        return [template_only_repeats(info.n_frames) for info in infos]
     if mode != "motion":
-        raise ValueError(f"step_sampling must be 'uniform', 'motion' or 'template', got {mode!r}")
+        raise ValueError(f"step_sampling must be 'uniform', 'motion', 'template' or 'template_only', got {mode!r}")
     repeats, counts = [], []
     for path, info in zip(paths, infos):
         train = info.complete & (info.split == SPLITS["train"])
