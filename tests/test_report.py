@@ -80,7 +80,7 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     # the yardstick row: training shapes replayed as samples, against the same references
     assert data["replayed"]["n"] >= 1 and math.isfinite(data["replayed"]["metrics"]["MMD-CD"])
     # ... a seeded random subset of the training split, not its first shapes (source order)
-    from trainer.report import replayed_training_shapes
+    from trainer.ceilings import replayed_training_shapes
 
     rows = data["replayed"]["rows"]
     n_train = data["data"]["splits"]["train"]

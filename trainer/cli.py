@@ -266,7 +266,8 @@ def score(
     replayed: Annotated[int, typer.Option("--replayed", min=1, help="With --samples: training shapes replayed as samples, the fidelity yardstick.")] = 32,
     seed: Annotated[int, typer.Option("--seed", help="With --samples: seed of the samples.")] = 1,
     steps: Annotated[Optional[int], typer.Option("--steps", min=0, help="With --samples: reverse steps (0 = every trained frame). Default: the checkpoint's, the \\[sample].steps of its spec.", show_default=False)] = None,
-    output: Annotated[Optional[Path], typer.Option("--output", help="With --samples: also write the figures to this JSON file.")] = None,
+    output: Annotated[Optional[Path], typer.Option("--output", help="With --samples or --ceilings: also write the figures to this JSON file.")] = None,
+    ceilings: Annotated[Optional[str], typer.Option("--ceilings", help="Also the PointFlow CD metrics (MMD, COV, 1-NNA) against this split (val or test) of the first store, for samples, reconstructions of those shapes through the encoder (a perfect prior), the DDK data ends of as many replayed training shapes (a perfect imitator) and the replayed shapes themselves: where the generator loses (trainer/ceilings.py).", show_default=False)] = None,
 ):
     """How good is a checkpoint?  The error of one reverse step against the identity step
     (x_{t-1} = x_t, noise-free), and with --samples the held-out figures of generated shapes.
@@ -299,10 +300,20 @@ def score(
         console.print("held-out: " + HeldOutFigures(**fields).summary(), soft_wrap=True)
         if "reconstruction" in d:
             console.print(f"held-out reconstructions through the encoder: {d['reconstruction']:.3f}x the template's chamfer")
-        if output:
-            output.parent.mkdir(parents=True, exist_ok=True)
-            output.write_text(json.dumps(d, indent=2))
-            console.print(f"score: figures -> {output}")
+    else:
+        d = {}
+    if ceilings:
+        from .ceilings import format_ceilings, generator_ceilings
+
+        if ceilings not in ("val", "test"):
+            _fail(f"--ceilings must be val or test, got {ceilings!r}")
+        c = _guard(generator_ceilings, checkpoint, store[0], split=ceilings, seed=seed, steps=steps)
+        console.print(format_ceilings(c), soft_wrap=True)
+        d["ceilings"] = c
+    if output and d:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        output.write_text(json.dumps(d, indent=2))
+        console.print(f"score: figures -> {output}")
 
 
 def main() -> None:  # pragma: no cover

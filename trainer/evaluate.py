@@ -97,7 +97,7 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
     """The held-out figures of :mod:`trainer.heldout` for `n` samples of a checkpoint.
 
     Held-out shapes: the val and test splits of `store`; yardsticks: the checkpoint's template and
-    the first `n_replayed` training shapes.  In latent mode also the mean chamfer of
+    `n_replayed` training shapes (a random subset, drawn with `seed`).  In latent mode also the mean chamfer of
     `n_reconstruct` held-out shapes reconstructed through the encoder, over their chamfer to the
     template ("reconstruction"; 1 = no better than the template).
     """
@@ -114,7 +114,9 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
     if not parts:
         raise ValueError(f"{store}: no val or test shapes to judge the samples on; give [source] a held-out split")
     heldout = np.concatenate(parts)
-    replayed = load_clouds(store, "train")[:n_replayed]
+    from .ceilings import replayed_training_shapes
+
+    replayed = replayed_training_shapes(store, n_replayed, seed)[0]
     generated = sample(checkpoint, n=n, seed=seed, device=device, steps=steps).samples
     if not np.isfinite(generated).all():
         raise ValueError(f"{checkpoint}: the samples hold non-finite coordinates; the model is broken (retrain it)")

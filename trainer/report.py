@@ -34,6 +34,7 @@ from rich.console import Console
 
 from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
 
+from .ceilings import replayed_training_shapes
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
 from .gdk import GaussianSchedule
@@ -227,14 +228,6 @@ def sample_kernel(kernel: str, train: dict, n: int, opts: ReportOptions, spec: S
     _write_json(out / "report_sample.json", record)
     console.print(f"report: {kernel}: {n} shapes, {sampling_steps} steps, {result.seconds / n:.3f} s per shape")
     return result.samples, record
-
-
-def replayed_training_shapes(store: str | Path, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(clouds (n', M, 3), rows (n',)): a seeded random subset of n training shapes of the store,
-    in store order (n' = min(n, training shapes))."""
-    train = load_clouds(store, split="train")
-    rows = np.sort(np.random.default_rng(seed).choice(len(train), size=min(n, len(train)), replace=False))
-    return train[rows], rows
 
 
 def evaluate_kernel(kernel: str, samples: np.ndarray, refs: np.ndarray, opts: ReportOptions, console: Console) -> dict:

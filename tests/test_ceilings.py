@@ -1,0 +1,66 @@
+"""`ddm-train score --ceilings`: samples beside the ceilings that say where a generator loses."""
+
+import numpy as np
+import pytest
+import zarr
+from typer.testing import CliRunner
+
+from data_specs import mock_trajectory_store
+from trainer.ceilings import CEILING_ROWS, format_ceilings, generator_ceilings, replayed_training_shapes
+from trainer.cli import app
+from trainer.metrics import compute_all_metrics
+from trainer.train import FitOptions, fit
+
+TEST_ROWS = [1, 4, 7, 10]  # interleaved with the training shapes, so row bookkeeping is tested
+
+
+@pytest.fixture(scope="module")
+def latent_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ceilings")
+    store = tmp / "s.zarr"
+    g = mock_trajectory_store(store, n_shapes=12, steps=10, interval=2, n_points=64)
+    split = np.zeros(12, np.uint8)
+    split[TEST_ROWS] = 2
+    g["split"][:] = split
+    opts = FitOptions(stores=(str(store),), output=str(tmp / "fit"), batch_size=4, max_steps=4, lr=1e-3, beta=1e-6,
+                      conditioning="latent", latent_dim=4, log_every=2, checkpoint_every=4, device="cpu")
+    return fit(opts).checkpoint, store
+
+
+def test_replayed_subset_is_seeded_random_and_in_store_order(latent_run):
+    _, store = latent_run
+    clouds, rows = replayed_training_shapes(store, 4, seed=1)
+    train = np.asarray(zarr.open_group(str(store), mode="r")["target_points"][:])[[0, 2, 3, 5, 6, 8, 9, 11]]
+    assert rows.tolist() == sorted(set(rows.tolist())) and len(rows) == 4
+    assert np.array_equal(clouds, train[rows])
+    assert np.array_equal(replayed_training_shapes(store, 4, seed=1)[1], rows)
+    assert replayed_training_shapes(store, 20, seed=1)[1].tolist() == list(range(8))  # capped at the split
+
+
+def test_ceiling_rows_against_the_test_split(latent_run):
+    ckpt, store = latent_run
+    result = generator_ceilings(ckpt, store, split="test", seed=1)
+    assert list(result["rows"]) == list(CEILING_ROWS) and result["n_references"] == len(TEST_ROWS)
+    for row, m in result["rows"].items():
+        assert m["n"] == len(TEST_ROWS) and m["MMD-CD"] > 0 and 0 <= m["COV-CD"] <= 1 and 0 <= m["1-NNA-CD"] <= 1, row
+    # the mock's frame 0 is its target: the data ends of the replayed shapes are those shapes,
+    # which holds only if the replayed rows are mapped to the right store rows
+    assert result["rows"]["ddk_data_ends"] == result["rows"]["replayed"]
+    g = zarr.open_group(str(store), mode="r")
+    refs = np.asarray(g["target_points"][:])[TEST_ROWS]
+    replayed, _ = replayed_training_shapes(store, len(TEST_ROWS), 1)
+    direct = compute_all_metrics(replayed, refs, normalization="shape_bbox", emd="none")
+    assert result["rows"]["replayed"]["COV-CD"] == direct["COV-CD"]
+    assert result["rows"]["replayed"]["MMD-CD"] == pytest.approx(direct["MMD-CD"])
+    table = format_ceilings(result)
+    assert "| reconstructions (4) |" in table and "against 4 test shapes" in table
+
+
+def test_score_cli_prints_the_ceilings(latent_run, tmp_path):
+    ckpt, store = latent_run
+    out = tmp_path / "c.json"
+    cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "test", "--output", str(out)])
+    assert cli.exit_code == 0, cli.output
+    assert "| ddk_data_ends (4) |" in cli.output and out.exists()
+    cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "train"])
+    assert cli.exit_code != 0 and "--ceilings must be val or test" in cli.output

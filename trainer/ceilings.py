@@ -1,0 +1,97 @@
+"""Where does a latent DDK generator lose?  PointFlow metrics of its samples beside three ceilings.
+
+Rows, each scored against the same reference split with the CD metrics of the PointFlow
+protocol (MMD-CD, COV-CD, 1-NNA-CD; :func:`trainer.metrics.compute_all_metrics`):
+
+* ``samples``: shapes drawn from the prior, one per reference;
+* ``reconstructions``: the references themselves encoded (posterior mean) and decoded by the
+  sampler: the model with a perfect prior, so the gap from here to ``samples`` is the prior's,
+  and the gap from here to the rows below is the decoder's;
+* ``ddk_data_ends``: frame 0 of the DDK trajectories of the replayed training shapes, the targets
+  the decoder imitates: what a perfect imitator of the kernel would score;
+* ``replayed``: those training shapes' own target points (a seeded random subset of the training
+  split): real shapes of other vessels, the data's own ceiling.
+
+Shape letters: R references, N points.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from data_specs import SPLITS, read_shape, validate_store
+
+from .evaluate import load_clouds
+
+__all__ = ["CEILING_ROWS", "replayed_training_shapes", "generator_ceilings", "format_ceilings"]
+
+CEILING_ROWS = ("samples", "reconstructions", "ddk_data_ends", "replayed")
+_KEYS = ("MMD-CD", "COV-CD", "1-NNA-CD")
+
+
+def replayed_training_shapes(store: str | Path, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(clouds (n', M, 3), rows (n',)): a seeded random subset of n training shapes of the store,
+    in store order (n' = min(n, training shapes)); `rows` index the store's complete training
+    shapes. Random, because a store keeps its shapes in source order, often grouped."""
+    train = load_clouds(store, split="train")
+    rows = np.sort(np.random.default_rng(seed).choice(len(train), size=min(n, len(train)), replace=False))
+    return train[rows], rows
+
+
+def _data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
+    """Frame 0 (the DDK's last state) of the complete training shapes `rows`: (n, V, 3)."""
+    info = validate_store(store)
+    shapes = np.flatnonzero(info.complete & (info.split == SPLITS["train"]))[rows]
+    g = zarr.open_group(str(store), mode="r")
+    return np.stack([read_shape(g, "frames", int(s), 0, where=str(store)) for s in shapes]).astype(np.float32)
+
+
+def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "test", seed: int = 1,
+                       steps: int | None = None, device: str = "cpu", rows: tuple[str, ...] = CEILING_ROWS,
+                       normalization: str = "shape_bbox", progress=None) -> dict:
+    """{"rows": {row: {MMD-CD, COV-CD, 1-NNA-CD}}, "n_references", "split", "seed"} for `rows` (of
+    CEILING_ROWS) against the complete shapes of `split`; `reconstructions` needs a latent model."""
+    from .checkpoint import load_checkpoint
+    from .metrics import compute_all_metrics
+    from .sample import sample
+
+    unknown = set(rows) - set(CEILING_ROWS)
+    if unknown:
+        raise ValueError(f"unknown rows {sorted(unknown)}; choose from {', '.join(CEILING_ROWS)}")
+    refs = load_clouds(store, split)
+    latent = load_checkpoint(checkpoint)["model_config"]["conditioning"] == "latent"
+    replayed, picked = replayed_training_shapes(store, len(refs), seed)
+    clouds = {}
+    for row in rows:
+        if row == "samples":
+            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device).samples
+        elif row == "reconstructions" and latent:
+            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=refs).samples
+        elif row == "ddk_data_ends":
+            clouds[row] = _data_ends(store, picked)
+        elif row == "replayed":
+            clouds[row] = replayed
+    out = {}
+    for row, x in clouds.items():
+        if not np.isfinite(x).all():
+            raise ValueError(f"{checkpoint}: the {row} hold non-finite coordinates; the model is broken (retrain it)")
+        if x.shape[1] != refs.shape[1]:
+            raise ValueError(f"{row} have {x.shape[1]} points, the references {refs.shape[1]}: set [template].n_vertices "
+                             f"= [normalize].n_points")
+        r = compute_all_metrics(x, refs, normalization=normalization, emd="none", progress=progress)
+        out[row] = {k: float(r[k]) for k in _KEYS}
+        out[row]["n"] = int(len(x))
+    return {"rows": out, "n_references": int(len(refs)), "split": split, "seed": seed, "normalization": normalization}
+
+
+def format_ceilings(result: dict) -> str:
+    """Markdown table of :func:`generator_ceilings` in the papers' scales (CD x10^3, %)."""
+    lines = ["| row | MMD-CD (x10^3) | COV-CD (%) | 1-NNA-CD (%) |", "|---|---:|---:|---:|"]
+    for row, m in result["rows"].items():
+        lines.append(f"| {row} ({m['n']}) | {m['MMD-CD'] * 1e3:.2f} | {m['COV-CD'] * 100:.2f} | {m['1-NNA-CD'] * 100:.2f} |")
+    lines.append(f"\nagainst {result['n_references']} {result['split']} shapes, normalization {result['normalization']}, "
+                 f"seed {result['seed']}")
+    return "\n".join(lines)
