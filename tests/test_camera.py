@@ -133,3 +133,25 @@ def test_default_views_keep_their_orientation():
                                [math.cos(math.radians(20)) * math.cos(math.radians(30)), math.sin(math.radians(20)),
                                 -math.cos(math.radians(20)) * math.sin(math.radians(30))], atol=1e-12)
     assert TRAINER_DEFAULT_VIEW == (20.0, 30.0)  # the trainer's convention was already this one
+
+
+def test_sample_grids_use_the_shared_camera(monkeypatch, tmp_path):
+    # samples.png and the report's grids: the same convention as every other picture (they used
+    # mplot3d with y and z swapped, which mirrors the shape)
+    import numpy as np
+
+    import trainer.render as render
+    from data_specs.camera import DEFAULT_VIEW
+    from trainer.plots import plot_sample_grid
+
+    seen = []
+    real = render.draw_points
+    monkeypatch.setattr(render, "draw_points", lambda ax, pts, camera, *a: seen.append(camera) or real(ax, pts, camera, *a))
+    clouds = np.random.default_rng(0).normal(size=(3, 50, 3))
+    png = plot_sample_grid(clouds, tmp_path / "g.png", view=(10.0, 75.0))
+    assert png.stat().st_size > 0 and len(seen) == 3
+    assert all((c.elevation, c.azimuth) == (10.0, 75.0) for c in seen)
+    assert seen[1].radius == np.abs(clouds[1]).max() and not seen[0].centre.any()
+    seen.clear()
+    plot_sample_grid(clouds[:1], tmp_path / "d.png")
+    assert (seen[0].elevation, seen[0].azimuth) == DEFAULT_VIEW

@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from data_specs.camera import DEFAULT_VIEW, Camera  # noqa: E402
+
 
 def read_metrics_jsonl(path: str | Path) -> list[dict]:
     """The records of a metrics.jsonl written by `fit`, in order (blank lines skipped)."""
@@ -37,25 +39,29 @@ def plot_loss_curve(metrics_jsonl: str | Path, png: str | Path, label: str = "")
 
 
 def plot_sample_grid(samples: np.ndarray, png: str | Path, faces: np.ndarray | None = None, cols: int = 4,
-                     titles: list[str] | None = None) -> Path:
-    """A grid of point clouds (scatter coloured by height) or meshes (shaded triangles)."""
+                     titles: list[str] | None = None, view: tuple[float, float] = DEFAULT_VIEW) -> Path:
+    """A grid of point clouds (coloured by height, +y) or meshes (shaded triangles), each framed
+    by the cube [-L, L]^3 with L its largest absolute coordinate, seen from `view` (elevation,
+    azimuth; the project's one camera convention, `data_specs/camera.py`)."""
+    from matplotlib.colors import ListedColormap, Normalize
+
+    from .render import draw_mesh, draw_points, is_closed
+
     n = len(samples)
     rows = max(1, (n + cols - 1) // cols)
-    fig = plt.figure(figsize=(2.4 * cols, 2.4 * rows), dpi=90)
-    for i, pts in enumerate(samples):
-        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
-        if faces is not None and len(faces):
-            ax.plot_trisurf(pts[:, 0], pts[:, 2], pts[:, 1], triangles=faces, color="lightsteelblue",
-                            edgecolor="none", linewidth=0, shade=True)
-        else:
-            ax.scatter(pts[:, 0], pts[:, 2], pts[:, 1], c=pts[:, 1], s=1.5, cmap="viridis", depthshade=False)
-        lim = float(np.abs(pts).max()) or 1.0
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
-        ax.set_zlim(-lim, lim)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=20, azim=30)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.4 * cols, 2.4 * rows), dpi=90, squeeze=False)
+    for ax in axes.flat[n:]:
         ax.set_axis_off()
+    for i, pts in enumerate(samples):
+        ax = axes.flat[i]
+        pts = np.asarray(pts, dtype=np.float64)
+        camera = Camera(np.zeros(3), float(np.abs(pts).max()) or 1.0, *view)
+        if faces is not None and len(faces):
+            draw_mesh(ax, pts, faces, camera, np.zeros(len(pts)), ListedColormap(["lightsteelblue"]), Normalize(0, 1),
+                      cull=is_closed(faces))
+        else:
+            lo, hi = float(pts[:, 1].min()), float(pts[:, 1].max())
+            draw_points(ax, pts, camera, pts[:, 1], plt.get_cmap("viridis"), Normalize(lo, hi if hi > lo else lo + 1))
         if titles:
             ax.set_title(titles[i], fontsize=8)
     fig.tight_layout()
