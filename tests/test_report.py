@@ -29,7 +29,7 @@ def _demo_spec(tmp: Path) -> Path:
     for old, new in (('output = "runs/demo"', f'output = "{tmp / "out"}"'),
                      ("count = 96", "count = 24\nsplit_fractions = [0.6, 0.1, 0.3]"),
                      ("n_points = 512", "n_points = 128"), ("n_vertices = 512", "n_vertices = 128"),
-                     ("average_steps = 400", "average_steps = 60"), ("prior_steps = 2000", "prior_steps = 50")):
+                     ("average_steps = 400", "average_steps = 60"), ("prior_steps = 1000", "prior_steps = 50")):
         assert old in text, old
         text = text.replace(old, new)
     path = tmp / "demo.toml"
