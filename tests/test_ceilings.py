@@ -45,7 +45,9 @@ def test_ceiling_rows_against_the_test_split(latent_run):
         assert m["n"] == len(TEST_ROWS) and m["MMD-CD"] > 0 and 0 <= m["COV-CD"] <= 1 and 0 <= m["1-NNA-CD"] <= 1, row
     # the mock's frame 0 is its target: the data ends of the replayed shapes are those shapes,
     # which holds only if the replayed rows are mapped to the right store rows
-    assert result["rows"]["ddk_data_ends"] == result["rows"]["replayed"]
+    ends = dict(result["rows"]["ddk_data_ends"])
+    assert ends.pop("own_chamfer") == 0.0 and ends == result["rows"]["replayed"]
+    assert result["rows"]["reconstructions"]["own_chamfer"] > 0 and "own_chamfer" not in result["rows"]["samples"]
     g = zarr.open_group(str(store), mode="r")
     refs = np.asarray(g["target_points"][:])[TEST_ROWS]
     replayed, _ = replayed_training_shapes(store, len(TEST_ROWS), 1)
@@ -53,7 +55,7 @@ def test_ceiling_rows_against_the_test_split(latent_run):
     assert result["rows"]["replayed"]["COV-CD"] == direct["COV-CD"]
     assert result["rows"]["replayed"]["MMD-CD"] == pytest.approx(direct["MMD-CD"])
     table = format_ceilings(result)
-    assert "| reconstructions (4) |" in table and "against 4 test shapes" in table
+    assert "| reconstructions (4) |" in table and "| samples (4) |" in table and "| - |" in table and "against 4 test shapes" in table
 
 
 def test_score_cli_prints_the_ceilings(latent_run, tmp_path):

@@ -44,7 +44,8 @@ def blob():
     return torch.tensor(gaussian_points(2048, 0.2, seed=0), dtype=torch.float32)
 
 
-@pytest.mark.parametrize("name", ["sphere", "torus", "box"])
+@pytest.mark.parametrize("name", ["sphere", pytest.param("torus", marks=pytest.mark.slow),
+                                  pytest.param("box", marks=pytest.mark.slow)])
 def test_pointcloud_ddk_converges_to_noise_floor_gradually(blob, name):
     mesh = surface(name)
     target, _ = sample(mesh, 2048, seed=1)

@@ -58,6 +58,7 @@ def _run(section, faces) -> np.ndarray:
     return err / moved  # (expressions,) error-to-displacement ratio
 
 
+@pytest.mark.slow
 def test_face_kernel_follows_the_motion_better_than_the_paper_kernel(faces):
     paper = _run(load_spec(SPECS_DIR / "face_ict_paper.toml").ddk, faces)
     ours = _run(load_spec(SPECS_DIR / "face_ict.toml").ddk, faces)

@@ -153,6 +153,7 @@ def _frames(spec: Path) -> np.ndarray:
     return np.asarray(g["frames"][:])
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_identical_store(tmp_path):
     ref = _prepared(tmp_path, "ref")
     assert invoke("ddk", ref, "--device", "cpu").exit_code == 0
@@ -180,6 +181,7 @@ def test_killed_run_resumes_to_identical_store(tmp_path):
     assert np.array_equal(_frames(spec), _frames(ref))
 
 
+@pytest.mark.slow
 def test_two_shards_equal_one_process(tmp_path):
     ref = _prepared(tmp_path, "one", count=6)
     assert invoke("ddk", ref, "--device", "cpu").exit_code == 0
@@ -200,6 +202,7 @@ def test_limit_then_rest(tmp_path):
     assert np.asarray(g["complete"][:]).all()
 
 
+@pytest.mark.slow
 def test_precompute_jobs_writes_the_one_process_store(tmp_path):
     """`precompute --jobs 2` (shard 1 in a child process, shard 0 here) gives the same frames as one process."""
     ref = _prepared(tmp_path, "one", count=6)

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 import zarr
 from rich.console import Console
@@ -31,6 +32,7 @@ def _run_all(spec):
     return validate_store(spec.trajectory_store, require_complete=True)
 
 
+@pytest.mark.slow
 def test_pottery_pointclouds_all_stages(tmp_path):
     shared_path("pointclouds", "pottery", "train")
     spec = _shipped("pointcloud_pottery.toml", tmp_path,
@@ -47,6 +49,7 @@ def test_pottery_pointclouds_all_stages(tmp_path):
     assert np.all(np.asarray(g["final_chamfer"][:]) < 5e-3)
 
 
+@pytest.mark.slow
 def test_shared_meshes_all_stages(tmp_path):
     shared_path("meshes", "spot.obj")
     spec = _shipped("mesh_shared.toml", tmp_path,
@@ -102,6 +105,7 @@ def test_synthetic_meshes_stay_valid(tmp_path):
         samples_quality(spec, samples)
 
 
+@pytest.mark.slow
 def test_face_spec_every_step_is_a_frame(tmp_path):
     shared_path("faces", "neutral.obj")
     spec = _shipped("face_ict.toml", tmp_path, source={"path": str(SHARED_DATA / "faces" / "jaw*.obj")},

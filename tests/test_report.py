@@ -53,6 +53,7 @@ def report(tmp_path_factory):
     return spec, tmp / "report", result.output
 
 
+@pytest.mark.slow
 def test_ddk_metrics_are_reported_next_to_gdk(report):
     spec, out, _ = report
     data = json.loads((out / "metrics.json").read_text())
@@ -116,6 +117,7 @@ def test_ddk_metrics_are_reported_next_to_gdk(report):
     assert f"`{expected}`" in md
 
 
+@pytest.mark.slow
 def test_rerun_reuses_models_samples_and_metrics(report):
     spec, out, _ = report
     ckpt = out / "ddk" / "train" / "checkpoint.pt"
@@ -128,6 +130,7 @@ def test_rerun_reuses_models_samples_and_metrics(report):
     assert after == before[1] and after["gdk"]["train"]["fit_runs"] == 1
 
 
+@pytest.mark.slow
 def test_other_budget_in_the_same_folder_is_refused(report):
     spec, out, _ = report
     result = _report(spec, out, "--seed", 3)
@@ -145,6 +148,7 @@ def test_missing_store_says_to_precompute(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_bad_evaluation_option_fails_before_training(report, tmp_path):
     spec, _, _ = report
     result = _report(spec, tmp_path / "r", "--normalization", "unit")
@@ -164,6 +168,7 @@ def test_eval_spec_is_a_sized_pointcloud_experiment():
     assert f"{splits['train']} train / {splits['val']} val / {splits['test']} test" in (SPECS_DIR / "eval_cpu.toml").read_text()
 
 
+@pytest.mark.slow
 def test_two_jobs_train_both_kernels_at_once_and_match_one_process(report, tmp_path):
     """`--jobs 2`: DDK and GDK trained by two child processes, then the report as usual; the
     models are bit for bit those of the one-process report (training is seeded per kernel)."""

@@ -65,6 +65,7 @@ def test_sampling_lands_closer_to_training_shapes_than_template(trained, store):
     assert np.mean([nearest(s) for s in out.samples]) < nearest(template)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("step_sampling", ["uniform", "motion"])
 def test_resume_equals_uninterrupted(store, tmp_path, step_sampling):
     kw = dict(max_steps=40, checkpoint_every=10, step_sampling=step_sampling)
@@ -82,6 +83,7 @@ def test_resume_equals_uninterrupted(store, tmp_path, step_sampling):
 
 @pytest.mark.parametrize("kernel,conditioning,prior,chamfer_weight", [
     ("ddk", "latent", "normal", 0.0), ("ddk", "latent", "flow", 1.0), ("gdk", "latent", "normal", 0.0), ("gdk", "none", "normal", 0.0)])
+@pytest.mark.slow
 def test_resume_is_bit_identical_for_every_kernel_and_conditioning(store, tmp_path, kernel, conditioning, prior,
                                                                    chamfer_weight):
     """z is drawn from a generator the checkpoint stores (not the global RNG, which the DataLoader
@@ -170,6 +172,7 @@ def test_latent_mode_trains_and_samples_from_prior(store, tmp_path):
     assert out.samples.shape == (3, 256, 3) and not np.array_equal(out.samples, other.samples)
 
 
+@pytest.mark.slow
 def test_torchrun_two_ranks_agree(store, tmp_path):
     spec = tmp_path / "spec.toml"
     spec.write_text(f'[train]\nstores = ["{store}"]\nbatch_size = 4\nmax_steps = 6\nlog_every = 2\n'

@@ -52,8 +52,10 @@ def _data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
 def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "test", seed: int = 1,
                        steps: int | None = None, device: str = "cpu", rows: tuple[str, ...] = CEILING_ROWS,
                        normalization: str = "shape_bbox", progress=None) -> dict:
-    """{"rows": {row: {MMD-CD, COV-CD, 1-NNA-CD}}, "n_references", "split", "seed"} for `rows` (of
-    CEILING_ROWS) against the complete shapes of `split`; `reconstructions` needs a latent model."""
+    """{"rows": {row: {MMD-CD, COV-CD, 1-NNA-CD, n}}, "n_references", "split", "seed"} for `rows` (of
+    CEILING_ROWS) against the complete shapes of `split`; `reconstructions` needs a latent model.
+    Reconstructions and data ends also carry `own_chamfer`: the mean chamfer (store units) of each
+    cloud to the shape it stands for (its reference, its training shape's target points)."""
     from .checkpoint import load_checkpoint
     from .metrics import compute_all_metrics
     from .sample import sample
@@ -74,6 +76,10 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
             clouds[row] = _data_ends(store, picked)
         elif row == "replayed":
             clouds[row] = replayed
+    from .metrics import chamfer_distance
+
+    # the shapes each row's clouds stand for, one to one: the rows' own error in store units
+    own = {"reconstructions": refs, "ddk_data_ends": replayed}
     out = {}
     for row, x in clouds.items():
         if not np.isfinite(x).all():
@@ -84,14 +90,17 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
         r = compute_all_metrics(x, refs, normalization=normalization, emd="none", progress=progress)
         out[row] = {k: float(r[k]) for k in _KEYS}
         out[row]["n"] = int(len(x))
+        if row in own:
+            out[row]["own_chamfer"] = float(np.mean([chamfer_distance(a, b) for a, b in zip(x, own[row])]))
     return {"rows": out, "n_references": int(len(refs)), "split": split, "seed": seed, "normalization": normalization}
 
 
 def format_ceilings(result: dict) -> str:
     """Markdown table of :func:`generator_ceilings` in the papers' scales (CD x10^3, %)."""
-    lines = ["| row | MMD-CD (x10^3) | COV-CD (%) | 1-NNA-CD (%) |", "|---|---:|---:|---:|"]
+    lines = ["| row | MMD-CD (x10^3) | COV-CD (%) | 1-NNA-CD (%) | chamfer to own shape |", "|---|---:|---:|---:|---:|"]
     for row, m in result["rows"].items():
-        lines.append(f"| {row} ({m['n']}) | {m['MMD-CD'] * 1e3:.2f} | {m['COV-CD'] * 100:.2f} | {m['1-NNA-CD'] * 100:.2f} |")
+        own = f"{m['own_chamfer']:.3g}" if "own_chamfer" in m else "-"
+        lines.append(f"| {row} ({m['n']}) | {m['MMD-CD'] * 1e3:.2f} | {m['COV-CD'] * 100:.2f} | {m['1-NNA-CD'] * 100:.2f} | {own} |")
     lines.append(f"\nagainst {result['n_references']} {result['split']} shapes, normalization {result['normalization']}, "
                  f"seed {result['seed']}")
     return "\n".join(lines)
