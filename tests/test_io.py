@@ -25,11 +25,12 @@ from pipeline.io.meshes import (
     write_ply_mesh,
     write_ply_points,
 )
+from conftest import SHARED_DATA
 from pipeline.io.points import MIN_POINTS, load_points
 from pipeline.render import render_meshes, render_points, render_strip
 from pipeline.synthetic import synthetic_shapes
 
-SPOT = Path("/work/shared/data/meshes/spot.obj")
+SPOT = SHARED_DATA / "meshes" / "spot.obj"
 
 
 @pytest.fixture(scope="module")

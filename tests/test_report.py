@@ -198,3 +198,27 @@ def test_the_real_data_spec_trains_on_pottery_train_and_judges_on_its_test_split
     assert spec.train.target == "data_end" and spec.train.kernel == "ddk"  # the generator recipe
     makefile = (ROOT / "Makefile").read_text()
     assert "REAL_SPEC ?= data_specs/specs/pottery_cpu.toml" in makefile and "--jobs 2" in makefile
+
+
+@pytest.mark.slow
+def test_a_report_killed_during_the_prior_fit_fits_it_on_rerun(report, tmp_path):
+    # staged: the last checkpoint is written before the prior fit; a rerun must not reuse it as done
+    import shutil
+
+    import torch
+
+    from trainer.checkpoint import load_checkpoint, save_checkpoint
+
+    spec, out, _ = report
+    copy = tmp_path / "report"
+    shutil.copytree(out, copy)
+    ckpt_path = copy / "ddk" / "train" / "checkpoint.pt"
+    ckpt = load_checkpoint(ckpt_path)
+    assert ckpt.get("prior_fit") is not None
+    del ckpt["prior_fit"]
+    save_checkpoint(ckpt_path, {k: v for k, v in ckpt.items() if k not in ("format", "schema_version")})
+    result = _report(spec, copy)
+    assert result.exit_code == 0, result.output
+    assert "report: ddk: reusing" not in result.output and "flow prior fitted" in result.output
+    again = torch.load(ckpt_path, weights_only=True)
+    assert again["prior_fit"] is not None and again["step"] == ckpt["step"]

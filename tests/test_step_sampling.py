@@ -151,3 +151,15 @@ def test_template_only_repeats_visit_the_template_pair_alone(tmp_path):
                          repeats=store_repeats([str(path)], [validate_store(path)], "template_only"))
     assert Counter(int(item["k"]) for item in ds) == {5: 15}
     assert ds.pairs_per_epoch == 15
+
+
+def test_motion_step_sampling_reads_are_verified(tmp_path):
+    # a missing frames chunk (zarr fills NaN) is an error naming the shape, not a NaN motion
+    from data_specs import StoreError
+
+    path = tmp_path / "m.zarr"
+    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
+    chunk = sorted(p for p in (path / "frames" / "c" / "1").rglob("*") if p.is_file())[0]
+    chunk.unlink()
+    with pytest.raises(StoreError, match="shape 1 .*mock_0001"):
+        store_repeats([str(path)], [validate_store(path)], "motion")

@@ -314,3 +314,14 @@ def test_the_checkpoint_carries_the_specs_sampling_steps(store, tmp_path):
     assert load_checkpoint(done.checkpoint)["sample_steps"] == 2
     assert len(sample(done.checkpoint, n=2).times) == 3  # the default: 2 steps, start included
     assert len(sample(done.checkpoint, n=2, steps=0).times) == 6  # every trained frame
+
+
+def test_a_non_finite_loss_is_one_line_and_writes_no_checkpoint(store, tmp_path):
+    spec = tmp_path / "spec.toml"
+    out = tmp_path / "nan"
+    spec.write_text(f'[train]\nstores = ["{store}"]\nbatch_size = 4\nmax_steps = 20\nlog_every = 1\n'
+                    f'checkpoint_every = 1000\nlr = 1e30\noutput = "{out}"\n')
+    cli = runner.invoke(app, ["fit", str(spec), "--device", "cpu"])
+    assert cli.exit_code == 2, cli.output
+    assert "non-finite loss at step" in cli.output and "Traceback" not in cli.output
+    assert not (out / "checkpoint.pt").exists()

@@ -41,7 +41,7 @@ def _guard(fn, *args, **kwargs):
 
     try:
         return fn(*args, **kwargs)
-    except (SpecError, StoreError, CheckpointError, ValueError, FileNotFoundError) as exc:
+    except (SpecError, StoreError, CheckpointError, ValueError, FileNotFoundError, FloatingPointError) as exc:
         _fail(str(exc))
     except OSError as exc:  # permission, read-only or full disk: one line naming the path and the fix
         from data_specs.errors import os_error_message

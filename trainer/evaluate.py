@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from data_specs import SPLITS, validate_store
+from data_specs import SPLITS, read_shape, validate_store
 
 POINT_FILES = (".npy", ".ply", ".pts", ".txt", ".xyz")
 
@@ -43,7 +43,9 @@ def _load_clouds(path: Path, split: str) -> np.ndarray:
         if not keep.any():
             raise ValueError(f"{path}: no complete shapes in split {split!r}")
         g = zarr.open_group(str(path), mode="r")
-        return np.asarray(g["target_points"][:])[keep].astype(np.float32)
+        # verified reads: a damaged chunk is an error naming the shape and the fix, never NaN clouds
+        return np.stack([read_shape(g, "target_points", int(s), where=str(path))
+                         for s in np.flatnonzero(keep)]).astype(np.float32)
     if path.is_dir():
         files = sorted(f for f in path.iterdir() if f.suffix.lower() in POINT_FILES)
         if not files:

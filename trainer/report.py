@@ -177,6 +177,10 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
                               f"({', '.join(f'{k} {trained[k]} -> {budget[k]}' for k in changed)}); "
                               f"delete {opts.output / kernel} or pass another --output")
         done = ckpt["step"]
+        # staged: the last checkpoint is written before the prior fit; a run killed during that fit
+        # is not finished (fit --resume below fits the prior and trains no further)
+        if fo.latent_schedule == "staged" and ckpt.get("prior_fit") is None:
+            done = min(done, fo.max_steps - 1)
     record = {"budget": budget, "wall_seconds": float(record.get("wall_seconds", 0.0)),
               "fit_runs": int(record.get("fit_runs", 0))}
     if done >= fo.max_steps:

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 import zarr
 
-from data_specs import SPLITS, StoreInfo
+from data_specs import SPLITS, StoreInfo, read_shape
 
 __all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "template_repeats",
            "template_only_repeats", "store_repeats"]
@@ -112,10 +112,10 @@ def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
     for path, info in zip(paths, infos):
         train = info.complete & (info.split == SPLITS["train"])
         shapes = np.flatnonzero(train)[:max_shapes]
-        frames = zarr.open_group(str(path), mode="r")["frames"]
+        group = zarr.open_group(str(path), mode="r")
         ms = np.zeros(info.n_frames)
-        for s in shapes:
-            ms += step_motion(np.asarray(frames[int(s)])[None]) ** 2
+        for s in shapes:  # verified reads: a damaged chunk is an error naming the shape and the fix
+            ms += step_motion(read_shape(group, "frames", int(s), where=str(path))[None]) ** 2
         repeats.append(motion_repeats(np.sqrt(ms / max(len(shapes), 1)))[0])
         counts.append(int(train.sum()))
     visits = sum(n * int(m.sum()) for n, m in zip(counts, repeats))
