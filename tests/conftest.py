@@ -68,3 +68,14 @@ def demo(tmp_path_factory):
 def demo_full(tmp_path_factory):
     """The shipped demo spec exactly, precomputed (slow tier: the generator's acceptance)."""
     return _precompute_demo(tmp_path_factory.mktemp("demo"), small=False)
+
+
+def mock_store_missing_chunk(tmp: Path, array: str, shape: int) -> Path:
+    """A 3-shape mock trajectory store (ids mock_0000..2) whose `array` lost the first chunk file
+    of `shape` (zarr v3 key layout ARRAY/c/SHAPE/...): zarr would read NaN there."""
+    from data_specs import mock_trajectory_store
+
+    path = tmp / "m.zarr"
+    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
+    sorted(p for p in (path / array / "c" / str(shape)).rglob("*") if p.is_file())[0].unlink()
+    return path

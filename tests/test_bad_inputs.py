@@ -212,12 +212,9 @@ def test_an_unreadable_mesh_is_reported_as_unreadable_not_corrupt(tmp_path, monk
 
 def test_evaluate_reads_store_targets_verified(tmp_path):
     # `evaluate`/`score` on a store with a missing target chunk: the shape and the fix, not "NaN clouds"
-    from data_specs import StoreError, mock_trajectory_store
+    from conftest import mock_store_missing_chunk
     from trainer.evaluate import load_clouds
 
-    path = tmp_path / "m.zarr"
-    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
-    chunk = sorted(p for p in (path / "target_points" / "c" / "2").rglob("*") if p.is_file())[0]
-    chunk.unlink()
+    path = mock_store_missing_chunk(tmp_path, "target_points", 2)
     with pytest.raises(StoreError, match="shape 2 .*mock_0002"):
         load_clouds(path, "all")

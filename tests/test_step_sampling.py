@@ -155,11 +155,9 @@ def test_template_only_repeats_visit_the_template_pair_alone(tmp_path):
 
 def test_motion_step_sampling_reads_are_verified(tmp_path):
     # a missing frames chunk (zarr fills NaN) is an error naming the shape, not a NaN motion
+    from conftest import mock_store_missing_chunk
     from data_specs import StoreError
 
-    path = tmp_path / "m.zarr"
-    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
-    chunk = sorted(p for p in (path / "frames" / "c" / "1").rglob("*") if p.is_file())[0]
-    chunk.unlink()
+    path = mock_store_missing_chunk(tmp_path, "frames", 1)
     with pytest.raises(StoreError, match="shape 1 .*mock_0001"):
         store_repeats([str(path)], [validate_store(path)], "motion")

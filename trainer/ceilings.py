@@ -25,6 +25,7 @@ import zarr
 from data_specs import SPLITS, read_shape, validate_store
 
 from .evaluate import load_clouds
+from .metrics import chamfer_distance, compute_all_metrics
 
 __all__ = ["CEILING_ROWS", "replayed_training_shapes", "generator_ceilings", "format_ceilings"]
 
@@ -36,17 +37,30 @@ def replayed_training_shapes(store: str | Path, n: int, seed: int) -> tuple[np.n
     """(clouds (n', M, 3), rows (n',)): a seeded random subset of n training shapes of the store,
     in store order (n' = min(n, training shapes)); `rows` index the store's complete training
     shapes. Random, because a store keeps its shapes in source order, often grouped."""
-    train = load_clouds(store, split="train")
+    train = _training_rows(store)
     rows = np.sort(np.random.default_rng(seed).choice(len(train), size=min(n, len(train)), replace=False))
-    return train[rows], rows
+    return _read_rows(store, "target_points", train[rows]), rows
+
+
+def _training_rows(store: str | Path) -> np.ndarray:
+    """Store rows of the complete training shapes, in store order (ValueError when there are none)."""
+    info = validate_store(store)
+    rows = np.flatnonzero(info.complete & (info.split == SPLITS["train"]))
+    if not len(rows):
+        raise ValueError(f"{store}: no complete shapes in split 'train'")
+    return rows
+
+
+def _read_rows(store: str | Path, array: str, shapes: np.ndarray, frame: int | None = None) -> np.ndarray:
+    """Verified reads of array[shape] (frames: of one frame) for the store rows `shapes`: (n, V, 3)."""
+    g = zarr.open_group(str(store), mode="r")
+    extra = () if frame is None else (frame,)
+    return np.stack([read_shape(g, array, int(s), *extra, where=str(store)) for s in shapes]).astype(np.float32)
 
 
 def _data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
     """Frame 0 (the DDK's last state) of the complete training shapes `rows`: (n, V, 3)."""
-    info = validate_store(store)
-    shapes = np.flatnonzero(info.complete & (info.split == SPLITS["train"]))[rows]
-    g = zarr.open_group(str(store), mode="r")
-    return np.stack([read_shape(g, "frames", int(s), 0, where=str(store)) for s in shapes]).astype(np.float32)
+    return _read_rows(store, "frames", _training_rows(store)[rows], frame=0)
 
 
 def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "test", seed: int = 1,
@@ -57,7 +71,6 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
     Reconstructions and data ends also carry `own_chamfer`: the mean chamfer (store units) of each
     cloud to the shape it stands for (its reference, its training shape's target points)."""
     from .checkpoint import load_checkpoint
-    from .metrics import compute_all_metrics
     from .sample import sample
 
     unknown = set(rows) - set(CEILING_ROWS)
@@ -76,8 +89,6 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
             clouds[row] = _data_ends(store, picked)
         elif row == "replayed":
             clouds[row] = replayed
-    from .metrics import chamfer_distance
-
     # the shapes each row's clouds stand for, one to one: the rows' own error in store units
     own = {"reconstructions": refs, "ddk_data_ends": replayed}
     out = {}

@@ -79,8 +79,8 @@ def load_checkpoint(path: str | Path, expect_model: dict | None = None, expect_k
             f"{path}: trained on trajectory schema version {ckpt.get('schema_version')}, this code uses "
             f"{SCHEMA_VERSION}; retrain on stores rewritten by this version"
         )
-    if expect_model is not None and model_config_dict(ckpt) != expect_model:
-        trained = model_config_dict(ckpt)
+    trained = model_config_dict(ckpt) if expect_model is not None else None
+    if trained is not None and trained != expect_model:
         diff = sorted(k for k in expect_model if trained.get(k) != expect_model.get(k))
         raise CheckpointError(
             f"{path}: model differs from the requested one in {diff} "

@@ -40,7 +40,7 @@ from .evaluate import load_clouds, run_evaluation
 from .gdk import GaussianSchedule
 from .metrics import JSD_MODES, NORMALIZATIONS
 from .tables import PAPER_SCALES, format_table, paper_scale_cell
-from .train import FitOptions, fit, resolve_device
+from .train import FitOptions, fit, resolve_device, run_is_finished
 
 KERNELS = ("ddk", "gdk")
 # The [train] fields that make up the shared budget: a model trained under other values is not reused.
@@ -162,7 +162,7 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
         budget.update({name: getattr(fo, name) for name in DDK_FIELDS})
     record_path = out / "report_fit.json"
     record = _read_json(record_path) or {}
-    done = 0
+    done, finished = 0, False
     if fo.checkpoint.exists():
         ckpt = load_checkpoint(fo.checkpoint)
         defaults = FitOptions(stores=("-",), output="-")  # fields a checkpoint older than them did not record
@@ -176,14 +176,10 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
             raise ReportError(f"{out}: holds a {ckpt['kernel']} model trained with another budget "
                               f"({', '.join(f'{k} {trained[k]} -> {budget[k]}' for k in changed)}); "
                               f"delete {opts.output / kernel} or pass another --output")
-        done = ckpt["step"]
-        # staged: the last checkpoint is written before the prior fit; a run killed during that fit
-        # is not finished (fit --resume below fits the prior and trains no further)
-        if fo.latent_schedule == "staged" and ckpt.get("prior_fit") is None:
-            done = min(done, fo.max_steps - 1)
+        done, finished = ckpt["step"], run_is_finished(ckpt, fo)
     record = {"budget": budget, "wall_seconds": float(record.get("wall_seconds", 0.0)),
               "fit_runs": int(record.get("fit_runs", 0))}
-    if done >= fo.max_steps:
+    if finished:
         console.print(f"report: {kernel}: reusing {fo.checkpoint} ({done} steps, trained in "
                       f"{record['wall_seconds']:.0f} s)")
     else:

@@ -97,6 +97,12 @@ def _distributed(device_name: str) -> tuple[int, int, int]:
     return dist.get_rank(), dist.get_world_size(), local
 
 
+def run_is_finished(ckpt: dict, opts: FitOptions) -> bool:
+    """Whether `fit` has nothing left to do for this checkpoint: every step taken and, with the
+    staged schedule, the prior fitted (its last checkpoint is written before that fit)."""
+    return ckpt["step"] >= opts.max_steps and (opts.latent_schedule != "staged" or ckpt.get("prior_fit") is not None)
+
+
 def build_network(opts: FitOptions) -> DDMNetwork:
     return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway,
                                             opts.prior_layers, opts.prior_hidden), opts.prior)
