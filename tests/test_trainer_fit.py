@@ -122,6 +122,23 @@ def test_resume_equals_uninterrupted_with_the_generator_recipe(store, tmp_path):
     assert scores["model"] < scores["identity"], scores
 
 
+def test_resume_cuts_the_log_back_to_its_checkpoint(store, tmp_path):
+    """A run killed after logging past its last checkpoint redoes those steps on resume: the log
+    keeps each step once, in order, as an uninterrupted run writes it."""
+    import json
+
+    kw = dict(max_steps=30, checkpoint_every=10, log_every=5)
+    fit(_opts(store, tmp_path / "a", **kw))
+    fit(_opts(store, tmp_path / "b", stop_at=10, **kw))
+    log = tmp_path / "b" / "metrics.jsonl"
+    with log.open("a") as f:  # what the killed run logged after its checkpoint, and a line cut by the kill
+        f.write(json.dumps({"step": 15, "loss": 9.0}) + "\n" + '{"step": 2')
+    fit(_opts(store, tmp_path / "b", resume=True, **kw))
+    steps = lambda p: [json.loads(line)["step"] for line in p.read_text().splitlines()]  # noqa: E731
+    assert steps(log) == steps(tmp_path / "a" / "metrics.jsonl") == [5, 10, 15, 20, 25, 30]
+    assert all(json.loads(line)["loss"] != 9.0 for line in log.read_text().splitlines())
+
+
 def test_other_model_size_or_schema_is_refused(trained, store, tmp_path):
     result, out = trained
     with pytest.raises(CheckpointError, match=r"model differs.*size 'tiny', requested 'small'"):

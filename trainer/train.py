@@ -225,6 +225,8 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     metrics_path = out / "metrics.jsonl"
     if is_main and not (opts.resume and metrics_path.exists()):
         metrics_path.write_text("")
+    elif is_main and resuming:  # a killed run may have logged past its last checkpoint: those steps are redone
+        _cut_metrics(metrics_path, step)
     if is_main:
         console.print(f"fit: {opts.kernel} {opts.model_size}/{opts.conditioning} on {dataset.pairs_per_epoch} training pairs "
                       f"per epoch ({', '.join(opts.stores)}), device {device}, world {world}, batch {opts.batch_size}")
@@ -313,6 +315,22 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                  else "no step this run")
         console.print(f"fit: {step} steps, {shown}; checkpoint {opts.checkpoint}, log {metrics_path}, curve {png}")
     return FitResult(opts.checkpoint, last_loss, metrics_path, step)
+
+
+def _cut_metrics(path: Path, step: int) -> None:
+    """Keep the records of metrics.jsonl up to `step` (the checkpoint a resume starts from), so the
+    resumed run's records follow them without repeating steps; unreadable lines are dropped."""
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by the kill
+            continue
+        if isinstance(record, dict) and record.get("step", step + 1) <= step:
+            kept.append(line)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text("".join(line + "\n" for line in kept))
+    tmp.replace(path)
 
 
 def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Console) -> None:
