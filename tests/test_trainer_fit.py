@@ -292,12 +292,27 @@ def test_fit_refuses_an_incomplete_store_unless_allowed(tmp_path):
     assert done.steps == 2
 
 
+def test_resume_on_a_store_rebuilt_from_other_inputs_is_refused(tmp_path):
+    """Same spec, same shape count, but one source mesh edited and the store rebuilt: resuming would
+    mix two datasets in one run, so it is refused naming the cause."""
+    import zarr
+
+    path = tmp_path / "s.zarr"
+    mock_trajectory_store(path, n_shapes=4, steps=10, interval=2, n_points=64)
+    out = tmp_path / "run"
+    fit(_opts(path, out, max_steps=4, batch_size=4, checkpoint_every=2, stop_at=2))
+    fit(_opts(path, out, max_steps=3, batch_size=4, checkpoint_every=2, resume=True))  # the same store resumes
+    zarr.open_group(str(path), mode="r+")["source_sha256"][1] = "f" * 64  # shape 1's mesh changed
+    with pytest.raises(CheckpointError, match=r"other shapes than the run was trained on.*--output"):
+        fit(_opts(path, out, max_steps=4, batch_size=4, checkpoint_every=2, resume=True))
+
+
 def test_resume_on_other_stores_and_oversized_batches_are_refused(store, tmp_path):
     out = tmp_path / "run"
     fit(_opts(store, out, max_steps=4, checkpoint_every=2, stop_at=2))
     bigger = tmp_path / "bigger.zarr"
     mock_trajectory_store(bigger, n_shapes=12, steps=10, interval=2, n_points=256)
-    with pytest.raises(CheckpointError, match=r"pairs per epoch|other stores"):
+    with pytest.raises(CheckpointError, match=r"pairs per epoch|other stores|other shapes"):
         fit(_opts(bigger, out, max_steps=4, resume=True))
     # an epoch of the mock store is 8 shapes x 5 pairs = 40 training pairs at most
     with pytest.raises(ValueError, match=r"batch size 4000 exceeds the \d+ training pairs"):

@@ -402,10 +402,29 @@ def _check_same_stores(path: Path, ckpt: dict, meta: dict) -> None:
     if trained is not None and sorted(trained.values()) != sorted(now.values()):
         raise CheckpointError(f"{path}: trained on other stores ({', '.join(trained)}) than given ({', '.join(now)}), "
                               f"or on stores since rebuilt; resume with the same --store, or use another --output")
+    trained_inputs, inputs_now = ckpt.get("store_inputs"), meta["store_inputs"]
+    if trained_inputs is not None and sorted(trained_inputs.values()) != sorted(inputs_now.values()):
+        raise CheckpointError(f"{path}: the stores now hold other shapes than the run was trained on (a source "
+                              f"mesh edited, added or removed, or another split, and the store rebuilt); resume on "
+                              f"the stores it was trained on, or start a new run with --output")
     pairs = ckpt.get("pairs_per_epoch")
     if pairs is not None and pairs != meta["pairs_per_epoch"]:
         raise CheckpointError(f"{path}: trained on {pairs} pairs per epoch, the stores now give {meta['pairs_per_epoch']} "
                               f"(shapes added or removed since); resume on the same stores, or use another --output")
+
+
+def _inputs_digest(store) -> str:
+    """sha256 over what a store was built from, shape by shape: each source file's content hash,
+    shape id, split and completion. Two stores of one spec from other inputs differ here."""
+    import hashlib
+
+    g = zarr.open_group(str(store), mode="r")
+    h = hashlib.sha256()
+    for name in ("shape_id", "source_sha256"):
+        h.update("\n".join(str(v) for v in np.asarray(g[name][:])).encode())
+    for name in ("split", "complete"):
+        h.update(np.ascontiguousarray(np.asarray(g[name][:]).astype(np.int64)).tobytes())
+    return h.hexdigest()
 
 
 def _store_meta(stores) -> dict:
@@ -416,6 +435,7 @@ def _store_meta(stores) -> dict:
         "template_faces": torch.from_numpy(np.asarray(g["template_faces"][:])),
         "frame_times": list(attrs["frame_times"]), "steps": int(attrs["steps"]), "task": attrs["task"],
         "store_specs": {str(s): dict(zarr.open_group(str(s), mode="r").attrs)["spec_sha256"] for s in stores},
+        "store_inputs": {str(s): _inputs_digest(s) for s in stores},
         "n_target_points": int(attrs["n_target_points"]),
     }
 
