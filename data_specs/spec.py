@@ -35,6 +35,8 @@ TARGETS = ("step", "data_end")
 # What the data-end rule feeds phi: the stored DDK frames, or the states its sampler passes through
 DATA_END_INPUTS = ("frames", "sampler")
 LATENT_PATHWAYS = ("film", "concat")
+# How phi sees a point: its coordinates, or those plus sin/cos of them at octave frequencies
+POINT_ENCODINGS = ("xyz", "fourier")
 LATENT_SCHEDULES = ("joint", "staged")
 
 
@@ -195,6 +197,7 @@ class TrainSection:
     chamfer_weight: float = 0.0
     inputs: str = "frames"
     latent_pathway: str = "film"
+    point_encoding: str = "xyz"
     latent_schedule: str = "joint"
     prior_steps: int = 2000
     prior_layers: int = 4
@@ -222,6 +225,7 @@ class TrainSection:
             raise SpecError(f"{where}.inputs: {self.inputs!r} applies to target = \"data_end\" only (got target "
                             f"{self.target!r}); set inputs = \"frames\"")
         _choice(where, "latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
+        _choice(where, "point_encoding", self.point_encoding, POINT_ENCODINGS)
         _choice(where, "latent_schedule", self.latent_schedule, LATENT_SCHEDULES)
         for name in ("latent_dim", "prior_layers", "prior_hidden", "batch_size", "max_steps", "checkpoint_every",
                      "log_every", "shuffle_buffer"):

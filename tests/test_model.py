@@ -17,13 +17,16 @@ from trainer.latent import (
     kl_divergence,
     reparameterize,
 )
+from data_specs.spec import POINT_ENCODINGS
 from trainer.model import (
+    FOURIER_OCTAVES,
     ModelConfig,
     SinusoidalTimeEmbedding,
     ball_query,
     build_model,
     count_parameters,
     farthest_point_sample,
+    fourier_features,
     three_nn_interpolate,
 )
 
@@ -258,6 +261,45 @@ def test_tiny_model_overfits_a_contraction():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < losses[0] / 5, (losses[0], losses[-1])
+
+
+def test_fourier_features_by_hand():
+    x = torch.tensor([[0.25, 0.5, 0.0]], dtype=torch.float64)
+    r = math.sqrt(0.5)
+    expected = [0.25, 0.5, 0.0,
+                r, 1.0, 0.0, 1.0, 0.0, 0.0,  # sin(pi x), then sin(2 pi x)
+                r, 0.0, 1.0, 0.0, -1.0, 1.0]  # cos(pi x), then cos(2 pi x)
+    got = fourier_features(x, octaves=2)
+    assert got.shape == (1, 15)
+    assert torch.allclose(got, torch.tensor([expected], dtype=torch.float64), atol=1e-12)
+    assert fourier_features(torch.zeros(2, 5, 3)).shape == (2, 5, 3 + 6 * FOURIER_OCTAVES)
+
+
+def test_fourier_stem_fits_a_sharp_offset_the_coordinate_stem_smooths():
+    """A per-point offset that flips sign every 1/8 of the box: with the same budget the Fourier
+    stem fits it several times better than raw coordinates (why pottery lips need it)."""
+    x, t = _cloud(2, 512, seed=3), torch.ones(2)
+    target = 0.1 * torch.sign(torch.sin(8 * math.pi * x[..., :1])).expand(-1, -1, 3)
+    final = {}
+    for encoding in POINT_ENCODINGS:
+        torch.manual_seed(0)
+        model = build_model(ModelConfig.from_size("tiny", point_encoding=encoding))
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        for _ in range(150):
+            loss = (model(x, t) - target).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        final[encoding] = loss.item()
+    assert final["fourier"] < 0.5 * final["xyz"], final
+
+
+def test_configs_written_before_the_point_encoding_load_with_coordinates():
+    d = ModelConfig.from_size("tiny").to_dict()
+    del d["point_encoding"]
+    assert ModelConfig.from_dict(d).point_encoding == "xyz"
+    with pytest.raises(ValueError, match="point_encoding"):
+        ModelConfig.from_size("tiny", point_encoding="polar")
 
 
 # ------------------------------------------------------------------------------------------

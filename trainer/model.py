@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from data_specs.spec import LATENT_PATHWAYS
+from data_specs.spec import LATENT_PATHWAYS, POINT_ENCODINGS
 
 __all__ = [
     "SIZES",
@@ -38,6 +38,8 @@ __all__ = [
     "index_points",
     "three_nn_interpolate",
     "sinusoidal_embedding",
+    "fourier_features",
+    "FOURIER_OCTAVES",
     "build_model",
     "count_parameters",
 ]
@@ -149,6 +151,18 @@ def sinusoidal_embedding(t: Tensor, dim: int, scale: float = 1000.0, max_period:
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=t.dtype) / half)
     args = (t * scale).unsqueeze(-1) * freqs
     return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+
+
+FOURIER_OCTAVES = 6  # frequencies pi * 2^0 .. pi * 2^5: down to 1/32 of a unit box
+
+
+def fourier_features(x: Tensor, octaves: int = FOURIER_OCTAVES) -> Tensor:
+    """x (*, 3) -> (*, 3 + 6 * octaves): x, then sin(pi 2^j x_c) for every j, c (j outer), then the
+    same cosines. An MLP on raw coordinates is biased to smooth functions of them (Tancik et al.
+    2020); these features let phi's per-point offsets vary as fast as a vessel's lip or neck does."""
+    freqs = math.pi * 2.0 ** torch.arange(octaves, device=x.device, dtype=x.dtype)
+    angles = (x.unsqueeze(-2) * freqs.unsqueeze(-1)).flatten(-2)  # (*, octaves * 3)
+    return torch.cat([x, torch.sin(angles), torch.cos(angles)], dim=-1)
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -331,6 +345,7 @@ class ModelConfig:
     n_heads: int = 2
     transformer_mlp_ratio: int = 2
     latent_pathway: str = "film"
+    point_encoding: str = "xyz"  # POINT_ENCODINGS: what the input stem sees of a point
     prior_layers: int = 4  # flow prior (latent mode, prior "flow"): coupling layers
     prior_hidden: int = 128  # and the width of their MLPs
 
@@ -338,6 +353,7 @@ class ModelConfig:
         _check_choice("size", self.size, SIZES)
         _check_choice("conditioning", self.conditioning, CONDITIONINGS)
         _check_choice("latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
+        _check_choice("point_encoding", self.point_encoding, POINT_ENCODINGS)
         levels = len(self.sa_npoint)
         if levels < 2:
             raise ValueError("need at least 2 set-abstraction levels (the transformer sits between two)")
@@ -359,16 +375,23 @@ class ModelConfig:
 
     @classmethod
     def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64,
-                  latent_pathway: str = "film", prior_layers: int = 4, prior_hidden: int = 128) -> "ModelConfig":
+                  latent_pathway: str = "film", prior_layers: int = 4, prior_hidden: int = 128,
+                  point_encoding: str = "xyz") -> "ModelConfig":
         """Preset widths for size in SIZES ("tiny" | "small" | "paper")."""
         _check_choice("size", size, SIZES)
         return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, latent_pathway=latent_pathway,
-                   prior_layers=prior_layers, prior_hidden=prior_hidden, **_PRESETS[size])
+                   prior_layers=prior_layers, prior_hidden=prior_hidden, point_encoding=point_encoding,
+                   **_PRESETS[size])
 
     @property
     def cond_dim(self) -> int:
         """Width of the conditioning vector fed to every FiLM: E (+ D with latent conditioning)."""
         return self.time_dim + (self.latent_dim if self.conditioning == "latent" else 0)
+
+    @property
+    def point_input_dim(self) -> int:
+        """Width of what the input stem sees of one point: 3 coordinates, or their Fourier features."""
+        return 3 + 6 * FOURIER_OCTAVES if self.point_encoding == "fourier" else 3
 
     @property
     def point_latent_dim(self) -> int:
@@ -419,7 +442,7 @@ class PointTransformerRegressor(nn.Module):
         c0, cond, zp = config.in_channels, config.cond_dim, config.point_latent_dim
         self.time_embed = SinusoidalTimeEmbedding(config.time_dim)
         self.cond_act = nn.SiLU()
-        self.input_mlp = nn.Sequential(nn.Linear(3 + zp, c0), nn.SiLU(), nn.Linear(c0, c0))
+        self.input_mlp = nn.Sequential(nn.Linear(config.point_input_dim + zp, c0), nn.SiLU(), nn.Linear(c0, c0))
         self.input_norm = nn.LayerNorm(c0)
         self.input_film = FiLM(cond, c0)
 
@@ -483,7 +506,9 @@ class PointTransformerRegressor(nn.Module):
         zp = None
         if self.config.point_latent_dim:
             zp = z.to(dtype).unsqueeze(1).expand(-1, xyz.shape[1], -1)  # (B, N, D)
-        stem_in = xyz if zp is None else torch.cat([xyz, zp], -1)
+        stem_in = fourier_features(xyz) if self.config.point_encoding == "fourier" else xyz
+        if zp is not None:
+            stem_in = torch.cat([stem_in, zp], -1)
         feats = self.input_film(self.input_norm(self.input_mlp(stem_in)), cond)
         xyzs, level_feats = [xyz], [feats]
         for level, sa in enumerate(self.sa):

@@ -105,7 +105,7 @@ def run_is_finished(ckpt: dict, opts: FitOptions) -> bool:
 
 def build_network(opts: FitOptions) -> DDMNetwork:
     return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway,
-                                            opts.prior_layers, opts.prior_hidden), opts.prior)
+                                            opts.prior_layers, opts.prior_hidden, opts.point_encoding), opts.prior)
 
 
 def lr_lambda(warmup_steps: int, max_steps: int):
