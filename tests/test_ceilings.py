@@ -64,5 +64,12 @@ def test_score_cli_prints_the_ceilings(latent_run, tmp_path):
     cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "test", "--output", str(out)])
     assert cli.exit_code == 0, cli.output
     assert "| ddk_data_ends (4) |" in cli.output and out.exists()
+    cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "test",
+                                   "--ceiling-rows", "reconstructions"])
+    assert cli.exit_code == 0, cli.output
+    assert "| reconstructions (4) |" in cli.output and "ddk_data_ends (4)" not in cli.output
+    cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "test",
+                                   "--ceiling-rows", "reconstructions,posterior"])
+    assert cli.exit_code != 0 and "unknown rows ['posterior']" in cli.output
     cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "train"])
     assert cli.exit_code != 0 and "--ceilings must be val or test" in cli.output

@@ -1,0 +1,80 @@
+"""Can the regressor even memorise a few shapes? The decoder's capacity, apart from data and prior.
+
+    python -m bench.decoder_capacity runs/pottery_cpu/trajectories.zarr [--shapes 16] [--steps 400]
+        [--loss set|data_end] [--point-encoding xyz|fourier] [--model-size tiny]
+
+Trains the latent model (encoder + phi, one step out of the template, as the shipped one-step
+recipe samples) on a fixed, seeded set of training shapes, every batch all of them, and prints the
+mean chamfer of its predictions to their own target points every 50 steps, beside the template's
+and the DDK data ends' (the floor a perfect imitator of the kernel reaches). A generator cannot
+cover held-out shapes better than it reconstructs the shapes it memorises here.
+
+``--loss set``: the chamfer to the target points alone; ``data_end``: the recipe's per-point error
+to the DDK data end plus 4x its chamfer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+import zarr
+
+from trainer.ceilings import _data_ends, replayed_training_shapes
+from trainer.metrics import chamfer_distance
+from trainer.model import ModelConfig
+from trainer.network import DDMNetwork
+from trainer.schedules import set_chamfer
+
+_SCALE = 0.05  # units of phi's output (store units): keeps the offsets O(1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("store")
+    parser.add_argument("--shapes", type=int, default=16, help="training shapes memorised (a seeded random subset)")
+    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--loss", choices=("set", "data_end"), default="set")
+    parser.add_argument("--point-encoding", choices=("xyz", "fourier"), default="xyz")
+    parser.add_argument("--model-size", default="tiny")
+    parser.add_argument("--latent-dim", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=3e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+
+    points, rows = replayed_training_shapes(args.store, args.shapes, args.seed)
+    ends = _data_ends(args.store, rows)
+    template = np.asarray(zarr.open_group(args.store, mode="r")["template_vertices"][:], dtype=np.float32)
+    print(f"{len(points)} training shapes; chamfer to their own points: template "
+          f"{np.mean([chamfer_distance(template, p) for p in points]):.5f}, DDK data ends "
+          f"{np.mean([chamfer_distance(e, p) for e, p in zip(ends, points)]):.5f}")
+    x_data, x_end = torch.from_numpy(points), torch.from_numpy(ends)
+    x = torch.from_numpy(template).expand(len(points), -1, -1)
+    t = torch.ones(len(points))
+    net = DDMNetwork(ModelConfig.from_size(args.model_size, "latent", args.latent_dim,
+                                           point_encoding=args.point_encoding), "normal")
+    optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr)
+    start = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        phi, kl = net(x, t, x_data)
+        pred = x + _SCALE * phi
+        if args.loss == "set":
+            loss = set_chamfer(pred, x_data)
+        else:
+            loss = (pred - x_end).square().sum(-1).mean(-1) + 4.0 * set_chamfer(pred, x_end)
+        loss = loss.mean() / _SCALE**2 + 1e-3 * kl.mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step % 50 == 0 or step == args.steps:
+            with torch.no_grad():
+                own = float(set_chamfer(pred, x_data).mean())
+            print(f"step {step}: chamfer to own points {own:.5f} ({time.perf_counter() - start:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
