@@ -289,8 +289,13 @@ def test_changed_inputs_are_seen_and_force_means_rebuild(tmp_path):
     assert first.exit_code == 0, first.output
     again = invoke("normalize", spec)
     assert "up to date" in again.output
-    # an edited source: a box where a sphere was
+    # an edited source: a box where a sphere was. The later stages run alone refuse the stale shapes
     trimesh.creation.box(extents=(0.2, 0.9, 0.4)).export(meshes / "m1.obj")
+    for stage in ("template", "ddk"):
+        stale = invoke(stage, spec, "--device", "cpu")
+        text = " ".join(stale.output.split())
+        assert stale.exit_code != 0 and "source files" in text and "changed since it was written" in text, text
+        assert "ddm-pipeline normalize" in text
     edited = invoke("normalize", spec)
     assert edited.exit_code == 0 and "up to date" not in edited.output and "input files changed" in edited.output
     assert "up to date" not in invoke("template", spec, "--device", "cpu").output
@@ -304,3 +309,8 @@ def test_changed_inputs_are_seen_and_force_means_rebuild(tmp_path):
     g = zarr.open_group(str(load_spec(spec).trajectory_store), mode="r")
     assert len(g["shape_id"][:]) == 4 and np.asarray(g["complete"][:]).all()
     assert "already complete, 4 to compute" in " ".join(rebuilt.output.split())
+    # a removed source is a change too
+    (meshes / "m3.obj").unlink()
+    removed = invoke("normalize", spec)
+    assert removed.exit_code == 0 and "input files changed" in removed.output
+    assert len(zarr.open_group(str(load_spec(spec).normalized_store), mode="r")["shape_id"][:]) == 3

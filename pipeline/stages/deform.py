@@ -113,6 +113,8 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
         if info is not None and info.spec_sha256 == sha and not force:
             recorded = zarr.open_group(str(store), mode="r").attrs.get("upstream_sha256")
             if recorded is None or recorded == upstream:  # stores before provenance: trusted as before
+                if spec.normalized_store.exists():
+                    read_normalized(spec)  # nor may the source files have changed since
                 return zarr.open_group(str(store), mode="r+")
             raise StageError(
                 f"{store}: its inputs changed since it was written (the normalized shapes or the template "

@@ -185,4 +185,14 @@ def _write(store: Path, spec: Spec, sha: str, rows: list[dict], inputs: str = ""
 
 
 def read_normalized(spec: Spec) -> zarr.Group:
-    return open_checked(spec.normalized_store, normalize_sha256(spec), f"ddm-pipeline normalize {spec.path}")
+    """The normalized store of `spec`, checked against the spec and, for file sources, against the
+    files themselves: a stage run alone (`template`, `ddk`) after a source was edited, added or
+    removed must not build on the shapes of the old files."""
+    g = open_checked(spec.normalized_store, normalize_sha256(spec), f"ddm-pipeline normalize {spec.path}")
+    recorded = g.attrs.get("upstream_sha256")
+    # synthetic sources are made from the spec, which the spec hash already covers
+    if recorded and not spec.source.is_synthetic and recorded != inputs_sha256(spec, discover_sources(spec)):
+        raise StageError(f"{spec.normalized_store}: the source files under {spec.source.path} changed since it was "
+                         f"written (edited, added or removed); rebuild it first with `ddm-pipeline normalize "
+                         f"{spec.path}` (or run `ddm-pipeline precompute {spec.path}`)")
+    return g
