@@ -218,3 +218,24 @@ def test_evaluate_reads_store_targets_verified(tmp_path):
     path = mock_store_missing_chunk(tmp_path, "target_points", 2)
     with pytest.raises(StoreError, match="shape 2 .*mock_0002"):
         load_clouds(path, "all")
+
+
+def test_a_flipped_bit_in_a_chunk_is_caught_by_its_checksum(tmp_path):
+    """Same length, one bit changed (bit rot, a bad copy): the chunk's CRC-32C refuses it, naming the
+    shape and the fix, where zarr alone would decode wrong coordinates; the other shapes still read."""
+    import zarr
+
+    from data_specs import read_shape, verify_store
+
+    path = tmp_path / "m.zarr"
+    mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
+    chunk = sorted(p for p in (path / "frames" / "c" / "1").rglob("*") if p.is_file())[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    chunk.write_bytes(bytes(data))
+    g = zarr.open_group(str(path), mode="r")
+    with pytest.raises(StoreError, match=r"shape 1 \(mock_0001\): frames cannot be read.*--redo mock_0001"):
+        read_shape(g, "frames", 1, where=str(path))
+    assert np.isfinite(read_shape(g, "frames", 0)).all() and np.isfinite(read_shape(g, "frames", 2)).all()
+    problems = verify_store(path)
+    assert len(problems) == 1 and "shape 1 (mock_0001)" in problems[0], problems
