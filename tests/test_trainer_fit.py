@@ -307,6 +307,18 @@ def test_resume_on_a_store_rebuilt_from_other_inputs_is_refused(tmp_path):
         fit(_opts(path, out, max_steps=4, batch_size=4, checkpoint_every=2, resume=True))
 
 
+def test_resume_with_another_number_of_processes_is_refused(store, tmp_path):
+    """Each rank resumes at its own stream position: a run of 2 DDP ranks resumed on 1 process (or
+    the other way round) would replay the wrong batches, so it is refused naming both counts."""
+    out = tmp_path / "run"
+    fit(_opts(store, out, max_steps=4, checkpoint_every=2, stop_at=2))
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    ckpt["positions"] = ckpt["positions"] * 2  # what `torchrun --nproc_per_node 2` writes
+    save_checkpoint(out / "checkpoint.pt", ckpt)
+    with pytest.raises(CheckpointError, match=r"written by 2 ranks, resumed with 1.*same number of processes"):
+        fit(_opts(store, out, max_steps=4, checkpoint_every=2, resume=True))
+
+
 def test_resume_on_other_stores_and_oversized_batches_are_refused(store, tmp_path):
     out = tmp_path / "run"
     fit(_opts(store, out, max_steps=4, checkpoint_every=2, stop_at=2))

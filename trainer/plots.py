@@ -28,9 +28,12 @@ def plot_loss_curve(metrics_jsonl: str | Path, png: str | Path, label: str = "")
         ax.plot(steps, [r["loss"] for r in rows], label=f"{label} loss".strip())
         ax.plot(steps, [r["identity_loss"] for r in rows], "--", label="identity step x_{t-1} = x_t (noise-free input)")
         ax.set_yscale("log")
+        ax.legend()
+    else:  # fewer steps than --log-every: an empty curve that says so
+        ax.text(0.5, 0.5, "no records yet (fewer steps than --log-every)", ha="center", va="center",
+                transform=ax.transAxes)
     ax.set_xlabel("step")
     ax.set_ylabel("squared error per point / step scale^2")
-    ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(png)
