@@ -43,7 +43,9 @@ def describe(path: str | Path) -> dict:
 
 
 def print_description(d: dict, console: Console) -> None:
-    table = Table(title=f"trajectory store {d['path']}", show_header=False)
+    # the path on a line of its own: a table title wraps at the table's width, a path must stay whole
+    console.print(f"[bold]trajectory store[/bold] {d['path']}", soft_wrap=True, highlight=False)
+    table = Table(show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value", overflow="fold")
     cd = d["final_chamfer"]

@@ -314,3 +314,17 @@ def test_changed_inputs_are_seen_and_force_means_rebuild(tmp_path):
     removed = invoke("normalize", spec)
     assert removed.exit_code == 0 and "input files changed" in removed.output
     assert len(zarr.open_group(str(load_spec(spec).normalized_store), mode="r")["shape_id"][:]) == 3
+
+
+def test_piped_output_keeps_long_paths_whole(tmp_path):
+    """Piped to a file or `tee` (no terminal), output is not cut at 80 columns: a long store path
+    comes out on one line, whole."""
+    from data_specs import mock_trajectory_store
+
+    deep = tmp_path / ("a_folder_name_long_enough_to_push_the_path_past_eighty_columns_" * 2)
+    store = deep / "s.zarr"
+    mock_trajectory_store(store, n_shapes=3, steps=10, interval=2, n_points=16)
+    out = subprocess.run([sys.executable, "-m", "pipeline", "inspect", str(store)], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout
+    assert len(str(store)) > 120
+    assert any(str(store) in line for line in out.splitlines()), out
