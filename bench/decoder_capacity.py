@@ -42,6 +42,9 @@ def main() -> None:
     parser.add_argument("--latent-dim", type=int, default=16)
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--kl-weight", type=float, default=1e-3, help="weight of KL(q(z|x) || N(0, I))")
+    parser.add_argument("--posterior", choices=("sample", "mean"), default="sample",
+                        help="z drawn from q(z|x) (training as fit does) or its mean (a plain autoencoder)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -60,13 +63,14 @@ def main() -> None:
     optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr)
     start = time.perf_counter()
     for step in range(1, args.steps + 1):
-        phi, kl = net(x, t, x_data)
+        z, kl = net.encode(x_data, sample=args.posterior == "sample")
+        phi = net.regressor(x, t, z)
         pred = x + _SCALE * phi
         if args.loss == "set":
             loss = set_chamfer(pred, x_data)
         else:
             loss = (pred - x_end).square().sum(-1).mean(-1) + 4.0 * set_chamfer(pred, x_end)
-        loss = loss.mean() / _SCALE**2 + 1e-3 * kl.mean()
+        loss = loss.mean() / _SCALE**2 + args.kl_weight * kl.mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

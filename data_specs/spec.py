@@ -38,6 +38,7 @@ LATENT_PATHWAYS = ("film", "concat")
 # How phi sees a point: its coordinates, or those plus sin/cos of them at octave frequencies
 POINT_ENCODINGS = ("xyz", "fourier")
 LATENT_SCHEDULES = ("joint", "staged")
+DEVICES = ("auto", "cpu", "cuda")  # --device of both command lines: auto = CUDA when visible
 
 
 class SpecError(ValueError):

@@ -10,10 +10,12 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 from rich.console import Console
+
+from data_specs.spec import DEVICES
 
 app = typer.Typer(
     help="DDM offline pipeline: normalize meshes/point clouds, build the template X(T), and write "
@@ -25,7 +27,7 @@ console = Console() if sys.stdout.isatty() else Console(width=200)
 
 SpecArg = Annotated[Path, typer.Argument(help="Experiment spec (TOML), e.g. data_specs/specs/demo.toml.", show_default=False)]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Rebuild even if the output is up to date / discard an output written by another spec.")]
-DeviceOpt = Annotated[str, typer.Option("--device", help="auto (CUDA if visible, else CPU), cpu or cuda.")]
+DeviceOpt = Annotated[Literal[DEVICES], typer.Option("--device", help="auto (CUDA if visible, else CPU), cpu or cuda.")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="CPU threads for torch and KD-tree queries (1 is usually fastest here).")]
 
 

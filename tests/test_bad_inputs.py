@@ -239,3 +239,22 @@ def test_a_flipped_bit_in_a_chunk_is_caught_by_its_checksum(tmp_path):
     assert np.isfinite(read_shape(g, "frames", 0)).all() and np.isfinite(read_shape(g, "frames", 2)).all()
     problems = verify_store(path)
     assert len(problems) == 1 and "shape 1 (mock_0001)" in problems[0], problems
+
+
+def test_help_lists_the_choices_and_a_wrong_one_is_refused_before_any_work():
+    """Choice options take their values from the spec's tuples (data_specs.spec), so `--help`
+    shows them and a typo fails at once, naming the allowed values."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app as pipeline_app
+    from trainer.cli import app as trainer_app
+
+    runner = CliRunner()
+    text = runner.invoke(trainer_app, ["fit", "--help"], env={"COLUMNS": "250"}).output
+    for shown in ("<ddk|gdk>", "<tiny|small|paper>", "<xyz|fourier>", "<film|concat>", "<auto|cpu|cuda>",
+                  "<uniform|motion|template|template_only>"):
+        assert shown in text, shown
+    assert "<auto|cpu|cuda>" in runner.invoke(pipeline_app, ["ddk", "--help"], env={"COLUMNS": "250"}).output
+    bad = runner.invoke(trainer_app, ["fit", "no_such_spec.toml", "--point-encoding", "polar"])
+    words = " ".join(bad.output.replace("│", " ").split())
+    assert bad.exit_code != 0 and "'polar' is not one of 'xyz', 'fourier'" in words, words

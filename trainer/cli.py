@@ -13,10 +13,13 @@ import sys
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 from rich.console import Console
+
+from data_specs.spec import (CONDITIONINGS, DATA_END_INPUTS, DEVICES, KERNELS, LATENT_PATHWAYS, LATENT_SCHEDULES,
+                             MODEL_SIZES, POINT_ENCODINGS, PRIORS, STEP_SAMPLINGS, TARGETS)
 
 app = typer.Typer(
     help="DDM trainer: fit the Point-Transformer regressor on DDK trajectory stores, sample shapes, "
@@ -54,19 +57,19 @@ def fit(
     spec: Annotated[Path, typer.Argument(help="Experiment spec (TOML); its \\[train] section gives the defaults.", show_default=False)],
     store: Annotated[Optional[list[Path]], typer.Option("--store", help="Trajectory store(s) to train on (repeatable); default: \\[train].stores or the spec's own store.")] = None,
     output: Annotated[Optional[Path], typer.Option("--output", help="Folder for checkpoint.pt, metrics.jsonl, loss.png (default: \\[train].output or OUTPUT/train).")] = None,
-    kernel: Annotated[Optional[str], typer.Option("--kernel", help="ddk (the paper) or gdk (Gaussian DDPM baseline, same network).")] = None,
-    model_size: Annotated[Optional[str], typer.Option("--model-size", help="tiny (CPU minutes), small, or paper (PointNet++ widths).")] = None,
-    conditioning: Annotated[Optional[str], typer.Option("--conditioning", help="none (Alg. 3 as written) or latent (PointNet encoder + prior).")] = None,
-    prior: Annotated[Optional[str], typer.Option("--prior", help="Latent prior: normal or flow.")] = None,
+    kernel: Annotated[Optional[Literal[KERNELS]], typer.Option("--kernel", help="ddk (the paper) or gdk (Gaussian DDPM baseline, same network).")] = None,
+    model_size: Annotated[Optional[Literal[MODEL_SIZES]], typer.Option("--model-size", help="tiny (CPU minutes), small, or paper (PointNet++ widths).")] = None,
+    conditioning: Annotated[Optional[Literal[CONDITIONINGS]], typer.Option("--conditioning", help="none (Alg. 3 as written) or latent (PointNet encoder + prior).")] = None,
+    prior: Annotated[Optional[Literal[PRIORS]], typer.Option("--prior", help="Latent prior: normal or flow.")] = None,
     latent_dim: Annotated[Optional[int], typer.Option("--latent-dim", min=1, help="Size of the shape latent z (latent mode).")] = None,
     kl_weight: Annotated[Optional[float], typer.Option("--kl-weight", min=0.0, help="Weight of KL(q(z|x) || prior) in the loss (latent mode).")] = None,
-    step_sampling: Annotated[Optional[str], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch), motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged) or template (the pair out of the template as often as all others together, weights 1; for --target data_end) or template_only (that pair alone: for one-step sampling).")] = None,
-    target: Annotated[Optional[str], typer.Option("--target", help="DDK only: what phi regresses. step (the paper: x_{t-1}) or data_end (the trajectory's frame 0; a sampling step covers the DDK's share of the remaining way).")] = None,
+    step_sampling: Annotated[Optional[Literal[STEP_SAMPLINGS]], typer.Option("--step-sampling", help="DDK only: uniform (the paper: every pair once per epoch), motion (steps visited in proportion to their motion, loss reweighted so the objective is unchanged) or template (the pair out of the template as often as all others together, weights 1; for --target data_end) or template_only (that pair alone: for one-step sampling).")] = None,
+    target: Annotated[Optional[Literal[TARGETS]], typer.Option("--target", help="DDK only: what phi regresses. step (the paper: x_{t-1}) or data_end (the trajectory's frame 0; a sampling step covers the DDK's share of the remaining way).")] = None,
     chamfer_weight: Annotated[Optional[float], typer.Option("--chamfer-weight", min=0.0, help="DDK only: weight of a set term, the chamfer distance of phi's prediction to its target frame, beside the per-point error (0 = the paper's per-point loss alone).")] = None,
-    inputs: Annotated[Optional[str], typer.Option("--inputs", help="--target data_end only: what phi sees at frame k. frames (the stored DDK frames) or sampler (the state the reverse steps reach there when every prediction is the data end: x_0 + (r_k / r_K)(template - x_0), so training and sampling see the same states).")] = None,
-    latent_pathway: Annotated[Optional[str], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding) or concat (also concatenated to every point's input and head).")] = None,
-    point_encoding: Annotated[Optional[str], typer.Option("--point-encoding", help="What phi's input stem sees of a point: xyz (its coordinates, the paper) or fourier (plus sin/cos of them at 6 octave frequencies: sharper per-point offsets).")] = None,
-    latent_schedule: Annotated[Optional[str], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).")] = None,
+    inputs: Annotated[Optional[Literal[DATA_END_INPUTS]], typer.Option("--inputs", help="--target data_end only: what phi sees at frame k. frames (the stored DDK frames) or sampler (the state the reverse steps reach there when every prediction is the data end: x_0 + (r_k / r_K)(template - x_0), so training and sampling see the same states).")] = None,
+    latent_pathway: Annotated[Optional[Literal[LATENT_PATHWAYS]], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding) or concat (also concatenated to every point's input and head).")] = None,
+    point_encoding: Annotated[Optional[Literal[POINT_ENCODINGS]], typer.Option("--point-encoding", help="What phi's input stem sees of a point: xyz (its coordinates, the paper) or fourier (plus sin/cos of them at 6 octave frequencies: sharper per-point offsets).")] = None,
+    latent_schedule: Annotated[Optional[Literal[LATENT_SCHEDULES]], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).")] = None,
     prior_steps: Annotated[Optional[int], typer.Option("--prior-steps", min=0, help="Staged schedule: optimizer steps of the prior fit.")] = None,
     prior_layers: Annotated[Optional[int], typer.Option("--prior-layers", min=1, help="Flow prior: coupling layers (DPM3D uses 14).")] = None,
     prior_hidden: Annotated[Optional[int], typer.Option("--prior-hidden", min=1, help="Flow prior: width of each coupling's MLP.")] = None,
@@ -83,7 +86,7 @@ def fit(
     shuffle_buffer: Annotated[Optional[int], typer.Option("--shuffle-buffer", min=1, help="Pairs held by the streaming shuffle (memory bound).")] = None,
     workers: Annotated[Optional[int], typer.Option("--workers", min=0, help="DataLoader worker processes (0 = read in the main process).")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of weights, data order and noise.")] = None,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    device: Annotated[Literal[DEVICES], typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from OUTPUT/checkpoint.pt if present.")] = False,
     allow_incomplete: Annotated[bool, typer.Option("--allow-incomplete", help="Train on a store whose DDK has not finished (its complete shapes only); without it fit refuses such a store.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run in OUTPUT (checkpoint.pt, metrics.jsonl). Without it or --resume, fit refuses to touch a folder that holds a run.")] = False,
@@ -119,7 +122,7 @@ def sample(
     output: Annotated[Optional[Path], typer.Option("--output", help="Output folder (default: next to the checkpoint, samples/).")] = None,
     condition: Annotated[Optional[Path], typer.Option("--condition", help=".npy (n, M, 3) shapes to reconstruct through the encoder (latent models).")] = None,
     beta: Annotated[float, typer.Option("--beta", help="Sampling noise variance (-1 = the training beta).")] = -1.0,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    device: Annotated[Literal[DEVICES], typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
     weights: Annotated[str, typer.Option("--weights", help="ema (the moving average of the weights, when the checkpoint holds one) or last (the last optimizer step's).")] = "ema",
     animate: Annotated[bool, typer.Option("--animate", help="Also write animation/sample_XXXX/: frame_XXXX.obj per step (meshes) and animation.gif coloured by per-step displacement, plus animation.mp4 when imageio-ffmpeg is installed (implies --trajectory).")] = False,
@@ -211,7 +214,7 @@ def report(
     spec: Annotated[Path, typer.Argument(help="Experiment spec (TOML) whose trajectory store exists (`make precompute SPEC=...`); its \\[train] section is the shared budget.", show_default=False)],
     output: Annotated[Path, typer.Option("--output", help="Report folder: metrics.json, report.md, samples_ddk.png, samples_gdk.png, reference.png, loss.png, and the two models under ddk/ and gdk/.")] = Path("report"),
     split: Annotated[str, typer.Option("--split", help="Reference shapes: the store's train, val or test split; as many shapes are sampled.")] = "test",
-    model_size: Annotated[Optional[str], typer.Option("--model-size", help="Override \\[train].model_size for both kernels: tiny, small or paper.")] = None,
+    model_size: Annotated[Optional[Literal[MODEL_SIZES]], typer.Option("--model-size", help="Override \\[train].model_size for both kernels: tiny, small or paper.")] = None,
     max_steps: Annotated[Optional[int], typer.Option("--max-steps", min=1, help="Override \\[train].max_steps for both kernels (paper: 100000).")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Override \\[train].batch_size for both kernels (paper: 32).")] = None,
     lr: Annotated[Optional[float], typer.Option("--lr", help="Override \\[train].lr for both kernels.")] = None,
@@ -225,10 +228,10 @@ def report(
     emd: Annotated[str, typer.Option("--emd", help="approx (certified batched auction), exact (assignment) or none.")] = "approx",
     emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points).")] = 0,
     jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self or dpm3d (DPM3D's compatibility grid).")] = "self",
-    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda (training and sampling; metrics run on the CPU).")] = "auto",
+    device: Annotated[Literal[DEVICES], typer.Option("--device", help="auto, cpu or cuda (training and sampling; metrics run on the CPU).")] = "auto",
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
     jobs: Annotated[int, typer.Option("--jobs", min=1, max=2, help="2: train the DDK and GDK models at once, one process each (two cores), then sample and compare as usual.")] = 1,
-    train_only: Annotated[Optional[str], typer.Option("--train-only", help="Train only this kernel (ddk or gdk) and stop; what --jobs 2 runs in each process.")] = None,
+    train_only: Annotated[Optional[Literal[KERNELS]], typer.Option("--train-only", help="Train only this kernel (ddk or gdk) and stop; what --jobs 2 runs in each process.")] = None,
 ):
     """DDK vs the GDK baseline at one budget: train both, sample as many shapes as the reference split, compare.
 
