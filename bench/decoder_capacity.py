@@ -9,6 +9,9 @@ mean chamfer of its predictions to their own target points every 50 steps, besid
 and the DDK data ends' (the floor a perfect imitator of the kernel reaches). A generator cannot
 cover held-out shapes better than it reconstructs the shapes it memorises here.
 
+``--decoder mlp`` swaps phi for a plain per-point MLP on (Fourier features of the template point,
+z), three hidden layers of 256 (a FoldingNet-style decoder): a yardstick for phi's architecture.
+
 ``--loss set``: the chamfer to the target points alone; ``data_end``: the recipe's per-point error
 to the DDK data end plus 4x its chamfer.
 """
@@ -24,11 +27,26 @@ import zarr
 
 from trainer.ceilings import _data_ends, replayed_training_shapes
 from trainer.metrics import chamfer_distance
-from trainer.model import ModelConfig
+from torch import nn
+
+from trainer.model import ModelConfig, fourier_features
 from trainer.network import DDMNetwork
 from trainer.schedules import set_chamfer
 
 _SCALE = 0.05  # units of phi's output (store units): keeps the offsets O(1)
+
+
+class PointMLP(nn.Module):
+    """offset (B, N, 3) = MLP([fourier_features(x), z]) per point: x (B, N, 3), t unused, z (B, D)."""
+
+    def __init__(self, latent_dim: int, hidden: int = 256):
+        super().__init__()
+        width = fourier_features(torch.zeros(1, 3)).shape[-1] + latent_dim
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
+                                 nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 3))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([fourier_features(x), z.unsqueeze(1).expand(-1, x.shape[1], -1)], -1))
 
 
 def main() -> None:
@@ -39,6 +57,8 @@ def main() -> None:
     parser.add_argument("--loss", choices=("set", "data_end"), default="set")
     parser.add_argument("--point-encoding", choices=("xyz", "fourier"), default="xyz")
     parser.add_argument("--model-size", default="tiny")
+    parser.add_argument("--decoder", choices=("phi", "mlp"), default="phi",
+                        help="phi (the project's regressor) or mlp (a per-point MLP yardstick)")
     parser.add_argument("--latent-dim", type=int, default=16)
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--seed", type=int, default=0)
@@ -60,6 +80,8 @@ def main() -> None:
     t = torch.ones(len(points))
     net = DDMNetwork(ModelConfig.from_size(args.model_size, "latent", args.latent_dim,
                                            point_encoding=args.point_encoding), "normal")
+    if args.decoder == "mlp":
+        net.regressor = PointMLP(args.latent_dim)
     optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr)
     start = time.perf_counter()
     for step in range(1, args.steps + 1):
