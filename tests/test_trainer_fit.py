@@ -205,11 +205,17 @@ def test_torchrun_two_ranks_agree(store, tmp_path):
     assert len(ckpt["positions"]) == 2 and all(len(p) == 2 for p in ckpt["positions"])
 
 
+def _words(output: str) -> str:
+    """CLI output as single-spaced words, rich's box characters dropped (an error box wraps lines)."""
+    return " ".join(output.replace("│", " ").split())
+
+
 def test_bad_override_is_a_clear_error(store, tmp_path):
     spec = tmp_path / "spec.toml"
     spec.write_text(f'[train]\nstores = ["{store}"]\noutput = "{tmp_path / "o"}"\n')
     cli = runner.invoke(app, ["fit", str(spec), "--model-size", "huge", "--device", "cpu"])
-    assert cli.exit_code == 2 and "model_size: 'huge' is not one of" in cli.output
+    # a choice is checked by the command line itself, before the spec is read: the allowed values named
+    assert cli.exit_code == 2 and "'huge' is not one of 'tiny', 'small', 'paper'" in _words(cli.output)
     cli = runner.invoke(app, ["fit", str(spec), "--store", str(tmp_path / "missing.zarr"), "--device", "cpu"])
     assert cli.exit_code == 2 and "no trajectory store here" in cli.output
 
@@ -236,7 +242,7 @@ def test_motion_step_sampling_from_the_command_line(store, tmp_path):
     pairs = int(words.split(" training pairs per epoch")[0].split()[-1])
     assert pairs == 2 * 8 * 5, words
     bad = runner.invoke(app, ["fit", str(spec), "--step-sampling", "often", "--device", "cpu"])
-    assert bad.exit_code == 2 and "step_sampling: 'often' is not one of" in bad.output
+    assert bad.exit_code == 2 and "'often' is not one of 'uniform', 'motion'" in _words(bad.output)
     other = runner.invoke(app, ["fit", str(spec), "--step-sampling", "uniform", "--latent-dim", "8", "--kl-weight", "0.5",
                                 "--conditioning", "latent", "--max-steps", "6", "--resume", "--device", "cpu"])
     assert other.exit_code == 2 and "trained with step_sampling 'motion'" in other.output
