@@ -328,3 +328,19 @@ def test_piped_output_keeps_long_paths_whole(tmp_path):
                          cwd=ROOT, check=True).stdout
     assert len(str(store)) > 120
     assert any(str(store) in line for line in out.splitlines()), out
+
+
+def test_leftovers_of_a_killed_normalize_are_removed_by_the_rerun(tmp_path):
+    """A run killed while building (`.partial`) or while swapping stores in (`.old`) leaves folders
+    behind; the rerun builds afresh and leaves neither, nor any file of theirs in the store."""
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "out", count=2, n_points=32, steps=10, interval=5, batch=1)
+    store = load_spec(spec).normalized_store
+    for suffix in (".partial", ".old"):
+        leftover = store.with_name(store.name + suffix)
+        leftover.mkdir(parents=True)
+        (leftover / "junk").write_text("from a killed run")
+    result = invoke("normalize", spec)
+    assert result.exit_code == 0, result.output
+    assert not store.with_name(store.name + ".partial").exists() and not store.with_name(store.name + ".old").exists()
+    assert not (store / "junk").exists()
+    assert len(zarr.open_group(str(store), mode="r")["shape_id"][:]) == 2
