@@ -36,7 +36,10 @@ def template_sha256(spec: Spec) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
-def build_template(spec: Spec, console: Console, device: str = "cpu", workers: int = 1) -> Template:
+def build_template(spec: Spec, norm: zarr.Group | None, console: Console, device: str = "cpu",
+                   workers: int = 1) -> Template:
+    """The template of `spec`; `norm` is its normalized store (read by the caller, checked once),
+    needed for the average and a given template."""
     t = spec.template
     if t.kind == "sphere":
         v, f = sphere_mesh(t.n_vertices)
@@ -46,7 +49,6 @@ def build_template(spec: Spec, console: Console, device: str = "cpu", workers: i
                         np.zeros((0, 3), np.int32), "gaussian")
     if t.kind == "given":
         v, f = load_mesh(t.path)
-        norm = read_normalized(spec)
         if spec.normalize.shared:
             center, scale = np.asarray(norm["center"][0]), float(norm["scale"][0])
         else:
@@ -55,7 +57,6 @@ def build_template(spec: Spec, console: Console, device: str = "cpu", workers: i
             _, center, scale = normalize_vertices(v, spec.normalize.convention)
         return Template(((v - center) / scale).astype(np.float32), f.astype(np.int32), "given")
     # average: the data-driven shape over the training split
-    norm = read_normalized(spec)
     split = np.asarray(norm["split"][:])
     train = np.flatnonzero(split == SPLITS["train"])
     if train.size == 0:
@@ -77,11 +78,12 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     store = spec.template_store
     sha = template_sha256(spec)
     # the average and a given template are built from the normalized shapes: rebuilt when they change
-    upstream = content_sha256(read_normalized(spec)) if spec.template.kind in ("average", "given") else ""
+    norm = read_normalized(spec) if spec.template.kind in ("average", "given") else None
+    upstream = content_sha256(norm) if norm is not None else ""
     if not force and is_up_to_date(store, sha, upstream):
         console.print(f"template: {store} is up to date; --force rebuilds it")
         return store
-    tmpl = build_template(spec, console, device, workers)
+    tmpl = build_template(spec, norm, console, device, workers)
     if not np.isfinite(tmpl.vertices).all():
         raise StageError("template: non-finite vertices (the average-shape deformation diverged; lower template.average_eta)")
     partial = partial_path(store)
