@@ -24,12 +24,11 @@ import time
 import numpy as np
 import torch
 import zarr
+from torch import nn
 
 from trainer.ceilings import _data_ends, replayed_training_shapes
 from trainer.metrics import chamfer_distance
-from torch import nn
-
-from trainer.model import ModelConfig, fourier_features
+from trainer.model import ModelConfig, fourier_features, fourier_width
 from trainer.network import DDMNetwork
 from trainer.schedules import set_chamfer
 
@@ -41,7 +40,7 @@ class PointMLP(nn.Module):
 
     def __init__(self, latent_dim: int, hidden: int = 256):
         super().__init__()
-        width = fourier_features(torch.zeros(1, 3)).shape[-1] + latent_dim
+        width = fourier_width() + latent_dim
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
                                  nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 3))
 

@@ -27,6 +27,7 @@ from trainer.model import (
     count_parameters,
     farthest_point_sample,
     fourier_features,
+    fourier_width,
     three_nn_interpolate,
 )
 
@@ -273,6 +274,7 @@ def test_fourier_features_by_hand():
     assert got.shape == (1, 15)
     assert torch.allclose(got, torch.tensor([expected], dtype=torch.float64), atol=1e-12)
     assert fourier_features(torch.zeros(2, 5, 3)).shape == (2, 5, 3 + 6 * FOURIER_OCTAVES)
+    assert fourier_width(2) == 15 and fourier_width() == 3 + 6 * FOURIER_OCTAVES
 
 
 def test_fourier_stem_fits_a_sharp_offset_the_coordinate_stem_smooths():

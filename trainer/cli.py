@@ -272,7 +272,7 @@ def score(
     steps: Annotated[Optional[int], typer.Option("--steps", min=0, help="With --samples: reverse steps (0 = every trained frame). Default: the checkpoint's, the \\[sample].steps of its spec.", show_default=False)] = None,
     output: Annotated[Optional[Path], typer.Option("--output", help="With --samples or --ceilings: also write the figures to this JSON file.")] = None,
     ceilings: Annotated[Optional[str], typer.Option("--ceilings", help="Also the PointFlow CD metrics (MMD, COV, 1-NNA) against this split (val or test) of the first store, for samples, reconstructions of those shapes through the encoder (a perfect prior), the DDK data ends of as many replayed training shapes (a perfect imitator) and the replayed shapes themselves: where the generator loses (trainer/ceilings.py).", show_default=False)] = None,
-    ceiling_rows: Annotated[str, typer.Option("--ceiling-rows", help="With --ceilings: which rows, comma-separated, of samples, reconstructions, ddk_data_ends, replayed (the last two do not depend on the checkpoint: drop them to compare models faster).")] = "samples,reconstructions,ddk_data_ends,replayed",
+    ceiling_rows: Annotated[Optional[str], typer.Option("--ceiling-rows", help="With --ceilings: which rows, comma-separated, of samples, reconstructions, ddk_data_ends, replayed (the last two do not depend on the checkpoint: drop them to compare models faster). Default: all four.", show_default=False)] = None,
 ):
     """How good is a checkpoint?  The error of one reverse step against the identity step
     (x_{t-1} = x_t, noise-free), and with --samples the held-out figures of generated shapes.
@@ -308,11 +308,11 @@ def score(
     else:
         d = {}
     if ceilings:
-        from .ceilings import format_ceilings, generator_ceilings
+        from .ceilings import CEILING_ROWS, format_ceilings, generator_ceilings
 
         if ceilings not in ("val", "test"):
             _fail(f"--ceilings must be val or test, got {ceilings!r}")
-        rows = tuple(r.strip() for r in ceiling_rows.split(",") if r.strip())
+        rows = CEILING_ROWS if ceiling_rows is None else tuple(r.strip() for r in ceiling_rows.split(",") if r.strip())
         c = _guard(generator_ceilings, checkpoint, store[0], split=ceilings, seed=seed, steps=steps, rows=rows)
         console.print(format_ceilings(c), soft_wrap=True)
         d["ceilings"] = c

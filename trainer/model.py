@@ -39,6 +39,7 @@ __all__ = [
     "three_nn_interpolate",
     "sinusoidal_embedding",
     "fourier_features",
+    "fourier_width",
     "FOURIER_OCTAVES",
     "build_model",
     "count_parameters",
@@ -154,6 +155,11 @@ def sinusoidal_embedding(t: Tensor, dim: int, scale: float = 1000.0, max_period:
 
 
 FOURIER_OCTAVES = 6  # frequencies pi * 2^0 .. pi * 2^5: down to 1/32 of a unit box
+
+
+def fourier_width(octaves: int = FOURIER_OCTAVES) -> int:
+    """Width of `fourier_features` of one 3D point: the 3 coordinates, a sine and a cosine per octave each."""
+    return 3 + 6 * octaves
 
 
 def fourier_features(x: Tensor, octaves: int = FOURIER_OCTAVES) -> Tensor:
@@ -391,7 +397,7 @@ class ModelConfig:
     @property
     def point_input_dim(self) -> int:
         """Width of what the input stem sees of one point: 3 coordinates, or their Fourier features."""
-        return 3 + 6 * FOURIER_OCTAVES if self.point_encoding == "fourier" else 3
+        return fourier_width() if self.point_encoding == "fourier" else 3
 
     @property
     def point_latent_dim(self) -> int:
