@@ -33,6 +33,24 @@ import numpy as np
 View = tuple[float, float]
 
 DEFAULT_VIEW: View = (20.0, 30.0)
+# Faces look toward +z: a near-frontal view for them; other tasks get the three-quarter view.
+TASK_VIEWS: dict[str, View] = {"face": (5.0, 20.0)}
+
+
+def view_for_task(task: str) -> View:
+    """The default (elevation, azimuth) of pictures of a task's shapes."""
+    return TASK_VIEWS.get(task, DEFAULT_VIEW)
+
+
+def parse_view(text: str, option: str = "--view") -> View:
+    """'ELEVATION,AZIMUTH' in degrees -> (elevation, azimuth); ValueError naming ``option``."""
+    try:
+        elevation, azimuth = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{option}: expected 'ELEVATION,AZIMUTH' in degrees, e.g. 20,30; got {text!r}") from None
+    if not (math.isfinite(elevation) and math.isfinite(azimuth)):
+        raise ValueError(f"{option}: the angles must be finite, got {text!r}")
+    return elevation, azimuth
 
 
 def camera_basis(elevation: float, azimuth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

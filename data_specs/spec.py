@@ -39,6 +39,12 @@ LATENT_PATHWAYS = ("film", "concat")
 POINT_ENCODINGS = ("xyz", "fourier")
 LATENT_SCHEDULES = ("joint", "staged")
 DEVICES = ("auto", "cpu", "cuda")  # --device of both command lines: auto = CUDA when visible
+# The evaluation protocol's choices (trainer.metrics): per-cloud normalisation before the metrics
+# (shape_unit is DPM3D's: std of the coordinates; shape_sphere: the unit ball), the JSD's grid
+# (dpm3d: PointFlow/DPM3D's published one; cube: [-1, 1]^3) and how EMD is computed.
+METRIC_NORMALIZATIONS = ("shape_bbox", "shape_unit", "shape_sphere", "global", "none")
+JSD_MODES = ("dpm3d", "cube")
+EMD_MODES = ("approx", "exact", "none")
 
 
 class SpecError(ValueError):

@@ -130,7 +130,8 @@ def inspect(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     shape: Annotated[str, typer.Option("--shape", help="Shape id (or index) for --export/--render.")] = "",
     export: Annotated[Path | None, typer.Option("--export", help="Write every frame of --shape as PLY/OBJ into this folder.")] = None,
-    render: Annotated[Path | None, typer.Option("--render", help="Draw a template-to-shape strip of --shape into this PNG.")] = None,
+    render: Annotated[Path | None, typer.Option("--render", help="Draw a template-to-shape strip of --shape, then its target points, into this PNG.")] = None,
+    view: Annotated[str | None, typer.Option("--view", help="With --render: camera 'ELEVATION,AZIMUTH' in degrees (azimuth 0 looks from +z, +y up). Default by task: faces 5,20 (frontal); others 20,120.", show_default=False)] = None,
     verify: Annotated[bool, typer.Option("--verify", help="Read every complete shape in full (chunk checksums, missing chunks); exit 1 naming each damaged shape and the fix.")] = False,
 ):
     """Summarise a trajectory store (shapes, frames, chunking, size, chamfer); export or render one shape."""
@@ -149,7 +150,10 @@ def inspect(
         files = _guard(export_frames, store, shape, export)
         console.print(f"exported {len(files)} frames of shape {shape} to {export}")
     if render:
-        console.print(f"rendered {_guard(render_shape_strip, store, shape, render)}")
+        from data_specs.camera import parse_view
+
+        camera = _guard(parse_view, view) if view else None
+        console.print(f"rendered {_guard(render_shape_strip, store, shape, render, view=camera)}")
     if verify:
         problems = _guard(verify_store, store)
         for p in problems:
@@ -174,7 +178,7 @@ def quality(
         rows = _guard(samples_quality, _load(spec), samples)
         title = f"mesh quality of {samples}"
     else:
-        rows = _guard(store_quality, _load(spec))
+        rows = _guard(store_quality, _load(spec), console)
         title = "mesh quality of the DDK final frames (t = 0)"
     if as_json:
         sys.stdout.write(json.dumps(rows, indent=2) + "\n")

@@ -102,16 +102,25 @@ def export_frames(path: str | Path, shape: str, out_dir: str | Path) -> list[Pat
     return written
 
 
-def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: int = 6) -> Path:
-    """A strip from the template (t = T) to the shape (t = 0), then the target points."""
-    from .render import render_strip
+def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: int = 6,
+                       view: tuple[float, float] | None = None) -> Path:
+    """A strip from the template (t = T) to the shape (t = 0), then the target points.
+
+    view: (elevation, azimuth) in degrees (`data_specs.camera`); default by the store's task
+    (faces: near-frontal, since they look toward +z; others: three-quarter).
+    """
+    from data_specs.camera import TASK_VIEWS
+
+    from .render import DEFAULT_VIEW, render_strip
 
     g = zarr.open_group(str(path), mode="r")
     s = _shape_index(g, shape)
     frames = read_shape(g, "frames", s, where=str(path))
+    targets = read_shape(g, "target_points", s, where=str(path))
     times = list(g.attrs["frame_times"])
     faces = np.asarray(g["template_faces"][:])
     pick = np.unique(np.linspace(len(times) - 1, 0, min(panels, len(times))).round().astype(int))[::-1]
     items = [frames[k] for k in pick]
     titles = [f"t = {times[k]}" for k in pick]
-    return render_strip(items, faces if faces.size else None, png, titles=titles)
+    view = view or TASK_VIEWS.get(str(g.attrs.get("task", "")), DEFAULT_VIEW)
+    return render_strip(items, faces if faces.size else None, png, titles=titles, view=view, points=targets)

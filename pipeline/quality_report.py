@@ -19,11 +19,26 @@ from .stages.interim import StageError
 MOUTH_LANDMARKS = range(48, 68)
 
 
-def mouth_region(template: np.ndarray, source_dir: Path, radius: float = 0.08) -> np.ndarray | None:
-    """Template vertices within `radius` (normalised units) of a mouth landmark of face_meta.json."""
-    meta = source_dir / "face_meta.json"
-    if not meta.is_file():
-        return None
+FACE_META = "face_meta.json"
+
+
+def find_face_meta(spec: Spec, source_paths: list[str]) -> Path | None:
+    """The face_meta.json (landmark vertex ids of the template's topology) of a face spec: beside
+    the given template (the neutral mesh whose vertex ids it indexes) first, then beside the
+    targets; None when there is none."""
+    folders = []
+    if spec.template.kind == "given" and spec.template.path:
+        folders.append(Path(spec.template.path).parent)
+    folders += [Path(p).parent for p in source_paths]
+    for folder in dict.fromkeys(folders):  # in order, once each
+        if (folder / FACE_META).is_file():
+            return folder / FACE_META
+    return None
+
+
+def mouth_region(template: np.ndarray, meta: Path, radius: float = 0.08) -> np.ndarray | None:
+    """Template vertices within `radius` (normalised units) of a mouth landmark of `meta`
+    (a face_meta.json); None when it has no 68-landmark list."""
     data = json.loads(meta.read_text())
     ids = next((v for k, v in data.items() if "landmark" in k.lower() and isinstance(v, list)), None)
     if not ids or len(ids) < 68:
@@ -33,7 +48,9 @@ def mouth_region(template: np.ndarray, source_dir: Path, radius: float = 0.08) -
     return np.flatnonzero(d < radius)
 
 
-def store_quality(spec: Spec) -> list[dict]:
+def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
+    """mesh_quality of every complete shape's final frame; for faces also the mouth-region error
+    (landmarks from :func:`find_face_meta`; ``console`` is told when there are none)."""
     info = validate_store(spec.trajectory_store)
     g = zarr.open_group(str(spec.trajectory_store), mode="r")
     faces = np.asarray(g["template_faces"][:])
@@ -43,7 +60,15 @@ def store_quality(spec: Spec) -> list[dict]:
     norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
     ids = list(g["shape_id"][:])
     src_paths = list(g["source_path"][:])
-    region = mouth_region(template, Path(src_paths[0]).parent) if spec.experiment.task == "face" else None
+    region = None
+    if spec.experiment.task == "face":
+        meta = find_face_meta(spec, src_paths)
+        region = mouth_region(template, meta) if meta else None
+        if region is None and console is not None:
+            where = Path(spec.template.path).parent if spec.template.path else Path(src_paths[0]).parent
+            console.print(f"quality: no mouth-region columns: no {FACE_META} with a 68-landmark vertex-id list beside "
+                          f"the template or the targets (put one in {where}; see ../shared/data/faces/{FACE_META})",
+                          soft_wrap=True)
     rows = []
     for s in np.flatnonzero(info.complete):
         v = np.asarray(g["frames"][s, 0], np.float64)

@@ -30,7 +30,7 @@ from data_specs.camera import Camera, View, shade_faces  # noqa: E402
 
 _PANEL_INCHES = 2.2
 _DPI = 100
-_MAX_FACES_PER_PANEL = 12000
+_MAX_FACES_PER_PANEL = 12000  # render_meshes decimates larger meshes for display (strips never do)
 _MESH_COLOR = np.array([0.62, 0.72, 0.86])
 _AMBIENT = 0.28
 _POINTS_CMAP = "viridis"
@@ -72,28 +72,30 @@ def render_meshes(meshes: Sequence[tuple[np.ndarray, np.ndarray]], path: str | P
 
 
 def render_strip(frames: Sequence[np.ndarray], faces_or_None: np.ndarray | None, path: str | Path,
-                 titles: Sequence[str] | None = None, view: View = DEFAULT_VIEW) -> Path:
+                 titles: Sequence[str] | None = None, view: View = DEFAULT_VIEW,
+                 points: np.ndarray | None = None, points_title: str = "target points") -> Path:
     """Write one row of frames, e.g. the progressive deformation of a template into a shape.
 
-    All frames share one scale and centre, so growth and motion between frames show.
+    All panels share one scale and centre, so growth and motion between frames show.  Every
+    face is drawn (a strip is one connectivity; dropping faces would leave holes).
 
     Args:
         frames: (V, 3) vertex positions (or points) per frame.
         faces_or_None: (F, 3) faces shared by every frame (meshes), or None (point clouds).
         path: output .png path; titles: one per frame; view: (elevation, azimuth) in degrees
             (`data_specs.camera` convention).
+        points: an (M, 3) cloud drawn as a last panel (the target the frames move toward),
+            titled ``points_title``.
     """
     items = [_as_points(v) for v in frames]
-    faces = None
-    if faces_or_None is not None:
-        faces = _display_faces(items[0], faces_or_None)
-        if len(faces) > _MAX_FACES_PER_PANEL:
-            # a random subset of a shared connectivity keeps frames comparable (decimation would not)
-            keep = np.random.default_rng(0).choice(len(faces), _MAX_FACES_PER_PANEL, replace=False)
-            faces = faces[np.sort(keep)]
+    faces = None if faces_or_None is None else _display_faces(items[0], faces_or_None)
+    panel_faces = None if faces is None else [faces] * len(items)
+    if points is not None:
+        items.append(_as_points(points))
+        panel_faces = None if panel_faces is None else panel_faces + [None]
+        titles = None if titles is None else [*titles, points_title]
     shared = Camera.framing(np.concatenate(items))
-    return _grid(items, None if faces is None else [faces] * len(items), [shared] * len(items),
-                 path, titles, len(items), (view,))
+    return _grid(items, panel_faces, [shared] * len(items), path, titles, len(items), (view,))
 
 
 # ----------------------------------------------------------------------------- layout

@@ -434,6 +434,52 @@ def test_render_strip(tmp_path, blob):
     _assert_png(render_strip(frames, None, tmp_path / "strip_points.png"))
 
 
+def test_render_strip_draws_every_face_and_the_target_panel(tmp_path, monkeypatch):
+    """A strip keeps the whole connectivity (no random face dropping above the display cap)
+    and ends with the target points, framed with the frames."""
+    import pipeline.render as R
+
+    big = trimesh.creation.icosphere(subdivisions=6)  # 81920 faces, far over the 12000 cap
+    drawn = []
+    real_draw = R._draw
+    monkeypatch.setattr(R, "_draw", lambda ax, v, f, cam: drawn.append(None if f is None else len(f)) or real_draw(ax, v, f, cam))
+    targets = big.vertices[::7] * 1.1
+    _assert_png(R.render_strip([big.vertices, big.vertices * 1.05], big.faces, tmp_path / "strip.png",
+                               titles=["a", "b"], points=targets))
+    assert drawn == [len(big.faces), len(big.faces), None]
+
+
+def test_inspect_render_faces_frontal_with_targets(tmp_path, monkeypatch):
+    """`inspect --render` on a face store looks at the front (+z) by default and draws the
+    target points; --view overrides the camera."""
+    import pipeline.render as R
+    from data_specs import mock_trajectory_store
+    from data_specs.camera import TASK_VIEWS
+    from pipeline.inspect_store import render_shape_strip
+
+    calls = []
+    monkeypatch.setattr(R, "render_strip", lambda frames, faces, png, titles=None, view=None, points=None, **k:
+                        calls.append((view, titles, points)) or Path(png))
+    for task in ("face", "pointcloud"):
+        store = tmp_path / f"{task}.zarr"
+        mock_trajectory_store(store, n_shapes=2, task=task)
+        render_shape_strip(store, "0", tmp_path / "x.png")
+    (face_view, titles, points), (cloud_view, _, _) = calls
+    assert face_view == TASK_VIEWS["face"] and cloud_view == R.DEFAULT_VIEW and face_view != cloud_view
+    assert titles[0] == "t = 10" and titles[-1] == "t = 0" and points.shape == (64, 3)
+    render_shape_strip(tmp_path / "face.zarr", "0", tmp_path / "x.png", view=(0.0, 0.0))
+    assert calls[-1][0] == (0.0, 0.0)
+
+
+def test_parse_view():
+    from data_specs.camera import parse_view
+
+    assert parse_view("5,20") == (5.0, 20.0) and parse_view(" -10.5 , 300") == (-10.5, 300.0)
+    for bad in ("5", "a,b", "1,2,3", "nan,1"):
+        with pytest.raises(ValueError, match="ELEVATION,AZIMUTH|finite"):
+            parse_view(bad)
+
+
 def test_render_rejects_empty(tmp_path):
     with pytest.raises(ValueError):
         render_points([], tmp_path / "none.png")

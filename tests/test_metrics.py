@@ -281,7 +281,7 @@ def test_jsd_zero_symmetric_positive():
         assert shifted > 0.05
 
 
-@pytest.mark.parametrize("mode,clouds,base", [("dpm3d", False, 2.0), ("self", False, 2.0),
+@pytest.mark.parametrize("mode,clouds,base", [("dpm3d", False, 2.0), ("cube", False, 2.0),
                                               ("dpm3d", True, math.e)])
 def test_jsd_matches_pointflow_definition(mode, clouds, base):
     rng = np.random.default_rng(22)
@@ -306,7 +306,7 @@ def test_normalize_clouds():
     lo, hi = Z.min(1), Z.max(1)
     np.testing.assert_allclose((lo + hi) / 2, 0, atol=1e-12)
     np.testing.assert_allclose(((hi - lo) / 2).max(1), 1.0)
-    U = M.normalize_clouds(X, "shape_unit")
+    U = M.normalize_clouds(X, "shape_sphere")
     np.testing.assert_allclose(U.mean(1), 0, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(U, axis=-1).max(1), 1.0)
     Y = rng.normal(size=(4, 100, 3))
@@ -316,8 +316,46 @@ def test_normalize_clouds():
     np.testing.assert_allclose(both.mean(0), 0, atol=1e-12)
     assert np.linalg.norm(both, axis=1).max() == pytest.approx(1.0)
     np.testing.assert_array_equal(M.normalize_clouds(X, "none"), X)
-    with pytest.raises(ValueError, match="shape_bbox.*shape_unit.*global.*none"):
+    with pytest.raises(ValueError, match="shape_bbox.*shape_unit.*shape_sphere.*global.*none"):
         M.normalize_clouds(X, "unit_cube")
+
+
+def test_shape_unit_is_dpm3d_by_hand():
+    """DPM3D's shape_unit: shift by the centroid, divide by the std (Bessel) of the 3N raw
+    coordinates. Two points (0,0,0), (2,0,0): coordinates 0,0,0,2,0,0 have mean 1/3 and sample
+    variance (5/9 + 25/9) / 5 = 2/3, so the points land at x = +-1 / sqrt(2/3) = +-sqrt(3/2)."""
+    X = np.array([[[0.0, 0, 0], [2.0, 0, 0]]])
+    U = M.normalize_clouds(X, "shape_unit")
+    np.testing.assert_allclose(U[0], [[-math.sqrt(1.5), 0, 0], [math.sqrt(1.5), 0, 0]], rtol=1e-12)
+    # the std is of the raw coordinates, before centring: moving the cloud changes the scale
+    moved = M.normalize_clouds(X + [0.0, 0.0, 6.0], "shape_unit")
+    assert abs(moved[0, 1, 0]) < 0.5 * math.sqrt(1.5)
+    # a cloud whose 3N coordinates are all equal has zero spread: translated only
+    np.testing.assert_array_equal(M.normalize_clouds(np.full((1, 4, 3), 2.0), "shape_unit"), 0.0)
+    # and the sphere convention is a different number on the same cloud
+    np.testing.assert_allclose(M.normalize_clouds(X, "shape_sphere")[0, :, 0], [-1.0, 1.0])
+
+
+def test_chamfer_queries_use_the_given_threads(monkeypatch):
+    """--threads reaches the KD-tree queries (cKDTree's workers), not every core regardless."""
+    seen = []
+    real = M.cKDTree
+
+    class Recording:
+        def __init__(self, data):
+            self.tree = real(data)
+
+        def query(self, x, k=1, workers=1):
+            seen.append(workers)
+            return self.tree.query(x, k=k, workers=workers)
+
+    monkeypatch.setattr(M, "cKDTree", Recording)
+    X, Y = ellipsoids(3, 32, seed=1), boxes(3, 32, seed=2)
+    M.compute_all_metrics(X, Y, emd="none", workers=1)
+    assert seen and set(seen) == {1}
+    seen.clear()
+    M.compute_all_metrics(X, Y, emd="none", workers=2)
+    assert set(seen) == {2}
 
 
 def test_format_table_and_protocol():
@@ -328,7 +366,9 @@ def test_format_table_and_protocol():
     assert (proto["n_samples"], proto["n_references"], proto["n_points"]) == (6, 6, 64)
     assert proto["emd_exact"] and proto["jsd_mode"] == "dpm3d" and proto["jsd_resolution"] == 28
     table = T.format_table(out)
-    assert "MMD-CD (x10^3)" in table and "JSD (x10^2)" in table
+    assert "MMD-CD (x10^3)" in table and "JSD dpm3d (x10^2)" in table and "the published one" in table
+    assert "JSD cube (x10^2)" in T.format_table(M.compute_all_metrics(ellipsoids(6, 64, seed=40), boxes(6, 64, seed=41),
+                                                                     emd="none", jsd_mode="cube"))
     assert f"{out['MMD-CD'] * 1e3:.2f}" in table and f"{out['1-NNA-EMD'] * 100:.2f}" in table
     with pytest.raises(ValueError):
         M.compute_all_metrics(ellipsoids(2, 8, 0), ellipsoids(2, 8, 1), emd="sinkhorn")

@@ -40,3 +40,35 @@ def test_vertex_error_against_true_topology():
     assert q["vertex_error_mean"] == pytest.approx(0.1)
     assert q["error_to_displacement"] == pytest.approx(1.0)
     assert q["region_error_mean"] == pytest.approx(0.1)
+
+
+def test_face_meta_is_found_beside_the_template_first(tmp_path):
+    """quality's mouth region: face_meta.json indexes the template's vertices, so it is looked
+    for beside the given template, then beside the targets (targets outside the template's
+    folder used to lose the columns without a word)."""
+    import dataclasses
+    import json
+
+    from data_specs import SPECS_DIR, load_spec
+    from pipeline.quality_report import find_face_meta, mouth_region
+
+    spec = load_spec(SPECS_DIR / "face_ict.toml")
+    (tmp_path / "neutral").mkdir()
+    (tmp_path / "targets").mkdir()
+    template = tmp_path / "neutral" / "neutral.obj"
+    spec = dataclasses.replace(spec, template=dataclasses.replace(spec.template, path=str(template)))
+    targets = [str(tmp_path / "targets" / "a.obj")]
+    assert find_face_meta(spec, targets) is None
+    (tmp_path / "targets" / "face_meta.json").write_text("{}")
+    assert find_face_meta(spec, targets) == tmp_path / "targets" / "face_meta.json"
+    rng = np.random.default_rng(0)
+    verts = rng.uniform(-1, 1, size=(200, 3))
+    meta = tmp_path / "neutral" / "face_meta.json"
+    meta.write_text(json.dumps({"landmarks_multi_pie68_vertex_ids": list(range(68))}))
+    assert find_face_meta(spec, targets) == meta
+    region = mouth_region(verts, meta, radius=0.08)
+    mouth = verts[48:68]
+    expect = np.flatnonzero(np.linalg.norm(verts[:, None] - mouth[None], axis=-1).min(1) < 0.08)
+    np.testing.assert_array_equal(region, expect)
+    assert set(range(48, 68)) <= set(region.tolist())
+    assert mouth_region(verts, tmp_path / "targets" / "face_meta.json") is None  # no landmark list

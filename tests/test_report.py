@@ -148,12 +148,14 @@ def test_missing_store_says_to_precompute(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.slow
-def test_bad_evaluation_option_fails_before_training(report, tmp_path):
-    spec, _, _ = report
-    result = _report(spec, tmp_path / "r", "--normalization", "unit")
-    assert result.exit_code == 2 and "--normalization must be one of" in result.output
-    assert not (tmp_path / "r").exists()
+def test_bad_evaluation_option_fails_before_training(tmp_path):
+    spec = _demo_spec(tmp_path)
+    for option, wrong, choice in (("--normalization", "unit", "shape_sphere"), ("--jsd-mode", "self", "dpm3d"),
+                                  ("--emd", "sinkhorn", "approx")):
+        result = _report(spec, tmp_path / "r", option, wrong)
+        text = " ".join(result.output.replace("│", " ").split())
+        assert result.exit_code == 2 and option in text and choice in text, text
+        assert not (tmp_path / "r").exists()
 
 
 def test_eval_spec_is_a_sized_pointcloud_experiment():

@@ -25,6 +25,8 @@ from matplotlib.cm import ScalarMappable  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from data_specs.camera import DEFAULT_VIEW  # noqa: E402
+
 from .render import Camera, draw_mesh, draw_points, is_closed  # noqa: E402
 
 # light at zero, so the shading of still regions stays readable; dark red at the scale top
@@ -39,9 +41,6 @@ def displacement_cmap():
     from matplotlib.colors import ListedColormap
 
     return ListedColormap(colormaps[CMAP](np.linspace(CMAP_START, 1.0, 256)), name=f"{CMAP}_visible")
-# Faces look toward +z: a near-frontal view; other shapes get a three-quarter view.
-DEFAULT_VIEWS = {"face": (5.0, 20.0)}
-DEFAULT_VIEW = (20.0, 30.0)
 
 
 @dataclass(frozen=True)

@@ -65,11 +65,12 @@ def _data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
 
 def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "test", seed: int = 1,
                        steps: int | None = None, device: str = "cpu", rows: tuple[str, ...] = CEILING_ROWS,
-                       normalization: str = "shape_bbox", progress=None) -> dict:
+                       normalization: str = "shape_bbox", progress=None, workers: int = -1) -> dict:
     """{"rows": {row: {MMD-CD, COV-CD, 1-NNA-CD, n}}, "n_references", "split", "seed"} for `rows` (of
     CEILING_ROWS) against the complete shapes of `split`; `reconstructions` needs a latent model.
     Reconstructions and data ends also carry `own_chamfer`: the mean chamfer (store units) of each
-    cloud to the shape it stands for (its reference, its training shape's target points)."""
+    cloud to the shape it stands for (its reference, its training shape's target points).
+    workers: threads of the metrics' KD-tree queries (-1 = every core)."""
     from .checkpoint import load_checkpoint
     from .sample import sample
 
@@ -98,7 +99,7 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
         if x.shape[1] != refs.shape[1]:
             raise ValueError(f"{row} have {x.shape[1]} points, the references {refs.shape[1]}: set [template].n_vertices "
                              f"= [normalize].n_points")
-        r = compute_all_metrics(x, refs, normalization=normalization, emd="none", progress=progress)
+        r = compute_all_metrics(x, refs, normalization=normalization, emd="none", progress=progress, workers=workers)
         out[row] = {k: float(r[k]) for k in _KEYS}
         out[row]["n"] = int(len(x))
         if row in own:

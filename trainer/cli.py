@@ -18,8 +18,10 @@ from typing import Annotated, Literal, Optional
 import typer
 from rich.console import Console
 
-from data_specs.spec import (CONDITIONINGS, DATA_END_INPUTS, DEVICES, KERNELS, LATENT_PATHWAYS, LATENT_SCHEDULES,
-                             MODEL_SIZES, POINT_ENCODINGS, PRIORS, STEP_SAMPLINGS, TARGETS)
+from data_specs.camera import parse_view
+from data_specs.spec import (CONDITIONINGS, DATA_END_INPUTS, DEVICES, EMD_MODES, JSD_MODES, KERNELS, LATENT_PATHWAYS,
+                             LATENT_SCHEDULES, METRIC_NORMALIZATIONS, MODEL_SIZES, POINT_ENCODINGS, PRIORS,
+                             STEP_SAMPLINGS, TARGETS)
 
 app = typer.Typer(
     help="DDM trainer: fit the Point-Transformer regressor on DDK trajectory stores, sample shapes, "
@@ -28,6 +30,13 @@ app = typer.Typer(
 )
 # Piped to a file or `tee` rich would cut every line at 80 columns; keep whole lines there.
 console = Console() if sys.stdout.isatty() else Console(width=200)
+
+
+_NORMALIZATION_HELP = ("Per cloud: shape_bbox (bbox centre to 0, longest side 2: paper Table 1), shape_unit (DPM3D's: "
+                       "centroid to 0, divided by the std of all coordinates), shape_sphere (into the unit ball); "
+                       "or global (one transform for both sets) or none.")
+_JSD_HELP = ("JSD grid: dpm3d (PointFlow/DPM3D's, 28^3 inside radius 0.5: comparable with published tables) or "
+             "cube (28^3 over [-1, 1]^3, every shape_bbox point inside; not comparable with published JSD).")
 
 
 def _fail(message: str) -> None:
@@ -138,7 +147,7 @@ def sample(
 
     import torch
 
-    camera = _guard(_parse_view, view) if view else None
+    camera = _guard(parse_view, view) if view else None
     trajectory = trajectory or animate
     dev = _guard(resolve_device, device)
     if dev.type == "cpu":
@@ -157,14 +166,6 @@ def sample(
                   f"{files['samples']}, {files['shapes']}/, {files['grid']}")
     if animate:
         _animate(result, out, min(animate_n, n), animate_frames, camera)
-
-
-def _parse_view(text: str) -> tuple[float, float]:
-    try:
-        elevation, azimuth = (float(v) for v in text.split(","))
-    except ValueError:
-        raise ValueError(f"--view: expected 'ELEVATION,AZIMUTH' in degrees, e.g. 20,30; got {text!r}") from None
-    return elevation, azimuth
 
 
 def _animate(result, out: Path, count: int, max_frames: int, view) -> None:
@@ -189,20 +190,24 @@ def evaluate(
     samples: Annotated[Path, typer.Argument(help="Generated shapes: .npy (S, N, 3) or a folder of point files.", show_default=False)],
     reference: Annotated[Path, typer.Argument(help="Reference shapes: .npy, a folder, or a trajectory store (its target points).", show_default=False)],
     split: Annotated[str, typer.Option("--split", help="With a store as REFERENCE: train, val, test or all.")] = "test",
-    normalization: Annotated[str, typer.Option("--normalization", help="shape_bbox (paper Table 1), shape_unit, global or none.")] = "shape_bbox",
-    emd: Annotated[str, typer.Option("--emd", help="approx (certified batched auction, error bound recorded), exact (assignment) or none.")] = "approx",
-    jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self (grid on the normalised clouds) or dpm3d (DPM3D's compatibility grid).")] = "self",
+    normalization: Annotated[Literal[METRIC_NORMALIZATIONS], typer.Option("--normalization", help=_NORMALIZATION_HELP)] = "shape_bbox",
+    emd: Annotated[Literal[EMD_MODES], typer.Option("--emd", help="approx (certified batched auction, error bound recorded), exact (assignment) or none.")] = "approx",
+    jsd_mode: Annotated[Literal[JSD_MODES], typer.Option("--jsd-mode", help=_JSD_HELP)] = "dpm3d",
     emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points; CD and JSD always use all). `python -m bench metrics` gives the error and time per N.")] = 0,
     emd_seed: Annotated[int, typer.Option("--emd-seed", help="Seed of the --emd-points subsample.")] = 0,
     output: Annotated[Optional[Path], typer.Option("--output", help="Write the JSON result here.")] = None,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for the Chamfer KD-tree queries and the torch EMD.")] = 1,
 ):
     """PointFlow-protocol metrics: MMD, COV, 1-NNA (CD and EMD) and JSD."""
+    import torch
+
     from .evaluate import load_clouds, run_evaluation
 
+    torch.set_num_threads(threads)
     S = _guard(load_clouds, samples)
     R = _guard(load_clouds, reference, split=split)
     result = _guard(run_evaluation, S, R, normalization=normalization, emd=emd, jsd_mode=jsd_mode, console=console,
-                    emd_points=emd_points, emd_seed=emd_seed)
+                    emd_points=emd_points, emd_seed=emd_seed, workers=threads)
     if output:
         output.parent.mkdir(parents=True, exist_ok=True)
         output.write_text(json.dumps(result, indent=2))
@@ -224,12 +229,12 @@ def report(
     gdk_steps: Annotated[int, typer.Option("--gdk-steps", min=1, help="DDPM steps of the GDK baseline (DPM3D: 100), trained and sampled.")] = 100,
     sample_steps: Annotated[Optional[int], typer.Option("--sample-steps", min=0, help="DDK reverse steps (default \\[sample].steps; 0 = every trained frame).")] = None,
     sample_seed: Annotated[Optional[int], typer.Option("--sample-seed", help="Seed of the sampling noise and latent draws (default \\[sample].seed).")] = None,
-    normalization: Annotated[str, typer.Option("--normalization", help="Before the metrics: shape_bbox (paper Table 1), shape_unit, global or none.")] = "shape_bbox",
-    emd: Annotated[str, typer.Option("--emd", help="approx (certified batched auction), exact (assignment) or none.")] = "approx",
+    normalization: Annotated[Literal[METRIC_NORMALIZATIONS], typer.Option("--normalization", help="Before the metrics. " + _NORMALIZATION_HELP)] = "shape_bbox",
+    emd: Annotated[Literal[EMD_MODES], typer.Option("--emd", help="approx (certified batched auction), exact (assignment) or none.")] = "approx",
     emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points).")] = 0,
-    jsd_mode: Annotated[str, typer.Option("--jsd-mode", help="self or dpm3d (DPM3D's compatibility grid).")] = "self",
+    jsd_mode: Annotated[Literal[JSD_MODES], typer.Option("--jsd-mode", help=_JSD_HELP)] = "dpm3d",
     device: Annotated[Literal[DEVICES], typer.Option("--device", help="auto, cpu or cuda (training and sampling; metrics run on the CPU).")] = "auto",
-    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch and the metrics' KD-tree queries.")] = 1,
     jobs: Annotated[int, typer.Option("--jobs", min=1, max=2, help="2: train the DDK and GDK models at once, one process each (two cores), then sample and compare as usual.")] = 1,
     train_only: Annotated[Optional[Literal[KERNELS]], typer.Option("--train-only", help="Train only this kernel (ddk or gdk) and stop; what --jobs 2 runs in each process.")] = None,
 ):
@@ -273,6 +278,7 @@ def score(
     output: Annotated[Optional[Path], typer.Option("--output", help="With --samples or --ceilings: also write the figures to this JSON file.")] = None,
     ceilings: Annotated[Optional[str], typer.Option("--ceilings", help="Also the PointFlow CD metrics (MMD, COV, 1-NNA) against this split (val or test) of the first store, for samples, reconstructions of those shapes through the encoder (a perfect prior), the DDK data ends of as many replayed training shapes (a perfect imitator) and the replayed shapes themselves: where the generator loses (trainer/ceilings.py).", show_default=False)] = None,
     ceiling_rows: Annotated[Optional[str], typer.Option("--ceiling-rows", help="With --ceilings: which rows, comma-separated, of samples, reconstructions, ddk_data_ends, replayed (the last two do not depend on the checkpoint: drop them to compare models faster). Default: all four.", show_default=False)] = None,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch and the metrics' KD-tree queries.")] = 1,
 ):
     """How good is a checkpoint?  The error of one reverse step against the identity step
     (x_{t-1} = x_t, noise-free), and with --samples the held-out figures of generated shapes.
@@ -289,7 +295,7 @@ def score(
     from .schedules import rule_from_checkpoint
     from .train import evaluate_pairs
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     net, ckpt = _guard(load_network, checkpoint, torch.device("cpu"))
     rule = _guard(rule_from_checkpoint, ckpt)
     if rule.kind.startswith("ddk"):
@@ -313,7 +319,8 @@ def score(
         if ceilings not in ("val", "test"):
             _fail(f"--ceilings must be val or test, got {ceilings!r}")
         rows = CEILING_ROWS if ceiling_rows is None else tuple(r.strip() for r in ceiling_rows.split(",") if r.strip())
-        c = _guard(generator_ceilings, checkpoint, store[0], split=ceilings, seed=seed, steps=steps, rows=rows)
+        c = _guard(generator_ceilings, checkpoint, store[0], split=ceilings, seed=seed, steps=steps, rows=rows,
+                   workers=threads)
         console.print(format_ceilings(c), soft_wrap=True)
         d["ceilings"] = c
     if output and d:

@@ -72,12 +72,13 @@ def _read_points(f: Path) -> np.ndarray:
 
 
 def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: str = "shape_bbox", emd: str = "approx",
-                   jsd_mode: str = "self", console: Console | None = None, emd_points: int = 0, emd_seed: int = 0,
-                   progress=None, label: str = "ours", quiet: bool = False) -> dict:
+                   jsd_mode: str = "dpm3d", console: Console | None = None, emd_points: int = 0, emd_seed: int = 0,
+                   progress=None, label: str = "ours", quiet: bool = False, workers: int = -1) -> dict:
     """Metrics of samples (S, N, 3) against references (R, N, 3); prints the table unless quiet.
 
     emd_points > 0: EMD on a seeded random subsample of that many points per cloud (recorded in
-    the result's protocol); progress: None or a rich Progress that gets one task per matrix.
+    the result's protocol); progress: None or a rich Progress that gets one task per matrix;
+    workers: threads of the Chamfer KD-tree queries (-1 = every core).
     """
     from .metrics import compute_all_metrics
     from .tables import format_table
@@ -87,7 +88,7 @@ def run_evaluation(samples: np.ndarray, references: np.ndarray, normalization: s
         raise ValueError(f"samples have {samples.shape[1]} points, references {references.shape[1]}; "
                          "the protocol compares clouds of one size")
     result = compute_all_metrics(samples, references, normalization=normalization, emd=emd, jsd_mode=jsd_mode,
-                                 emd_points=emd_points, emd_seed=emd_seed, progress=progress)
+                                 emd_points=emd_points, emd_seed=emd_seed, progress=progress, workers=workers)
     if not quiet:
         console.print(format_table(result, label=label))
     return result

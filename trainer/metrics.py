@@ -38,6 +38,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from data_specs.spec import JSD_MODES, METRIC_NORMALIZATIONS
+
 from ._clouds import Progress, _np_clouds, _Ticker
 from .emd import EMD_APPROX_TOL, pairwise_emd
 
@@ -55,8 +57,7 @@ __all__ = [
     "compute_all_metrics",
 ]
 
-NORMALIZATIONS = ("shape_bbox", "shape_unit", "global", "none")
-JSD_MODES = ("self", "dpm3d")
+NORMALIZATIONS = METRIC_NORMALIZATIONS
 
 
 # ----------------------------------------------------------------------------- Chamfer
@@ -76,11 +77,12 @@ def chamfer_distance(a: Any, b: Any) -> float:
 
 
 def _directional_sqdist(trees: Sequence[cKDTree], Q: np.ndarray, rows: Sequence[int],
-                        tick: _Ticker, max_points: int) -> np.ndarray:
+                        tick: _Ticker, max_points: int, workers: int) -> np.ndarray:
     """out[t, q] = mean over the points of cloud Q[q] of the squared distance to cloud trees[t].
 
     trees: one KD-tree per target cloud; Q: (R, N, 3) query clouds; rows: which trees.
-    Queries are stacked so one call covers many clouds (at most max_points points).
+    Queries are stacked so one call covers many clouds (at most max_points points), on
+    ``workers`` threads (cKDTree's convention: -1 = every core).
     """
     R, N, _ = Q.shape
     out = np.empty((len(rows), R))
@@ -89,14 +91,14 @@ def _directional_sqdist(trees: Sequence[cKDTree], Q: np.ndarray, rows: Sequence[
     for t_i, t in enumerate(rows):
         for s in range(0, R, per_call):
             e = min(R, s + per_call)
-            d, _ = trees[t].query(flat[s * N:e * N], k=1, workers=-1)
+            d, _ = trees[t].query(flat[s * N:e * N], k=1, workers=workers)
             out[t_i, s:e] = (d.reshape(e - s, N) ** 2).mean(1)
         tick(R)
     return out
 
 
 def pairwise_chamfer(A: Any, B: Any | None = None, progress: Progress = None,
-                     max_points: int = 1 << 20) -> np.ndarray:
+                     max_points: int = 1 << 20, workers: int = -1) -> np.ndarray:
     """Chamfer distance between every cloud of A (S, N, 3) and every cloud of B (R, M, 3).
 
     Returns an (S, R) float64 matrix. One KD-tree is built per cloud and reused for all of its
@@ -104,6 +106,7 @@ def pairwise_chamfer(A: Any, B: Any | None = None, progress: Progress = None,
     ordered direction is computed once. With ``B=None`` the (S, S) matrix of A against itself
     is returned; it is symmetric by construction with a zero diagonal.
     Memory stays bounded: at most ``max_points`` query points are in flight at once.
+    ``workers``: threads of the KD-tree queries (-1 = every core; the CLIs pass ``--threads``).
     ``progress``: None, a callable ``progress(advance, total)``, or a ``rich.progress.Progress``.
     """
     A = _np_clouds(A, "A")
@@ -114,12 +117,12 @@ def pairwise_chamfer(A: Any, B: Any | None = None, progress: Progress = None,
     trees_b = trees_a if sym else [cKDTree(x) for x in B]
     tick = _Ticker(progress, (S * S) if sym else 2 * S * R, "Chamfer")
     # dir_ab[i, j]: B_j's points to cloud A_i; dir_ba[j, i]: A_i's points to cloud B_j.
-    dir_ab = _directional_sqdist(trees_a, B, range(S), tick, max_points)
+    dir_ab = _directional_sqdist(trees_a, B, range(S), tick, max_points, workers)
     if sym:
         D = dir_ab + dir_ab.T
         np.fill_diagonal(D, 0.0)
         return D
-    dir_ba = _directional_sqdist(trees_b, A, range(R), tick, max_points)
+    dir_ba = _directional_sqdist(trees_b, A, range(R), tick, max_points, workers)
     return dir_ab + dir_ba.T
 
 
@@ -146,17 +149,21 @@ def normalize_clouds(X: Any, mode: str = "shape_bbox", reference: Any | None = N
     shape_bbox (default; DPM3D / ShapeGF): per shape, translate the bounding-box centre to the
         origin and divide by half its longest side, so every shape spans [-1, 1] on its longest
         axis and lies inside the cube [-1, 1]^3.
-    shape_unit: per shape, translate the mean (centroid) to the origin and divide by the largest
-        point norm, so every shape lies in the unit ball and touches its surface. (DPM3D's
-        option of the same name divides by the standard deviation instead; this one is the
-        unit-sphere convention of PointFlow-era evaluations.)
+    shape_unit (DPM3D's ``test_gen.py`` option of this name): per shape, translate the mean
+        (centroid) to the origin and divide by the standard deviation of all 3N coordinates of
+        the cloud taken together (with Bessel's correction, as ``torch.Tensor.std``), so the
+        coordinates have unit spread.
+    shape_sphere: per shape, translate the centroid to the origin and divide by the largest
+        point norm, so every shape lies in the unit ball and touches its surface (the
+        unit-sphere convention of PointNet-era code).
     global: one translation (the mean of all points) and one scale (the largest point norm
         after that translation) for the whole collection. To apply the same transform to two
         sets, pass the other one as ``reference``: the statistics are taken over X and
         reference together (so calling it for samples with reference=refs and for refs with
         reference=samples transforms both identically).
     none: a copy of X.
-    Degenerate shapes (a single repeated point) are only translated.
+    A zero scale (a single repeated point; for shape_unit, all 3N coordinates equal) leaves the
+    shape only translated.
     """
     if mode not in NORMALIZATIONS:
         raise ValueError(f"unknown normalization {mode!r}; allowed: {', '.join(NORMALIZATIONS)}")
@@ -168,6 +175,10 @@ def normalize_clouds(X: Any, mode: str = "shape_bbox", reference: Any | None = N
         centre = (lo + hi) / 2
         scale = ((hi - lo).max(-1, keepdims=True)) / 2
     elif mode == "shape_unit":
+        centre = X.mean(1, keepdims=True)
+        # of the raw coordinates, before centring: DPM3D's definition
+        scale = X.reshape(len(X), -1).std(1, ddof=1)[:, None, None]
+    elif mode == "shape_sphere":
         centre = X.mean(1, keepdims=True)
         scale = np.linalg.norm(X - centre, axis=-1).max(-1)[:, None, None]
     else:  # global
@@ -216,7 +227,7 @@ def one_nn_accuracy(D_ss: Any, D_rr: Any, D_sr: Any) -> float:
 # ----------------------------------------------------------------------------- JSD
 
 
-def _occupancy(X: np.ndarray, resolution: int, bound: float, sphere: bool, count: str) -> np.ndarray:
+def _occupancy(X: np.ndarray, resolution: int, bound: float, sphere: bool, count: str, workers: int = -1) -> np.ndarray:
     """Histogram of X (S, N, 3) over the lattice points of resolution^3 spanning
     [-bound, bound]^3 (optionally only those within radius bound): every point goes to its
     nearest lattice point."""
@@ -229,7 +240,7 @@ def _occupancy(X: np.ndarray, resolution: int, bound: float, sphere: bool, count
     else:
         grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
         grid = grid[np.linalg.norm(grid, axis=1) <= bound]
-        _, cell = cKDTree(grid).query(X.reshape(-1, 3), k=1)
+        _, cell = cKDTree(grid).query(X.reshape(-1, 3), k=1, workers=workers)
         cell = cell.reshape(X.shape[:2])
         n_cells = len(grid)
     cell = cell.astype(np.int64)
@@ -253,8 +264,8 @@ def _jsd(p: np.ndarray, q: np.ndarray, base: float) -> float:
 
 
 def jsd_between_point_cloud_sets(samples: Any, refs: Any, resolution: int = 28,
-                                 bound: float | None = None, mode: str = "self",
-                                 count: str = "points", base: float = 2.0) -> float:
+                                 bound: float | None = None, mode: str = "dpm3d",
+                                 count: str = "points", base: float = 2.0, workers: int = -1) -> float:
     """Jensen-Shannon divergence between the occupancy distributions of two sets of clouds.
 
     samples (S, N, 3), refs (R, M, 3). For each set, a lattice of resolution^3 points spanning
@@ -270,18 +281,19 @@ def jsd_between_point_cloud_sets(samples: Any, refs: Any, resolution: int = 28,
     ``count="clouds"`` counts each cloud at most once per lattice point and ``base=math.e``
     gives nats.
 
-    mode="self" (default): bound = 1.0 and the full cube -- the [-1, 1]^3 box that
-        ``normalize_clouds(..., "shape_bbox")`` puts every shape in, so no point falls outside;
-        the nearest lattice point is per-axis rounding, points outside the cube (other
-        normalisations) are clipped onto its faces.
-    mode="dpm3d": exactly PointFlow/DPM3D's grid: bound = 0.5 and only the lattice points
-        inside the ball of radius 0.5 (``in_unit_sphere=True``). DPM3D evaluates on clouds
-        normalised to [-1, 1] (shape_bbox), so most points lie outside that ball; their code
-        does not drop them but assigns each to its nearest lattice point (sklearn
-        NearestNeighbors), i.e. they pile up on the boundary shell of the ball. This mode does
-        the same, for comparability with their published JSD, not because it is a sound
-        measurement.
-    bound overrides the half-width of the lattice of either mode.
+    mode="dpm3d" (default): exactly PointFlow/DPM3D's grid, the JSD of their published tables:
+        bound = 0.5 and only the lattice points inside the ball of radius 0.5
+        (``in_unit_sphere=True``). DPM3D evaluates on clouds normalised to [-1, 1]
+        (shape_bbox), so most points lie outside that ball; their code does not drop them but
+        assigns each to its nearest lattice point (sklearn NearestNeighbors), i.e. they pile up
+        on the boundary shell of the ball. This mode does the same, so our figure is theirs.
+    mode="cube": bound = 1.0 and the full cube -- the [-1, 1]^3 box that
+        ``normalize_clouds(..., "shape_bbox")`` puts every shape in, so no point falls outside
+        and every lattice point can be told apart; points outside the cube (other
+        normalisations) are clipped onto its faces. On shape_bbox clouds it is 1.3-7x larger
+        than the dpm3d figure: never compare it with published JSD.
+    bound overrides the half-width of the lattice of either mode; workers: threads of the
+    nearest-lattice-point queries (-1 = every core).
     """
     if mode not in JSD_MODES:
         raise ValueError(f"unknown jsd mode {mode!r}; allowed: {', '.join(JSD_MODES)}")
@@ -291,8 +303,8 @@ def jsd_between_point_cloud_sets(samples: Any, refs: Any, resolution: int = 28,
     sphere = mode == "dpm3d"
     if bound is None:
         bound = 0.5 if sphere else 1.0
-    p = _occupancy(X, resolution, float(bound), sphere, count)
-    q = _occupancy(Y, resolution, float(bound), sphere, count)
+    p = _occupancy(X, resolution, float(bound), sphere, count, workers)
+    q = _occupancy(Y, resolution, float(bound), sphere, count, workers)
     return _jsd(p, q, base)
 
 
@@ -300,10 +312,10 @@ def jsd_between_point_cloud_sets(samples: Any, refs: Any, resolution: int = 28,
 
 
 def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbox",
-                        emd: str = "approx", jsd_mode: str = "self", progress: Progress = None,
+                        emd: str = "approx", jsd_mode: str = "dpm3d", progress: Progress = None,
                         jsd_resolution: int = 28, emd_tol: float = EMD_APPROX_TOL,
                         emd_device: str | torch.device | None = None, emd_points: int = 0,
-                        emd_seed: int = 0) -> dict:
+                        emd_seed: int = 0, workers: int = -1) -> dict:
     """All PointFlow-protocol metrics of generated ``samples`` (S, N, 3) against ``refs`` (R, N, 3).
 
     normalization: see :func:`normalize_clouds` (``global`` uses both sets jointly).
@@ -315,7 +327,8 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
         independently for every cloud, after normalisation, with ``emd_seed``); 0 or at least N
         means all points. CD and JSD always use all points. ``bench/bench_metrics.py`` measures
         the error this costs against all 2048 points and the time it saves.
-    jsd_mode: see :func:`jsd_between_point_cloud_sets`.
+    jsd_mode: see :func:`jsd_between_point_cloud_sets` (default: the published grid).
+    workers: threads of the KD-tree queries of the Chamfer matrix and the JSD (-1 = every core).
     Returns raw values: ``MMD-CD`` (squared length), ``COV-CD``, ``1-NNA-CD`` (fractions),
     ``MMD-EMD`` (length), ``COV-EMD``, ``1-NNA-EMD``, ``JSD`` (bits), plus ``protocol``, a dict
     recording how they were computed. :func:`trainer.tables.format_table` prints them in the papers' scales.
@@ -339,7 +352,7 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
         return D[:S, :S], D[S:, S:], D[:S, S:]
 
     out: dict[str, Any] = {}
-    ss, rr, sr = split(pairwise_chamfer(both, progress=progress))
+    ss, rr, sr = split(pairwise_chamfer(both, progress=progress, workers=workers))
     out["MMD-CD"], out["COV-CD"], out["1-NNA-CD"] = mmd(sr), coverage(sr), one_nn_accuracy(ss, rr, sr)
     bound = 0.0
     if emd == "none":
@@ -349,7 +362,7 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
                                 progress=progress, device=emd_device, return_bound=True)
         ss, rr, sr = split(D)
         out["MMD-EMD"], out["COV-EMD"], out["1-NNA-EMD"] = mmd(sr), coverage(sr), one_nn_accuracy(ss, rr, sr)
-    out["JSD"] = jsd_between_point_cloud_sets(Xn, Yn, resolution=jsd_resolution, mode=jsd_mode)
+    out["JSD"] = jsd_between_point_cloud_sets(Xn, Yn, resolution=jsd_resolution, mode=jsd_mode, workers=workers)
     out["protocol"] = {
         "name": "PointFlow",
         "normalization": normalization,

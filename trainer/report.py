@@ -38,8 +38,8 @@ from .ceilings import replayed_training_shapes
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
 from .gdk import GaussianSchedule
-from .metrics import JSD_MODES, NORMALIZATIONS
-from .tables import PAPER_SCALES, format_table, paper_scale_cell
+from data_specs.spec import EMD_MODES, JSD_MODES, METRIC_NORMALIZATIONS as NORMALIZATIONS
+from .tables import format_table, paper_scale_cell, scale_columns
 from .train import FitOptions, fit, resolve_device, run_is_finished
 
 KERNELS = ("ddk", "gdk")
@@ -75,7 +75,7 @@ class ReportOptions:
     normalization: str = "shape_bbox"
     emd: str = "approx"
     emd_points: int = 0
-    jsd_mode: str = "self"
+    jsd_mode: str = "dpm3d"
     device: str = "auto"
     threads: int = 1
     train_only: str | None = None  # train this kernel and stop (what `--jobs 2` runs per kernel)
@@ -246,7 +246,7 @@ def evaluate_kernel(kernel: str, samples: np.ndarray, refs: np.ndarray, opts: Re
                   TimeRemainingColumn(), console=console) as progress:
         result = run_evaluation(samples, refs, normalization=opts.normalization, emd=opts.emd, jsd_mode=opts.jsd_mode,
                                 emd_points=opts.emd_points, progress=progress, console=console, label=kernel.upper(),
-                                quiet=True)
+                                quiet=True, workers=opts.threads)
     result["seconds"] = time.perf_counter() - t0
     _write_json(path, {"settings": settings, "result": result})
     return result
@@ -358,22 +358,23 @@ def train_kernels_in_parallel(command: list[str], output: Path, console: Console
 
 def _check_evaluation(opts: ReportOptions) -> None:
     for name, value, allowed in (("--normalization", opts.normalization, NORMALIZATIONS),
-                                 ("--emd", opts.emd, ("approx", "exact", "none")), ("--jsd-mode", opts.jsd_mode, JSD_MODES)):
+                                 ("--emd", opts.emd, EMD_MODES), ("--jsd-mode", opts.jsd_mode, JSD_MODES)):
         if value not in allowed:
             raise ReportError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
 
 
 def render_table(report: dict) -> str:
     """The Markdown comparison table: one row per kernel, metrics in the papers' scales."""
-    head = ["kernel"] + [h for _, h, _ in PAPER_SCALES] + ["sampling steps", "NFE / shape", "s / shape", "train s"]
+    columns = scale_columns(report.get("evaluation", {}).get("jsd_mode"))
+    head = ["kernel"] + [h for _, h, _ in columns] + ["sampling steps", "NFE / shape", "s / shape", "train s"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for kernel, k in report["kernels"].items():
-        cells = [paper_scale_cell(k["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
+        cells = [paper_scale_cell(k["metrics"].get(key), scale) for key, _, scale in columns]
         cells += [str(k["sampling"]["sampling_steps"]), str(k["sampling"]["nfe_per_shape"]),
                   f"{k['sampling']['seconds_per_shape']:.3f}", f"{k['train']['wall_seconds']:.0f}"]
         lines.append(f"| {kernel.upper()} | " + " | ".join(cells) + " |")
     if report.get("replayed"):
-        cells = [paper_scale_cell(report["replayed"]["metrics"].get(key), scale) for key, _, scale in PAPER_SCALES]
+        cells = [paper_scale_cell(report["replayed"]["metrics"].get(key), scale) for key, _, scale in columns]
         lines.append(f"| {report['replayed']['n']} training shapes replayed (seeded random subset) | " + " | ".join(cells + ["-"] * 4) + " |")
     return "\n".join(lines)
 

@@ -101,11 +101,13 @@ def write_animations(result: SampleResult, out_dir: str | Path, count: int, max_
     The trajectory must have been kept (`sample(..., trajectory=True)`).  `view` (elevation,
     azimuth) in degrees; None picks the task's default.  Returns the sample folders.
     """
-    from .animation import DEFAULT_VIEW, DEFAULT_VIEWS, AnimationStyle, write_animation
+    from data_specs.camera import view_for_task
+
+    from .animation import AnimationStyle, write_animation
 
     if result.trajectory is None:
         raise ValueError("animations need the trajectory: sample with trajectory=True")
-    style = AnimationStyle(view=view or DEFAULT_VIEWS.get(result.task, DEFAULT_VIEW), max_frames=max_frames)
+    style = AnimationStyle(view=view or view_for_task(result.task), max_frames=max_frames)
     folders = []
     for i, traj in enumerate(result.trajectory[:count]):
         folder = Path(out_dir) / "animation" / f"sample_{i:04d}"

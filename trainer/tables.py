@@ -6,6 +6,7 @@ import math
 
 __all__ = [
     "PAPER_SCALES",
+    "scale_columns",
     "paper_scale_cell",
     "format_table",
 ]
@@ -17,6 +18,15 @@ PAPER_SCALES = (("MMD-CD", "MMD-CD (x10^3)", 1e3), ("COV-CD", "COV-CD (%)", 100.
                 ("JSD", "JSD (x10^2)", 100.0))
 
 
+def scale_columns(jsd_mode: str | None = None) -> tuple:
+    """PAPER_SCALES with the JSD header naming its grid ("JSD dpm3d (x10^2)"): the two grids of
+    :func:`trainer.metrics.jsd_between_point_cloud_sets` differ by up to 7x, so every table says
+    which one its column holds."""
+    if jsd_mode is None:
+        return PAPER_SCALES
+    return tuple((k, f"JSD {jsd_mode} (x10^2)" if k == "JSD" else h, f) for k, h, f in PAPER_SCALES)
+
+
 def paper_scale_cell(value, scale: float) -> str:
     """One table cell: value x scale to 2 decimals, "n/a" for a missing or NaN value."""
     return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value * scale:.2f}"
@@ -24,13 +34,14 @@ def paper_scale_cell(value, scale: float) -> str:
 
 def format_table(result: dict, label: str = "ours") -> str:
     """Markdown table of a :func:`compute_all_metrics` result in the papers' scales:
-    CD x 10^3, EMD x 10, JSD x 10^2, COV and 1-NNA in percent."""
-    head = "| | " + " | ".join(h for _, h, _ in PAPER_SCALES) + " |"
-    rule = "|---|" + "---:|" * len(PAPER_SCALES)
-    cells = [paper_scale_cell(result.get(key), scale) for key, _, scale in PAPER_SCALES]
+    CD x 10^3, EMD x 10, JSD x 10^2, COV and 1-NNA in percent; the JSD header names its grid."""
+    proto = result.get("protocol")
+    columns = scale_columns(proto["jsd_mode"] if proto else None)
+    head = "| | " + " | ".join(h for _, h, _ in columns) + " |"
+    rule = "|---|" + "---:|" * len(columns)
+    cells = [paper_scale_cell(result.get(key), scale) for key, _, scale in columns]
     row = f"| {label} | " + " | ".join(cells) + " |"
     lines = [head, rule, row]
-    proto = result.get("protocol")
     if proto:
         emd_note = proto["emd"]
         if proto["emd"] == "approx":
@@ -41,5 +52,6 @@ def format_table(result: dict, label: str = "ours") -> str:
         lines.append(f"{proto['name']} protocol: {proto['n_samples']} samples x "
                      f"{proto['n_references']} references x {proto['n_points']} points, "
                      f"normalization={proto['normalization']}, EMD={emd_note}, "
-                     f"JSD mode={proto['jsd_mode']} ({proto['jsd_resolution']}^3).")
+                     f"JSD grid={proto['jsd_mode']} ({proto['jsd_resolution']}^3"
+                     f"{', inside radius 0.5: the published one' if proto['jsd_mode'] == 'dpm3d' else ' over [-1, 1]^3: not the published one'}).")
     return "\n".join(lines)
