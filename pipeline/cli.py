@@ -90,7 +90,7 @@ def template(spec: SpecArg, force: ForceOpt = False, device: DeviceOpt = "auto",
 @app.command()
 def ddk(
     spec: SpecArg,
-    shard: Annotated[str, typer.Option("--shard", help="I/N: compute only shard I of N (disjoint shapes, same store; run N processes in parallel).")] = "0/1",
+    shard: Annotated[str, typer.Option("--shard", help="I/N: compute only shard I of N (disjoint shapes, same store; run N processes in parallel). auto: from torchrun (RANK/WORLD_SIZE) or a Slurm array (SLURM_ARRAY_TASK_ID/COUNT), else 0/1.")] = "auto",
     resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Skip shapes already complete (default) or recompute them.")] = True,
     limit: Annotated[int, typer.Option("--limit", min=0, help="Compute at most this many shapes (0 = all).")] = 0,
     redo: Annotated[Optional[list[str]], typer.Option("--redo", help="Recompute this shape (id or index) although it is complete, e.g. one that `inspect --verify` found damaged; repeatable. The other shapes are kept.")] = None,
@@ -102,7 +102,13 @@ def ddk(
     from .stages.deform import Shard, run_ddk
 
     s = _load(spec)
-    _guard(lambda: run_ddk(s, Shard.parse(shard), resume=resume, limit=limit, device=device, workers=workers,
+    if shard == "auto":
+        part, source = _guard(Shard.from_environment)
+        if part.count > 1:
+            console.print(f"ddk: shard {part.index}/{part.count} from {source}")
+    else:
+        part = _guard(Shard.parse, shard)
+    _guard(lambda: run_ddk(s, part, resume=resume, limit=limit, device=device, workers=workers,
                            force=force, console=console, redo=tuple(redo or ())))
 
 

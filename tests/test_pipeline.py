@@ -193,6 +193,65 @@ def test_two_shards_equal_one_process(tmp_path):
     validate_store(load_spec(spec).trajectory_store, require_complete=True)
 
 
+def _launcher_env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "RANK", "WORLD_SIZE", "LOCAL_RANK"))}
+    return {**env, **{k: str(v) for k, v in extra.items()}}
+
+
+@pytest.mark.slow
+def test_torchrun_and_slurm_array_write_the_one_process_store(tmp_path):
+    """`torchrun --nproc_per_node 2 -m pipeline ddk SPEC` and a 2-task Slurm array (simulated by
+    its variables) take their shards from the environment and write the one-process store."""
+    ref = _prepared(tmp_path, "one", count=6)
+    assert invoke("ddk", ref, "--device", "cpu").exit_code == 0
+    torchrun = Path(sys.executable).with_name("torchrun")
+    spec = _prepared(tmp_path, "torchrun", count=6)
+    done = subprocess.run([str(torchrun), "--nproc_per_node", "2", "-m", "pipeline", "ddk", str(spec), "--device", "cpu"],
+                          cwd=ROOT, env=_launcher_env(), capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "shard 0/2 from torchrun rank 0/2" in done.stdout + done.stderr
+    assert np.array_equal(_frames(spec), _frames(ref))
+    slurm = _prepared(tmp_path, "slurm", count=6)
+    procs = [_cli("ddk", slurm, "--device", "cpu", env=_launcher_env(SLURM_ARRAY_TASK_ID=5 + i, SLURM_ARRAY_TASK_MIN=5,
+                                                                      SLURM_ARRAY_TASK_COUNT=2, SLURM_ARRAY_JOB_ID=1))
+             for i in range(2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert "shard 1/2 from Slurm array task 6" in outs[1]
+    assert np.array_equal(_frames(slurm), _frames(ref))
+    validate_store(load_spec(slurm).trajectory_store, require_complete=True)
+
+
+def test_shard_from_the_launchers_environment():
+    import torch
+
+    from pipeline.stages.deform import Shard, rank_device
+
+    assert Shard.from_environment({}) == (Shard(0, 1), "no launcher")
+    assert Shard.from_environment({"RANK": "1", "WORLD_SIZE": "4", "LOCAL_RANK": "1"})[0] == Shard(1, 4)
+    slurm = {"SLURM_ARRAY_TASK_ID": "14", "SLURM_ARRAY_TASK_MIN": "10", "SLURM_ARRAY_TASK_STEP": "2",
+             "SLURM_ARRAY_TASK_COUNT": "3"}
+    assert Shard.from_environment(slurm)[0] == Shard(2, 3)  # tasks 10, 12, 14
+    both, source = Shard.from_environment({**slurm, "RANK": "1", "WORLD_SIZE": "2"})
+    assert both == Shard(2 * 2 + 1, 6) and "Slurm" in source and "torchrun" in source
+    for bad, word in (({"RANK": "2", "WORLD_SIZE": "2"}, "0 <= index < count"), ({"RANK": "0"}, "WORLD_SIZE"),
+                      ({"RANK": "x", "WORLD_SIZE": "2"}, "RANK='x'"),
+                      ({**slurm, "SLURM_ARRAY_TASK_ID": "13"}, "not on the array")):
+        with pytest.raises(ValueError, match=word):
+            Shard.from_environment(bad)
+    assert rank_device(torch.device("cpu"), {"LOCAL_RANK": "1"}) == torch.device("cpu")
+    assert rank_device(torch.device("cuda", 0), {"LOCAL_RANK": "1"}) == torch.device("cuda", 0)  # an explicit index stays
+    assert rank_device(torch.device("cuda"), {}) == torch.device("cuda")
+
+
+def test_bad_launcher_environment_is_one_line_naming_the_variable(tmp_path):
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "out")
+    env = _launcher_env(RANK=3, WORLD_SIZE=2)
+    done = subprocess.run([sys.executable, "-m", "pipeline", "ddk", str(spec), "--device", "cpu"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "launcher shard 3 of 2" in done.stdout and "--shard I/N" in done.stdout
+
+
 def test_limit_then_rest(tmp_path):
     spec = _prepared(tmp_path, "limited", count=4)
     assert invoke("ddk", spec, "--device", "cpu", "--limit", "1").exit_code == 0

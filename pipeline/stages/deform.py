@@ -7,6 +7,11 @@ frames are bit-identical however the work is split, interrupted or resumed.
 The store is created once, atomically (built under a temporary name and renamed), so several
 shard processes may start together; each then writes only its own shapes, whose chunks no other
 process touches (see data_specs/store.py).
+
+Launchers: `Shard.from_environment` reads the shard from torchrun (RANK / WORLD_SIZE) or a
+Slurm job array (SLURM_ARRAY_TASK_ID / _COUNT / _MIN / _STEP), or both (an array of torchrun
+jobs), so `torchrun --nproc_per_node N -m pipeline ddk SPEC` and `sbatch --array=0-N-1` need no
+--shard; a torchrun rank on a GPU machine takes GPU LOCAL_RANK.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 import torch
@@ -50,6 +56,55 @@ class Shard:
         if not (n >= 1 and 0 <= i < n):
             raise ValueError(f"--shard {text}: need 0 <= I < N")
         return cls(i, n)
+
+    @classmethod
+    def from_environment(cls, env: Mapping[str, str] | None = None) -> tuple["Shard", str]:
+        """The shard a launcher gave this process, and where it came from (for the log).
+
+        torchrun: shard RANK of WORLD_SIZE. Slurm job array: shard (SLURM_ARRAY_TASK_ID -
+        SLURM_ARRAY_TASK_MIN) / SLURM_ARRAY_TASK_STEP of SLURM_ARRAY_TASK_COUNT. Both (every
+        array task runs torchrun): shard array_index * WORLD_SIZE + RANK of the product.
+        Neither: the whole dataset, 0/1. Raises ValueError naming the variable that is wrong.
+        """
+        env = os.environ if env is None else env
+        parts, names = [], []
+        if "SLURM_ARRAY_TASK_ID" in env:
+            task, count = _env_int(env, "SLURM_ARRAY_TASK_ID"), _env_int(env, "SLURM_ARRAY_TASK_COUNT")
+            first, step = _env_int(env, "SLURM_ARRAY_TASK_MIN", 0), _env_int(env, "SLURM_ARRAY_TASK_STEP", 1)
+            if step < 1 or (task - first) % step:
+                raise ValueError(f"SLURM_ARRAY_TASK_ID={task} is not on the array MIN={first} + k * STEP={step}")
+            parts.append(((task - first) // step, count))
+            names.append(f"Slurm array task {task}")
+        if "WORLD_SIZE" in env or "RANK" in env:
+            parts.append((_env_int(env, "RANK"), _env_int(env, "WORLD_SIZE")))
+            names.append(f"torchrun rank {parts[-1][0]}/{parts[-1][1]}")
+        index, count = 0, 1
+        for i, n in parts:  # array task major, rank minor
+            if not (n >= 1 and 0 <= i < n):
+                raise ValueError(f"launcher shard {i} of {n} ({', '.join(names)}): need 0 <= index < count; "
+                                 "check the launcher's variables or pass --shard I/N")
+            index, count = index * n + i, count * n
+        return cls(index, count), (" and ".join(names) or "no launcher")
+
+
+def _env_int(env: Mapping[str, str], name: str, default: int | None = None) -> int:
+    if name not in env:
+        if default is None:
+            raise ValueError(f"{name} is not set but its launcher's other variables are; pass --shard I/N")
+        return default
+    try:
+        return int(env[name])
+    except ValueError:
+        raise ValueError(f"{name}={env[name]!r} is not an integer; pass --shard I/N") from None
+
+
+def rank_device(device: torch.device, env: Mapping[str, str] | None = None) -> torch.device:
+    """A torchrun rank's own GPU: cuda:LOCAL_RANK (modulo the visible GPUs) for a CUDA device
+    without an index; any other device as given."""
+    env = os.environ if env is None else env
+    if device.type != "cuda" or device.index is not None or "LOCAL_RANK" not in env:
+        return device
+    return torch.device("cuda", _env_int(env, "LOCAL_RANK") % max(1, torch.cuda.device_count()))
 
 
 @dataclass
@@ -163,7 +218,7 @@ def run_ddk(
     """Deform the template toward the shapes of `shard` that are not complete; `redo`: shape ids
     (or indices) to recompute although complete (a damaged chunk), the others are kept."""
     console = console or Console()
-    dev = resolve_device(device)
+    dev = rank_device(resolve_device(device))
     torch.set_num_threads(max(1, workers))
     group = open_or_create_store(spec, force, console)
     S = int(group.attrs["n_shapes"])
