@@ -1,6 +1,6 @@
 """Run every benchmark module and print one table of ratios.
 
-    python -m bench              # all: ddk pipeline train metrics mesh
+    python -m bench              # all: ddk pipeline store parallel train metrics mesh
     python -m bench ddk metrics  # some
     DDM_BENCH_QUICK=1 python -m bench   # smaller sizes, for a smoke run
 """
@@ -11,7 +11,7 @@ import importlib
 import sys
 import time
 
-MODULES = ("ddk", "pipeline", "train", "metrics", "mesh")
+MODULES = ("ddk", "pipeline", "store", "parallel", "train", "metrics", "mesh")
 
 
 def print_rows(rows: list[dict], title: str = "DDM benchmarks") -> None:

@@ -18,6 +18,7 @@ def mock_trajectory_store(
     seed: int = 0,
     complete: bool = True,
     task: str = "pointcloud",
+    quantum_bits: int = 0,
 ):
     """Write a store whose frames move linearly from a Gaussian template to random ellipsoids.
 
@@ -37,8 +38,9 @@ def mock_trajectory_store(
         target_points=targets, target_normals=directions.astype(np.float32), shape_id=shape_ids,
         source_path=[f"mock://{s}" for s in shape_ids], source_sha256=["0" * 64] * n_shapes,
         split=np.zeros(n_shapes, np.uint8), steps=steps, interval=interval, normalization="none",
-        spec={"mock": True}, spec_sha256="mock", pipeline_version="mock",
+        spec={"mock": True}, spec_sha256="mock", pipeline_version="mock", quantum_bits=quantum_bits,
     )
+    template = np.asarray(group["template_vertices"][:])  # snapped to the storage grid
     if complete:
         t = np.arange(0, steps + 1, interval, dtype=np.float32) / steps  # (K,)
         for s in range(n_shapes):

@@ -144,9 +144,15 @@ class DDKSection:
     smoothing_passes_end: int = 0
     smoothing_k: int = 8
     batch_size: int = 16
+    # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
+    store_quantum_bits: int = 13
 
     def check(self, where: str) -> None:
         _at_least(where, "steps", self.steps, 1)
+        _at_least(where, "store_quantum_bits", self.store_quantum_bits, 0)
+        if self.store_quantum_bits > 20:
+            raise SpecError(f"{where}.store_quantum_bits: at most 20 (2^-20 is below float32's resolution at 1), "
+                            f"got {self.store_quantum_bits}; 0 stores lossless float32")
         _at_least(where, "smoothing_passes", self.smoothing_passes, 0)
         _at_least(where, "smoothing_passes_end", self.smoothing_passes_end, 0)
         _at_least(where, "smoothing_k", self.smoothing_k, 1)
@@ -355,9 +361,11 @@ def check_finite(where: str, section: Any) -> None:
 
 # Precompute fields introduced after stores of schema 1 existed, whose defaults reproduce the old
 # behaviour; a new such field goes here, so that adding it does not orphan every store.
+# store_quantum_bits is here too although its default (13) is not the old lossless storage: a
+# store records its own precision (StoreInfo.quantum_bits), and a lossless one is within any bound.
 FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
-            "smoothing_passes_end", "smoothing_k"),
+            "smoothing_passes_end", "smoothing_k", "store_quantum_bits"),
 }
 
 SECTIONS: dict[str, type] = {

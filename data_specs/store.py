@@ -47,6 +47,16 @@ complete              bool       (S,)          (1,)  written last, per shape
 (`--shard I/N`) never share a chunk.  A shape counts only once `complete[s]` is true; the
 writer sets it after its frames are on disk, so a killed run never leaves a half shape counted.
 
+Precision (optional attributes ``coordinate_quantum_bits`` b and ``coordinate_max_abs_error``;
+absent = 0, lossless float32): with b > 0 the frames, the template and the target points and
+normals are stored as integer multiples of 2^-b (normalised units), so every value read back is
+within 2^-(b+1) of what the writer computed.  The template is snapped to that grid *before* the
+DDK starts from it, so ``frames[s, K-1]`` still equals it exactly.  The arrays stay float32 to a
+reader: zarr decodes them (codecs: frames transposed so each coordinate's frames are adjacent,
+``numcodecs.fixedscaleoffset`` to int32, ``numcodecs.delta`` along the frames, zstd; targets:
+fixedscaleoffset and zstd).  At b = 13 (max error 6.1e-5) a pottery store is 3x smaller than
+lossless (`python -m bench store`).
+
 Integrity: the per-shape arrays (frames, target points and normals) carry a CRC-32C checksum per
 chunk (zarr's ``crc32c`` codec), verified by zarr on every read, and `frames` are filled with
 NaN where a chunk is missing, which the writer never stores.  `read_shape` turns either into a
@@ -59,8 +69,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import warnings
+
 import numpy as np
 import zarr
+
+# zarr-python warns on every open of an array with numcodecs codecs (the quantized stores) that
+# other zarr implementations may not read them; the store is read by zarr-python, so say it once
+# here (module docstring) instead of on every read.
+warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr version 3 specification")
 
 SCHEMA = "ddm.trajectories"
 SCHEMA_VERSION = 1
@@ -91,11 +108,44 @@ class StoreError(ValueError):
     """A trajectory store is missing, malformed or from another schema version."""
 
 
-def _checksummed() -> dict:
-    """Codecs of the per-shape arrays: zstd, then a CRC-32C of each chunk (checked on every read)."""
+# zstd level of the quantized arrays: 9 compresses 10% better than 3 for ~20 ms more per shape
+_QUANTIZED_ZSTD_LEVEL = 9
+MAX_QUANTUM_BITS = 20
+
+
+def _checksummed(quantum_bits: int = 0, frames: bool = False) -> dict:
+    """Codecs of the per-shape arrays: zstd, then a CRC-32C of each chunk (checked on every read).
+
+    quantum_bits > 0: first (filters) the values become integer multiples of 2^-quantum_bits
+    stored as int32; for `frames` (S, K, V, 3) the chunk is transposed to (S, V, 3, K) and
+    delta-coded, so successive frames of one coordinate, which differ little, become small
+    integers that zstd packs tightly.
+    """
     from zarr.codecs import Crc32cCodec, ZstdCodec
 
-    return {"compressors": [ZstdCodec(), Crc32cCodec()]}
+    if quantum_bits <= 0:
+        return {"compressors": [ZstdCodec(), Crc32cCodec()]}
+    from zarr.codecs import TransposeCodec
+    from zarr.codecs.numcodecs import Delta, FixedScaleOffset
+
+    quantize = FixedScaleOffset(offset=0, scale=2 ** quantum_bits, dtype="<f4", astype="<i4")
+    filters = [TransposeCodec(order=(0, 2, 3, 1)), quantize, Delta(dtype="<i4")] if frames else [quantize]
+    return {"filters": filters, "compressors": [ZstdCodec(level=_QUANTIZED_ZSTD_LEVEL), Crc32cCodec()]}
+
+
+def quantum_max_error(quantum_bits: int) -> float:
+    """The largest |stored - computed| of a coordinate stored at `quantum_bits` (0: lossless)."""
+    return 0.0 if quantum_bits <= 0 else 2.0 ** -(quantum_bits + 1)
+
+
+def snap_to_quantum(x: np.ndarray, quantum_bits: int) -> np.ndarray:
+    """x (any shape) as float32 on the storage grid of 2^-quantum_bits (x itself, as float32, at 0):
+    the values a store at that precision reads back (round half to even, like numcodecs)."""
+    x = np.asarray(x, np.float32)
+    if quantum_bits <= 0:
+        return x
+    scale = 2.0 ** quantum_bits
+    return (np.around(x.astype(np.float64) * scale) / scale).astype(np.float32)
 
 
 def _fix_hint(group: zarr.Group, name: str) -> str:
@@ -176,6 +226,12 @@ class StoreInfo:
     spec: dict[str, Any]
     complete: np.ndarray  # (S,) bool
     split: np.ndarray  # (S,) uint8
+    quantum_bits: int = 0  # coordinates stored as multiples of 2^-quantum_bits (0 = lossless float32)
+
+    @property
+    def max_abs_error(self) -> float:
+        """The largest error of any stored coordinate against what the writer computed."""
+        return quantum_max_error(self.quantum_bits)
 
     @property
     def n_complete(self) -> int:
@@ -254,6 +310,7 @@ def validate_store(path_or_group: str | Path | zarr.Group, require_complete: boo
         n_vertices=int(attrs["n_vertices"]), n_target_points=int(attrs["n_target_points"]),
         steps=int(attrs["steps"]), interval=int(attrs["interval"]), frame_times=times,
         spec_sha256=str(attrs["spec_sha256"]), spec=dict(attrs["spec"]), complete=complete, split=split,
+        quantum_bits=int(attrs.get("coordinate_quantum_bits", 0)),
     )
 
 
@@ -275,26 +332,34 @@ def create_store(
     spec: dict[str, Any],
     spec_sha256: str,
     pipeline_version: str,
+    quantum_bits: int = 0,
 ) -> zarr.Group:
     """Create an empty (no shape complete) trajectory store at `path` (which must not exist).
 
     Shared by the pipeline writer and by `mock_trajectory_store`, so both produce the schema.
+    quantum_bits > 0 stores every coordinate as a multiple of 2^-quantum_bits (see the module
+    docstring); the template is snapped to that grid here, so a writer must start the
+    deformation from ``group["template_vertices"]``, not from its own copy.
     """
+    if not 0 <= quantum_bits <= MAX_QUANTUM_BITS:
+        raise StoreError(f"{path}: quantum_bits must be 0 (lossless) .. {MAX_QUANTUM_BITS}, got {quantum_bits}")
     S, M = target_points.shape[:2]
     V = template_vertices.shape[0]
     K = steps // interval + 1
     group = zarr.open_group(str(path), mode="w-")
     group.create_array("frames", shape=(S, K, V, 3), chunks=(1, frames_chunk(K, V), V, 3), dtype="float32", fill_value=np.nan,
-                       dimension_names=("shape", "frame", "vertex", "xyz"), **_checksummed())
-    group.create_array("template_vertices", data=np.asarray(template_vertices, np.float32))
+                       dimension_names=("shape", "frame", "vertex", "xyz"), **_checksummed(quantum_bits, frames=True))
+    group.create_array("template_vertices", data=snap_to_quantum(template_vertices, quantum_bits))
     faces = np.asarray(template_faces, np.int32).reshape(-1, 3)
     group.create_array("template_faces", shape=faces.shape, dtype="int32", chunks=(max(1, faces.shape[0]), 3))
     if faces.size:
         group["template_faces"][:] = faces
     for name, data in (("target_points", target_points), ("target_normals", target_normals)):
+        data = np.asarray(data, np.float32)
+        _check_range(data, quantum_bits, f"{path}: {name}")
         arr = group.create_array(name, shape=(S, M, 3), chunks=(1, M, 3), dtype="float32", fill_value=np.nan,
-                                 **_checksummed())
-        arr[:] = np.asarray(data, np.float32)
+                                 **_checksummed(quantum_bits))
+        arr[:] = data
     for name, values in (("shape_id", shape_id), ("source_path", source_path), ("source_sha256", source_sha256)):
         arr = group.create_array(name, shape=(S,), dtype=str, chunks=(max(S, 1),))
         arr[:] = np.asarray(values, dtype=str)
@@ -306,8 +371,17 @@ def create_store(
         "n_shapes": int(S), "n_frames": int(K), "n_vertices": int(V), "n_target_points": int(M),
         "steps": int(steps), "interval": int(interval), "frame_times": frame_times(steps, interval).tolist(),
         "normalization": normalization, "spec": spec, "spec_sha256": spec_sha256, "pipeline_version": pipeline_version,
+        "coordinate_quantum_bits": int(quantum_bits), "coordinate_max_abs_error": quantum_max_error(quantum_bits),
     })
     return group
+
+
+def _check_range(x: np.ndarray, quantum_bits: int, what: str) -> None:
+    """int32 holds |x| * 2^quantum_bits only below 2^31: refuse what would wrap around."""
+    if quantum_bits > 0 and x.size and float(np.abs(x).max()) >= 2.0 ** (30 - quantum_bits):
+        raise StoreError(f"{what}: coordinates up to {float(np.abs(x).max()):.3g} exceed the range of a store at "
+                         f"quantum_bits={quantum_bits} (|x| < {2.0 ** (30 - quantum_bits):g}); the deformation diverged "
+                         "(lower ddk.eta) or the shapes are not normalised")
 
 
 def write_shape(group: zarr.Group, index: int, frames: np.ndarray, final_chamfer: float) -> None:
@@ -315,6 +389,7 @@ def write_shape(group: zarr.Group, index: int, frames: np.ndarray, final_chamfer
     frames = np.asarray(frames, np.float32)
     if not np.isfinite(frames).all():
         raise StoreError(f"shape {index}: refusing to write non-finite frames (the deformation diverged; lower ddk.eta)")
+    _check_range(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), f"shape {index}")
     group["frames"][index] = frames
     group["final_chamfer"][index] = np.float32(final_chamfer)
     group["complete"][index] = True

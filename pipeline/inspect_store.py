@@ -35,6 +35,7 @@ def describe(path: str | Path) -> dict:
         "target_points": info.n_target_points, "frames_chunks": list(frames.chunks),
         "bytes_on_disk": disk, "bytes_uncompressed": raw, "compression_ratio": raw / max(disk, 1),
         "bytes_per_shape": disk / max(info.n_complete, 1),
+        "quantum_bits": info.quantum_bits, "coordinate_max_abs_error": info.max_abs_error,
         "final_chamfer": None if cd.size == 0 else {
             "min": float(cd.min()), "median": float(np.median(cd)), "mean": float(cd.mean()), "max": float(cd.max())},
         "spec_sha256": info.spec_sha256, "pipeline_version": g.attrs.get("pipeline_version"),
@@ -59,6 +60,8 @@ def print_description(d: dict, console: Console) -> None:
         ("frames chunks", str(tuple(d["frames_chunks"]))),
         ("bytes on disk", f"{d['bytes_on_disk'] / 2**20:.2f} MiB ({d['bytes_per_shape'] / 2**10:.0f} KiB per complete shape)"),
         ("compression ratio", f"{d['compression_ratio']:.2f}x"),
+        ("coordinate precision", "lossless float32" if not d["quantum_bits"] else
+         f"multiples of 2^-{d['quantum_bits']}, max error {d['coordinate_max_abs_error']:.2g}"),
         ("final chamfer (mean-reduced)", "-" if cd is None else
          f"min {cd['min']:.3g}  median {cd['median']:.3g}  mean {cd['mean']:.3g}  max {cd['max']:.3g}"),
         ("incomplete shapes", ", ".join(d["incomplete_ids"]) or "none"),

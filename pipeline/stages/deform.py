@@ -170,6 +170,11 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
             if recorded is None or recorded == upstream:  # stores before provenance: trusted as before
                 if spec.normalized_store.exists():
                     read_normalized(spec)  # nor may the source files have changed since
+                if info.quantum_bits != spec.ddk.store_quantum_bits:
+                    console.print(f"ddk: {store} keeps the precision it was created with "
+                                  f"({'lossless' if not info.quantum_bits else f'quantum_bits {info.quantum_bits}'}); "
+                                  f"--force rebuilds it at store_quantum_bits = {spec.ddk.store_quantum_bits}",
+                                  soft_wrap=True)
                 return zarr.open_group(str(store), mode="r+")
             raise StageError(
                 f"{store}: its inputs changed since it was written (the normalized shapes or the template "
@@ -193,6 +198,7 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
         source_sha256=list(norm["source_sha256"][:]), split=np.asarray(norm["split"][:]),
         steps=spec.ddk.steps, interval=spec.ddk.interval, normalization=spec.normalize.convention,
         spec=spec.to_dict(), spec_sha256=sha, pipeline_version=pipeline_version(),
+        quantum_bits=spec.ddk.store_quantum_bits,
     )
     created.attrs["upstream_sha256"] = upstream_sha256(spec)  # provenance: what the shapes were made from
     try:
