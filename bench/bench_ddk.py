@@ -72,6 +72,25 @@ def _naive_step(kernel, x, points, normals, topo):
     return (x - c.eta * grad / c.tau).detach()
 
 
+def _bound_queries(kernel, x, targets, threads: int) -> float:
+    """Seconds of the nearest-neighbour work one DDK step cannot avoid, with scipy's cKDTree and
+    nothing else: x's nearest target points (trees of the targets prebuilt, as the kernel's), a
+    tree over x, the targets' nearest points of x, and x's potential_k + 1 nearest points of x."""
+    from scipy.spatial import cKDTree
+
+    xs = x.double().numpy()
+    ys = targets.points.double().numpy()
+    k = kernel.config.potential_k + 1
+    t0 = time.perf_counter()
+    for b, tree in enumerate(targets.index.trees):
+        tree.query(xs[b], k=1, workers=threads)
+        own = cKDTree(xs[b], leafsize=64)
+        own.query(ys[b], k=1, workers=threads)
+        if kernel.config.lambda_p > 0:
+            own.query(xs[b], k=k, workers=threads)
+    return time.perf_counter() - t0
+
+
 def run_case(method: str, kind: str, threads: int) -> dict:
     import resource
 
@@ -82,15 +101,19 @@ def run_case(method: str, kind: str, threads: int) -> dict:
     kernel.config = type(kernel.config)(**{**kernel.config.__dict__, "workers": threads})
     targets = kernel.prepare(points, normals)
     x = kernel.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
-    n = {"naive": 2 if QUICK else 4, "ours": 5 if QUICK else 20}[method]
+    n = {"naive": 2 if QUICK else 4, "ours": 5 if QUICK else 20, "bound": 5 if QUICK else 20}[method]
     gens = [torch.Generator().manual_seed(i) for i in range(points.shape[0])]
     t0 = time.perf_counter()
+    dt_bound = 0.0
     for j in range(n):
-        if method == "ours":
+        if method == "bound":  # time only the queries a step needs, on the states the steps visit
+            dt_bound += _bound_queries(kernel, x, targets, threads)
+            x = kernel.step(x, targets, j, gens)
+        elif method == "ours":
             x = kernel.step(x, targets, j, gens)
         else:
             x = _naive_step(kernel, x, points, normals, topo)
-    dt = time.perf_counter() - t0
+    dt = dt_bound if method == "bound" else time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # MiB on Linux
     return {"steps_per_s": n / dt, "peak_mib": peak, "batch": int(points.shape[0])}
 
@@ -118,6 +141,15 @@ def run() -> list[dict]:
                 "note": (f"target >= {target:g}x; steps/s {ours['steps_per_s']:.2f} vs {base['steps_per_s']:.2f}; "
                          f"peak RSS {ours['peak_mib']:.0f} MiB vs {base['peak_mib']:.0f} MiB"),
             })
+        bound = _subprocess("bound", kind, 1)
+        ours = _subprocess("ours", kind, 1)
+        rows.append({
+            "name": f"DDK step vs its KD-tree bound, {'B=16 x 2048 pts' if kind == 'pointcloud' else '5k sphere vs 10k pts'}, 1 thread",
+            "baseline": "the step's nearest-neighbour queries alone (cKDTree, same states)",
+            "baseline_s": 1.0 / bound["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
+            "ratio": ours["steps_per_s"] / bound["steps_per_s"],
+            "note": f"target: within 1.5x of the bound (ratio >= 0.67); the first {20} steps from the template",
+        })
     return rows
 
 

@@ -204,3 +204,38 @@ def test_gradient_smoothing_makes_the_ddk_motion_coherent():
     assert shares[10] < 0.3 * shares[0], shares
     cfg = DDKConfig(steps=11, smoothing_passes=10, smoothing_passes_end=0)
     assert [cfg.smoothing(j) for j in (0, 5, 10)] == [10, 5, 0]
+
+
+def test_add_rows_is_index_add_along_the_vertices():
+    """add_rows (one flat index_add_ along dim 0, the fast path on a CPU) sums exactly what
+    index_add_ along the vertex dimension does, bit for bit, for one shape and a batch."""
+    from pipeline.geometry.energies import add_rows
+
+    torch.manual_seed(0)
+    for B in (1, 3):
+        idx = torch.randint(0, 50, (400,))
+        values = torch.randn(B, 400, 3)
+        want = torch.zeros(B, 50, 3).index_add_(1, idx, values)
+        assert torch.equal(add_rows(values, idx, 50), want)
+    # by hand: rows 0 and 2 get 1 + 2 and 3, row 1 nothing
+    got = add_rows(torch.tensor([[[1.0], [3.0], [2.0]]]), torch.tensor([0, 2, 0]), 3)
+    assert got.flatten().tolist() == [3.0, 0.0, 3.0]
+
+
+def test_queries_without_distances_give_the_same_assignments():
+    """A DDK step asks for indices only; they are the ones the full query returns, and the kNN
+    minus self keeps the order (the fast path when self comes first, the general one with duplicates)."""
+    from pipeline.geometry.neighbors import PointIndex, drop_self
+
+    torch.manual_seed(1)
+    x, y = torch.randn(2, 300, 3), torch.randn(2, 200, 3)
+    d2, idx = PointIndex(y).query(x, 3)
+    none, idx2 = PointIndex(y).query(x, 3, distances=False)
+    assert none is None and torch.equal(idx, idx2) and d2.shape == (2, 300, 3)
+    _, knn = PointIndex(x).query(x, 5, distances=False)
+    assert torch.equal(drop_self(knn), knn[..., 1:])
+    dup = torch.cat([x[:, :1], x], 1)  # point 0 duplicated: self may come second
+    _, knn = PointIndex(dup).query(dup, 5, distances=False)
+    out = drop_self(knn)
+    own = torch.arange(dup.shape[1]).view(1, -1, 1)
+    assert out.shape == (2, 301, 4) and not (out == own).any()

@@ -27,6 +27,7 @@ import warnings
 
 import torch
 
+from . import energies as E
 from .energies import _scatter_rows, gather_points
 from .topology import MeshTopology
 
@@ -54,7 +55,7 @@ def _neighbour_sum(adjacency: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def laplacian_apply(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     """L x with L = D - A the uniform graph Laplacian: deg_p x_p - sum_{k in N(p)} x_k. (B, V, C)."""
     p, k = topo.pairs[:, 0], topo.pairs[:, 1]
-    neighbour_sum = x.new_zeros(x.shape).index_add_(1, p, x[:, k])
+    neighbour_sum = E.add_rows(x[:, k], p, x.shape[1])
     return topo.degree.to(x.dtype).view(1, -1, 1) * x - neighbour_sum
 
 

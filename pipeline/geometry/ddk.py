@@ -144,7 +144,7 @@ class DeformationKernel:
         self._smoothing_graph = None
         if max(config.smoothing_passes, config.smoothing_passes_end) > 0:
             k = min(config.smoothing_k, template.shape[0] - 1)
-            _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1)
+            _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
@@ -153,18 +153,19 @@ class DeformationKernel:
             normals = normals.to(self.template.device, self.template.dtype)
         return Targets(points, normals, PointIndex(points, self.config.workers))
 
-    def gradient(self, x: torch.Tensor, targets: Targets) -> tuple[torch.Tensor, torch.Tensor]:
-        """Gradient of the normalised DDK loss at x (B, V, 3), and the mean-reduced chamfer (B,)."""
+    def gradient(self, x: torch.Tensor, targets: Targets, chamfer: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Gradient of the normalised DDK loss at x (B, V, 3), and the mean-reduced chamfer (B,)
+        (None with ``chamfer=False``: a step needs only the assignments, not their distances)."""
         c = self.config
-        d2_xy, idx_xy = targets.index.query(x, 1)
+        d2_xy, idx_xy = targets.index.query(x, 1, distances=chamfer)
         idx_xy = idx_xy[..., 0].to(x.device)
         # One KD-tree over x answers both the reverse chamfer and the potential's kNN.
         x_index = PointIndex(x, c.workers)
-        d2_yx, idx_yx = x_index.query(targets.points, 1)
+        d2_yx, idx_yx = x_index.query(targets.points, 1, distances=chamfer)
         idx_yx = idx_yx[..., 0].to(x.device)
         grad = c.lambda_c * E.chamfer_grad(x, targets.points, idx_xy, idx_yx)
         if c.lambda_p > 0:
-            _, knn = x_index.query(x, c.potential_k + 1)
+            _, knn = x_index.query(x, c.potential_k + 1, distances=False)
             grad += c.lambda_p * E.potential_grad(x, drop_self(knn.to(x.device)))
         topo = self.topology
         if topo is not None:
@@ -179,7 +180,7 @@ class DeformationKernel:
                     raise ValueError("DDK: lambda_n > 0 needs target normals")
                 grad += c.lambda_n * E.normal_consistency_grad(x, topo, E.gather_points(targets.normals, idx_xy))
         # The queries already returned the squared distances of the assignments.
-        return grad / c.tau, E.chamfer_mean(d2_xy[..., 0], d2_yx[..., 0])
+        return grad / c.tau, (E.chamfer_mean(d2_xy[..., 0], d2_yx[..., 0]) if chamfer else None)
 
     def arap_target(self, x: torch.Tensor, targets: Targets, j: int, warm: torch.Tensor | None = None) -> torch.Tensor:
         """Minimiser (B, V, 3) of the chamfer anchors plus the ARAP term of step j (solver 'arap').
@@ -187,8 +188,8 @@ class DeformationKernel:
         warm: a start for the linear solve (the previous step's minimiser; default x).
         """
         c, topo = self.config, self.topology
-        _, idx_xy = targets.index.query(x, 1)
-        _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1)
+        _, idx_xy = targets.index.query(x, 1, distances=False)
+        _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1, distances=False)
         q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy[..., 0].to(x.device),
                                idx_yx[..., 0].to(x.device), c.point_to_plane, c.reverse_weight)
         w = c.lambda_c * w
@@ -209,7 +210,7 @@ class DeformationKernel:
             state["x_star"] = self.arap_target(x, targets, j, state.get("x_star"))
             x = x + self.config.eta * (state["x_star"] - x)
         else:
-            grad, _ = self.gradient(x, targets)
+            grad, _ = self.gradient(x, targets, chamfer=False)
             passes = self.config.smoothing(j) if self._smoothing_graph is not None else 0
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)

@@ -27,6 +27,18 @@ def gather_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, points.shape[-1]))
 
 
+def add_rows(values: torch.Tensor, idx: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Sum values (B, N, C) into rows idx (N,) (shared by the batch) of a (B, n_rows, C) zero tensor.
+
+    The same sum as ``zeros.index_add_(1, idx, values)``, done as one index_add_ along dim 0 of
+    the flattened batch: torch's CPU index_add_ is ~10x slower along an inner dimension.
+    """
+    B, N, C = values.shape
+    rows = idx if B == 1 else (torch.arange(B, device=idx.device).view(B, 1) * n_rows + idx.view(1, N)).reshape(-1)
+    out = values.new_zeros((B * n_rows, C)).index_add_(0, rows, values.reshape(B * N, C))
+    return out.view(B, n_rows, C)
+
+
 def _scatter_rows(values: torch.Tensor, idx: torch.Tensor, n_rows: int) -> torch.Tensor:
     """Sum values (B, N, 3) into rows idx (B, N) of a (B, n_rows, 3) zero tensor."""
     out = values.new_zeros((values.shape[0], n_rows, values.shape[-1]))
@@ -71,14 +83,14 @@ def normal_consistency_grad(x: torch.Tensor, topo: MeshTopology, normals: torch.
     p, k = topo.pairs[:, 0], topo.pairs[:, 1]
     n_p = normals[:, p]
     g = 2.0 * ((x[:, p] - x[:, k]) * n_p).sum(-1, keepdim=True) * n_p  # (B, 2E, 3)
-    return x.new_zeros(x.shape).index_add_(1, p, g).index_add_(1, k, -g)
+    return add_rows(torch.cat([g, -g], 1), torch.cat([p, k]), x.shape[1])
 
 
 # ---- Laplacian -----------------------------------------------------------------------------------
 def laplacian_coordinates(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     """Uniform Laplacian coordinates delta_p = p - mean_{k in N(p)} k. (B, V, 3)."""
     p, k = topo.pairs[:, 0], topo.pairs[:, 1]
-    neighbour_sum = x.new_zeros(x.shape).index_add_(1, p, x[:, k])
+    neighbour_sum = add_rows(x[:, k], p, x.shape[1])
     return x - neighbour_sum / topo.degree.to(x.dtype).view(1, -1, 1)
 
 
@@ -93,7 +105,7 @@ def laplacian_grad(x: torch.Tensor, topo: MeshTopology, delta_ref: torch.Tensor)
     p, k = topo.pairs[:, 0], topo.pairs[:, 1]
     r = laplacian_coordinates(x, topo) - delta_ref
     w_r = r[:, p] / topo.degree.to(x.dtype)[p].view(1, -1, 1)
-    return 2.0 * (r - x.new_zeros(x.shape).index_add_(1, k, w_r))
+    return 2.0 * (r - add_rows(w_r, k, x.shape[1]))
 
 
 # ---- edge length ---------------------------------------------------------------------------------
@@ -110,7 +122,7 @@ def edge_length(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
 def edge_length_grad(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     i, j = topo.edges[:, 0], topo.edges[:, 1]
     g = 2.0 * (x[:, i] - x[:, j])
-    return x.new_zeros(x.shape).index_add_(1, i, g).index_add_(1, j, -g)
+    return add_rows(torch.cat([g, -g], 1), torch.cat([i, j]), x.shape[1])
 
 
 # ---- potential energy ----------------------------------------------------------------------------

@@ -33,23 +33,25 @@ class PointIndex:
         self.workers = workers
         self.trees = [cKDTree(r.double().cpu().numpy(), leafsize=_LEAF_SIZE) for r in self.ref] if _use_kdtree(ref) else None
 
-    def query(self, x: torch.Tensor, k: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    def query(self, x: torch.Tensor, k: int = 1, distances: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
         """Nearest k reference points of each query point.
 
         Args:
             x: (B, N, 3) query points, same batch size and device as the reference.
+            distances: False skips the squared distances (None is returned in their place):
+                a DDK step needs only the assignments.
         Returns:
             d2 (B, N, k) squared distances (x's dtype) and idx (B, N, k) int64 into the reference.
         """
         if self.trees is None:
-            return _brute_knn(x.detach(), self.ref, k)
+            return _brute_knn(x.detach(), self.ref, k, distances)
         xs = x.detach().double().cpu().numpy()
         idx = np.empty(xs.shape[:2] + (k,), dtype=np.int64)
         for b, tree in enumerate(self.trees):
             _, i = tree.query(xs[b], k=k, workers=self.workers)
             idx[b] = i.reshape(xs.shape[1], k)
         idx_t = torch.from_numpy(idx)
-        return _gather_d2(x.detach(), self.ref, idx_t), idx_t
+        return (_gather_d2(x.detach(), self.ref, idx_t) if distances else None), idx_t
 
 
 def nearest(x: torch.Tensor, y: torch.Tensor, workers: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
@@ -68,7 +70,7 @@ def knn_self(x: torch.Tensor, k: int, workers: int = 1) -> torch.Tensor:
     """Indices of the k nearest *other* points of every point of x: (B, N, k) int64."""
     if x.shape[1] <= k:
         raise ValueError(f"knn_self: need more than k={k} points, got {x.shape[1]}")
-    _, idx = PointIndex(x, workers).query(x, k + 1)
+    _, idx = PointIndex(x, workers).query(x, k + 1, distances=False)
     return drop_self(idx)
 
 
@@ -77,6 +79,8 @@ def drop_self(idx: torch.Tensor) -> torch.Tensor:
     # remove it wherever it is and keep the k others in distance order.
     B, N, k1 = idx.shape
     own = torch.arange(N, device=idx.device).view(1, N, 1)
+    if bool((idx[..., 0:1] == own).all()):  # the usual case, no duplicates: self is every row's first hit
+        return idx[..., 1:]
     is_self = idx == own
     # If self is missing from the k+1 hits (k+1 duplicates), drop the last one instead.
     no_self = ~is_self.any(-1, keepdim=True)
@@ -93,7 +97,7 @@ def _gather_d2(x: torch.Tensor, ref: torch.Tensor, idx: torch.Tensor) -> torch.T
     return ((x.unsqueeze(2) - nn) ** 2).sum(-1)
 
 
-def _brute_knn(x: torch.Tensor, y: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _brute_knn(x: torch.Tensor, y: torch.Tensor, k: int, distances: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
     B, N, _ = x.shape
     M = y.shape[1]
     rows = max(1, _CHUNK_ELEMENTS // max(M, 1))
@@ -105,4 +109,4 @@ def _brute_knn(x: torch.Tensor, y: torch.Tensor, k: int) -> tuple[torch.Tensor, 
         out_i.append(torch.topk(d2, k, dim=-1, largest=False).indices)
     idx = torch.cat(out_i, 1)
     # Distances recomputed from the coordinates: exact, not the cancellation-prone expansion.
-    return _gather_d2(x, y, idx), idx
+    return (_gather_d2(x, y, idx) if distances else None), idx

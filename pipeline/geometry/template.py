@@ -70,7 +70,7 @@ def average_shape(
     for j in range(steps):
         pick = torch.randperm(S, generator=gen)[: min(batch, S)]
         targets = kernel.prepare(shapes[pick])
-        grad, _ = kernel.gradient(x.expand(len(pick), -1, -1), targets)
+        grad, _ = kernel.gradient(x.expand(len(pick), -1, -1), targets, chamfer=False)
         x = x - config.eta * grad.mean(0, keepdim=True)
         if progress is not None:
             progress(j + 1)
