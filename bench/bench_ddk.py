@@ -34,7 +34,7 @@ def _setup(kind: str):
             mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.3 + 0.02 * b)
             targets.append(trimesh.sample.sample_surface(mesh, M, seed=b)[0])
         points = torch.tensor(np.stack(targets), dtype=torch.float32)
-        cfg = DDKConfig(steps=500, interval=50, lambda_c=1.0, lambda_p=0.01, tau=200.0)
+        cfg = DDKConfig(steps=500, interval=50, lambda_c=1.0, lambda_p=0.01, relaxation_steps=200.0)
         return DeformationKernel(cfg, template), points, None, None
     V, M = 5000, 10000
     v, f = sphere_mesh(V)
@@ -42,7 +42,7 @@ def _setup(kind: str):
     box = trimesh.creation.box(extents=(1.1, 0.9, 0.7))
     pts, face = trimesh.sample.sample_surface(box, M, seed=0)
     cfg = DDKConfig(steps=2000, interval=50, lambda_c=1.0, lambda_e=0.8, lambda_n=0.01, lambda_l=0.15,
-                    lambda_p=0.01, tau=800.0, laplacian_reference="template")
+                    lambda_p=0.01, relaxation_steps=800.0, laplacian_reference="template")
     topo = topology_from_faces(f, V)
     points = torch.tensor(pts, dtype=torch.float32)[None]
     normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]

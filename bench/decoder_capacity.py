@@ -26,7 +26,7 @@ import torch
 import zarr
 from torch import nn
 
-from trainer.ceilings import _data_ends, replayed_training_shapes
+from trainer.ceilings import data_ends, replayed_training_shapes
 from trainer.metrics import chamfer_distance
 from trainer.model import ModelConfig, fourier_features, fourier_width
 from trainer.network import DDMNetwork
@@ -69,7 +69,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
 
     points, rows = replayed_training_shapes(args.store, args.shapes, args.seed)
-    ends = _data_ends(args.store, rows)
+    ends = data_ends(args.store, rows)
     template = np.asarray(zarr.open_group(args.store, mode="r")["template_vertices"][:], dtype=np.float32)
     print(f"{len(points)} training shapes; chamfer to their own points: template "
           f"{np.mean([chamfer_distance(template, p) for p in points]):.5f}, DDK data ends "

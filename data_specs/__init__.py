@@ -4,6 +4,7 @@ Imports numpy and zarr only (never torch, pymeshlab or either side of the projec
 """
 
 from .mock import mock_trajectory_store
+from .reader import TrajectoryStore
 from .spec import (
     DDKSection, ExperimentSection, NormalizeSection, SampleSection, SourceSection, Spec, SpecError,
     TemplateSection, TrainSection, load_spec, spec_from_dict,
@@ -20,5 +21,5 @@ __all__ = [
     "TemplateSection", "TrainSection", "load_spec", "spec_from_dict", "SCHEMA", "SCHEMA_VERSION", "SPLITS",
     "StoreError", "StoreInfo", "create_store", "frame_times", "frames_chunk", "open_store", "validate_store",
     "read_shape", "verify_store", "write_shape", "mock_trajectory_store", "SPECS_DIR", "quantum_max_error",
-    "snap_to_quantum",
+    "snap_to_quantum", "TrajectoryStore",
 ]

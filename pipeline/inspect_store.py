@@ -5,11 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import zarr
 from rich.console import Console
 from rich.table import Table
 
-from data_specs import read_shape, validate_store
+from data_specs import TrajectoryStore
 
 
 def _disk_bytes(path: Path) -> int:
@@ -18,27 +17,26 @@ def _disk_bytes(path: Path) -> int:
 
 def describe(path: str | Path) -> dict:
     """Summary of a store as plain JSON-able values."""
-    info = validate_store(path, check_values=False)
-    g = zarr.open_group(str(path), mode="r")
-    frames = g["frames"]
-    raw = sum(int(np.prod(g[name].shape)) * np.dtype(g[name].dtype).itemsize
-              for name in ("frames", "target_points", "target_normals"))
+    store = TrajectoryStore(path, check_values=False)
+    info = store.info
+    V, M, K = info.n_vertices, info.n_target_points, info.n_frames
+    raw = 4 * info.n_shapes * (K * V * 3 + 2 * M * 3)  # float32 frames, target points and normals
     disk = _disk_bytes(Path(path))
-    cd = np.asarray(g["final_chamfer"][:])[info.complete]
-    ids = list(g["shape_id"][:])
+    cd = store.final_chamfer[info.complete]
+    ids = store.shape_ids
     return {
-        "path": str(path), "schema_version": int(g.attrs["schema_version"]), "task": info.task,
+        "path": str(path), "schema_version": int(store.attrs["schema_version"]), "task": info.task,
         "shapes": info.n_shapes, "complete": info.n_complete,
         "incomplete_ids": [ids[i] for i in np.flatnonzero(~info.complete)][:20],
         "frames": info.n_frames, "steps": info.steps, "interval": info.interval,
-        "vertices": info.n_vertices, "template_faces": int(g["template_faces"].shape[0]),
-        "target_points": info.n_target_points, "frames_chunks": list(frames.chunks),
+        "vertices": info.n_vertices, "template_faces": int(len(store.template_faces)),
+        "target_points": info.n_target_points, "frames_chunks": [1, store.frames_per_chunk, V, 3],
         "bytes_on_disk": disk, "bytes_uncompressed": raw, "compression_ratio": raw / max(disk, 1),
         "bytes_per_shape": disk / max(info.n_complete, 1),
         "quantum_bits": info.quantum_bits, "coordinate_max_abs_error": info.max_abs_error,
         "final_chamfer": None if cd.size == 0 else {
             "min": float(cd.min()), "median": float(np.median(cd)), "mean": float(cd.mean()), "max": float(cd.max())},
-        "spec_sha256": info.spec_sha256, "pipeline_version": g.attrs.get("pipeline_version"),
+        "spec_sha256": info.spec_sha256, "pipeline_version": store.attrs.get("pipeline_version"),
         "splits": {name: int((info.split == code).sum()) for name, code in (("train", 0), ("val", 1), ("test", 2))},
     }
 
@@ -73,31 +71,21 @@ def print_description(d: dict, console: Console) -> None:
     console.print(table)
 
 
-def _shape_index(g: zarr.Group, shape: str) -> int:
-    ids = list(g["shape_id"][:])
-    if shape in ids:
-        return ids.index(shape)
-    if shape.isdigit() and int(shape) < len(ids):
-        return int(shape)
-    raise ValueError(f"no shape {shape!r} in the store; shape ids start {ids[:5]} (an index works too)")
-
-
 def export_frames(path: str | Path, shape: str, out_dir: str | Path) -> list[Path]:
     """Every frame of one shape as PLY (point clouds) or OBJ with normals (meshes)."""
     from .io.meshes import vertex_normals, write_obj, write_ply_points
 
-    g = zarr.open_group(str(path), mode="r")
-    s = _shape_index(g, shape)
-    if not g["complete"][s]:
+    store = TrajectoryStore(path, check_values=False)
+    s = store.row(shape)
+    if not store.info.complete[s]:
         raise ValueError(f"shape {shape!r} is not complete yet; finish it with `ddm-pipeline ddk SPEC --resume`")
-    frames = read_shape(g, "frames", s, where=str(path))
-    faces = np.asarray(g["template_faces"][:])
-    times = g.attrs["frame_times"]
+    frames = store.frames(s)
+    faces = store.template_faces
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for k, t in enumerate(times):
-        name = out_dir / f"{g['shape_id'][s]}_t{t:05d}"
+    for k, t in enumerate(store.info.frame_times):
+        name = out_dir / f"{store.shape_ids[s]}_t{int(t):05d}"
         if faces.size:
             written.append(write_obj(name.with_suffix(".obj"), frames[k], faces, vertex_normals(frames[k], faces)))
         else:
@@ -116,14 +104,14 @@ def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: in
 
     from .render import DEFAULT_VIEW, render_strip
 
-    g = zarr.open_group(str(path), mode="r")
-    s = _shape_index(g, shape)
-    frames = read_shape(g, "frames", s, where=str(path))
-    targets = read_shape(g, "target_points", s, where=str(path))
-    times = list(g.attrs["frame_times"])
-    faces = np.asarray(g["template_faces"][:])
+    store = TrajectoryStore(path, check_values=False)
+    s = store.row(shape)
+    frames = store.frames(s)
+    targets = store.target_points(s)
+    times = [int(t) for t in store.info.frame_times]
+    faces = store.template_faces
     pick = np.unique(np.linspace(len(times) - 1, 0, min(panels, len(times))).round().astype(int))[::-1]
     items = [frames[k] for k in pick]
     titles = [f"t = {times[k]}" for k in pick]
-    view = view or TASK_VIEWS.get(str(g.attrs.get("task", "")), DEFAULT_VIEW)
+    view = view or TASK_VIEWS.get(store.info.task, DEFAULT_VIEW)
     return render_strip(items, faces if faces.size else None, png, titles=titles, view=view, points=targets)

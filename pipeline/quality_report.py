@@ -10,7 +10,7 @@ import zarr
 from rich.console import Console
 from rich.table import Table
 
-from data_specs import Spec, validate_store
+from data_specs import Spec, TrajectoryStore
 
 from .quality import mesh_quality
 from .stages.interim import StageError
@@ -51,15 +51,14 @@ def mouth_region(template: np.ndarray, meta: Path, radius: float = 0.08) -> np.n
 def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
     """mesh_quality of every complete shape's final frame; for faces also the mouth-region error
     (landmarks from :func:`find_face_meta`; ``console`` is told when there are none)."""
-    info = validate_store(spec.trajectory_store)
-    g = zarr.open_group(str(spec.trajectory_store), mode="r")
-    faces = np.asarray(g["template_faces"][:])
+    store = TrajectoryStore(spec.trajectory_store)
+    faces = store.template_faces
     if faces.size == 0:
         raise StageError(f"{spec.trajectory_store}: a point-cloud store has no mesh to assess")
-    template = np.asarray(g["template_vertices"][:], np.float64)
+    template = store.template_vertices.astype(np.float64)
     norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
-    ids = list(g["shape_id"][:])
-    src_paths = list(g["source_path"][:])
+    ids = store.shape_ids
+    src_paths = store.source_paths
     region = None
     if spec.experiment.task == "face":
         meta = find_face_meta(spec, src_paths)
@@ -70,13 +69,13 @@ def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
                           f"the template or the targets (put one in {where}; see ../shared/data/faces/{FACE_META})",
                           soft_wrap=True)
     rows = []
-    for s in np.flatnonzero(info.complete):
-        v = np.asarray(g["frames"][s, 0], np.float64)
+    for s in store.shapes():
+        v = store.frames(s, 0).astype(np.float64)
         true = None
         if norm is not None and "meshes" in norm and spec.experiment.task == "face":
             tv = np.asarray(norm["meshes"][str(s)]["vertices"][:], np.float64)
             true = tv if tv.shape == v.shape else None
-        q = mesh_quality(v, faces, template, np.asarray(g["target_points"][s]), np.asarray(g["target_normals"][s]),
+        q = mesh_quality(v, faces, template, store.target_points(s), store.target_normals(s),
                          true_vertices=true, region=region)
         rows.append({"shape_id": ids[s], **q})
     return rows
@@ -89,10 +88,9 @@ def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
 
     from .io.meshes import InputError
 
-    info = validate_store(spec.trajectory_store)
-    g = zarr.open_group(str(spec.trajectory_store), mode="r")
-    faces = np.asarray(g["template_faces"][:])
-    template = np.asarray(g["template_vertices"][:], np.float64)
+    store = TrajectoryStore(spec.trajectory_store)
+    faces = store.template_faces
+    template = store.template_vertices.astype(np.float64)
     if faces.size == 0:
         raise StageError(f"{spec.trajectory_store}: a point-cloud store has no mesh to assess")
     try:
@@ -102,15 +100,16 @@ def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
     if samples.ndim != 3 or samples.shape[1:] != template.shape:
         raise InputError(samples_npy, f"shape {samples.shape} does not match the template's {template.shape}",
                          "sample from a checkpoint trained on this spec's store (GDK samples have no mesh)")
-    targets = [np.asarray(g["target_points"][s]) for s in np.flatnonzero(info.complete)]
-    target_ids = [list(g["shape_id"][:])[s] for s in np.flatnonzero(info.complete)]
+    rows_done = store.shapes()
+    targets = [store.target_points(s) for s in rows_done]
+    target_ids = [store.shape_ids[s] for s in rows_done]
     trees = [cKDTree(t) for t in targets]
     rows = []
     for i, v in enumerate(np.asarray(samples, np.float64)):
         tree_v = cKDTree(v)
         cds = [(tr.query(v)[0] ** 2).mean() + (tree_v.query(t)[0] ** 2).mean() for tr, t in zip(trees, targets)]
         nearest = int(np.argmin(cds))
-        q = mesh_quality(v, faces, template, targets[nearest], np.asarray(g["target_normals"][np.flatnonzero(info.complete)[nearest]]))
+        q = mesh_quality(v, faces, template, targets[nearest], store.target_normals(rows_done[nearest]))
         rows.append({"shape_id": f"sample_{i:04d} (nearest {target_ids[nearest]})", **q})
     return rows
 

@@ -10,7 +10,7 @@ from pipeline.geometry.neighbors import nearest
 from pipeline.geometry.template import gaussian_points, sphere_mesh
 from pipeline.geometry.topology import topology_from_faces
 
-PCL = dict(steps=500, interval=50, eta=1.0, lambda_c=1.0, lambda_p=0.01, tau=500 / 2.5)
+PCL = dict(steps=500, interval=50, eta=1.0, lambda_c=1.0, lambda_p=0.01)  # tau: steps / 2.5
 MESH = dict(lambda_c=1.0, lambda_e=0.8, lambda_n=0.01, lambda_l=0.15, lambda_p=0.01, laplacian_reference="template")
 
 
@@ -61,7 +61,7 @@ def test_pointcloud_ddk_converges_to_noise_floor_gradually(blob, name):
 def test_unnormalised_step_would_diverge(blob):
     """The reason for tau: the paper's sum-reduced loss with eta = 1 and no normaliser blows up."""
     target, _ = sample(surface("sphere"), 2048, seed=1)
-    cfg = DDKConfig(**{**PCL, "steps": 20, "interval": 10, "tau": 1.0})
+    cfg = DDKConfig(**{**PCL, "steps": 20, "interval": 10, "relaxation_steps": 1.0})
     result = DeformationKernel(cfg, blob).run(target[None], None, seeds=[0])
     assert not torch.isfinite(result.final_chamfer).all() or result.final_chamfer.item() > 1.0
 
@@ -75,7 +75,7 @@ def test_sphere_mesh_deforms_to_box_and_stays_valid():
     v, f = sphere_mesh(1200)
     template = torch.tensor(v, dtype=torch.float32)
     target, normals = sample(trimesh.creation.box(extents=(1.2, 1.0, 0.8)), 5000, seed=0)
-    cfg = DDKConfig(steps=400, interval=10, tau=400 / 2.5, **MESH)
+    cfg = DDKConfig(steps=400, interval=10, **MESH)
     result = DeformationKernel(cfg, template, topology_from_faces(f, len(v))).run(target[None], normals[None], seeds=[0])
     out = result.frames[0, 0].double().numpy()
     mesh = trimesh.Trimesh(out, f, process=False)
@@ -113,3 +113,18 @@ def test_trajectory_does_not_depend_on_batch_composition(blob):
 def test_mesh_terms_require_faces(blob):
     with pytest.raises(ValueError, match="mesh template"):
         DeformationKernel(DDKConfig(lambda_e=0.8), blob)
+
+
+def test_ddk_config_is_the_spec_section_plus_threads():
+    """One declaration of the [ddk] fields: the kernel's config is the spec section (its tau
+    property included) plus the run's threads, copied whole by from_section."""
+    import dataclasses
+
+    from data_specs import DDKSection
+
+    names = [f.name for f in dataclasses.fields(DDKConfig)]
+    assert names == [f.name for f in dataclasses.fields(DDKSection)] + ["workers"]
+    section = DDKSection(steps=40, interval=10, relaxation_steps=7.0, lambda_p=0.02, solver="arap")
+    cfg = DDKConfig.from_section(section, workers=2)
+    assert (cfg.tau, cfg.lambda_p, cfg.solver, cfg.workers, cfg.steps) == (7.0, 0.02, "arap", 2, 40)
+    assert DDKConfig(steps=50).tau == 50 / 2.5

@@ -197,7 +197,7 @@ def test_gradient_smoothing_makes_the_ddk_motion_coherent():
     targets = torch.randn(2, 256, 3, generator=g) * torch.tensor([0.5, 0.1, 0.1])
     shares = {}
     for passes in (0, 10):
-        cfg = DDKConfig(steps=40, interval=10, tau=16.0, lambda_p=0.01, noise_std_start=0.0,
+        cfg = DDKConfig(steps=40, interval=10, relaxation_steps=16.0, lambda_p=0.01, noise_std_start=0.0,
                         smoothing_passes=passes, smoothing_passes_end=0)
         frames = DeformationKernel(cfg, template).run(targets, None, [0, 1]).frames.numpy()
         shares[passes] = float(np.mean([rough_share(f)[0][0] for f in frames]))

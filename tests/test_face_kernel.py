@@ -47,7 +47,7 @@ def _run(section, faces) -> np.ndarray:
     if cfg.solver == "arap":
         cfg = replace(cfg, eta=min(1.0, cfg.eta * shrink))
     else:
-        cfg = replace(cfg, tau=cfg.tau / shrink)
+        cfg = replace(cfg, relaxation_steps=cfg.tau / shrink)
     cfg = replace(cfg, steps=STEPS, interval=STEPS)
     t = torch.tensor(template, dtype=torch.float32)
     kernel = DeformationKernel(cfg, t, topology_from_faces(f, len(t)))

@@ -9,7 +9,7 @@ from torch.utils.data import DataLoader
 
 import zarr
 
-from data_specs import SpecError, load_spec, mock_trajectory_store, validate_store
+from data_specs import SpecError, TrajectoryStore, load_spec, mock_trajectory_store
 from trainer.data import TrajectoryPairs
 from trainer.step_sampling import motion_repeats, step_motion, store_repeats, uniform_repeats
 
@@ -65,12 +65,11 @@ def _accelerating_store(path, n_shapes, steps, seed=0):
 
 def test_store_repeats_by_hand(tmp_path):
     path = _accelerating_store(tmp_path / "a.zarr", n_shapes=3, steps=10)  # K = 6, steps move 1, 3, 5, 7, 9
-    info = validate_store(path)
-    (m, w), = store_repeats([str(path)], [info], "motion")
+    (m, w), = store_repeats([TrajectoryStore(path)], "motion")
     # 2 * 5 * (1, 3, 5, 7, 9) / 25 = 0.4, 1.2, 2, 2.8, 3.6 -> 1, 1, 2, 3, 4 (at least 1); w = (11 / 5) / m
     assert m.tolist() == [0, 1, 1, 2, 3, 4]
     np.testing.assert_allclose(w, [0, 2.2, 2.2, 1.1, 2.2 / 3, 0.55])
-    (mu, wu), = store_repeats([str(path)], [info], "uniform")
+    (mu, wu), = store_repeats([TrajectoryStore(path)], "uniform")
     assert mu.tolist() == [0, 1, 1, 1, 1, 1] and wu.tolist() == [0, 1, 1, 1, 1, 1]
 
 
@@ -101,8 +100,7 @@ def test_two_stores_weighted_epoch_mean_is_the_mean_over_all_pairs(tmp_path):
     """Stores of different K: one weight factor keeps the weighted epoch mean equal to the uniform one."""
     paths = [str(_accelerating_store(tmp_path / "a.zarr", 3, steps=10)),
              str(_accelerating_store(tmp_path / "b.zarr", 2, steps=16, seed=1))]
-    infos = [validate_store(p) for p in paths]
-    reps = store_repeats(paths, infos, "motion")
+    reps = store_repeats([TrajectoryStore(p) for p in paths], "motion")
     assert reps[0][0].tolist() != [0] + [1] * 5 and len(reps[1][0]) == 9
     loss = {(st, k): 1.0 + 0.37 * k + st for st in range(2) for k in range(1, 9)}  # any per-pair loss
     def epoch_mean(ds):
@@ -134,7 +132,7 @@ def test_template_repeats_give_the_template_pair_half_of_every_epoch(tmp_path):
     assert template_repeats(2)[0].tolist() == [0, 1]
     path = tmp_path / "m.zarr"
     mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
-    ds = TrajectoryPairs([str(path)], split=None, repeats=store_repeats([str(path)], [validate_store(path)], "template"))
+    ds = TrajectoryPairs([str(path)], split=None, repeats=store_repeats([TrajectoryStore(path)], "template"))
     ks = Counter(int(item["k"]) for item in ds)
     assert ks == {1: 3, 2: 3, 3: 3, 4: 3, 5: 12}
 
@@ -148,7 +146,7 @@ def test_template_only_repeats_visit_the_template_pair_alone(tmp_path):
     path = tmp_path / "m.zarr"
     mock_trajectory_store(path, n_shapes=3, steps=10, interval=2, n_points=16)
     ds = TrajectoryPairs([str(path)], split=None,
-                         repeats=store_repeats([str(path)], [validate_store(path)], "template_only"))
+                         repeats=store_repeats([TrajectoryStore(path)], "template_only"))
     assert Counter(int(item["k"]) for item in ds) == {5: 15}
     assert ds.pairs_per_epoch == 15
 
@@ -160,4 +158,4 @@ def test_motion_step_sampling_reads_are_verified(tmp_path):
 
     path = mock_store_missing_chunk(tmp_path, "frames", 1)
     with pytest.raises(StoreError, match="shape 1 .*mock_0001"):
-        store_repeats([str(path)], [validate_store(path)], "motion")
+        store_repeats([TrajectoryStore(path)], "motion")

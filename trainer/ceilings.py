@@ -20,14 +20,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import zarr
-
-from data_specs import SPLITS, read_shape, validate_store
+from data_specs import TrajectoryStore
 
 from .evaluate import load_clouds
 from .metrics import chamfer_distance, compute_all_metrics
 
-__all__ = ["CEILING_ROWS", "replayed_training_shapes", "generator_ceilings", "format_ceilings"]
+__all__ = ["CEILING_ROWS", "replayed_training_shapes", "data_ends", "generator_ceilings", "format_ceilings"]
 
 CEILING_ROWS = ("samples", "reconstructions", "ddk_data_ends", "replayed")
 _KEYS = ("MMD-CD", "COV-CD", "1-NNA-CD")
@@ -37,30 +35,25 @@ def replayed_training_shapes(store: str | Path, n: int, seed: int) -> tuple[np.n
     """(clouds (n', M, 3), rows (n',)): a seeded random subset of n training shapes of the store,
     in store order (n' = min(n, training shapes)); `rows` index the store's complete training
     shapes. Random, because a store keeps its shapes in source order, often grouped."""
-    train = _training_rows(store)
+    trajectories = TrajectoryStore(store)
+    train = _training_rows(trajectories)
     rows = np.sort(np.random.default_rng(seed).choice(len(train), size=min(n, len(train)), replace=False))
-    return _read_rows(store, "target_points", train[rows]), rows
+    return np.stack([trajectories.target_points(s) for s in train[rows]]).astype(np.float32), rows
 
 
-def _training_rows(store: str | Path) -> np.ndarray:
+def _training_rows(store: TrajectoryStore) -> np.ndarray:
     """Store rows of the complete training shapes, in store order (ValueError when there are none)."""
-    info = validate_store(store)
-    rows = np.flatnonzero(info.complete & (info.split == SPLITS["train"]))
+    rows = store.shapes("train")
     if not len(rows):
-        raise ValueError(f"{store}: no complete shapes in split 'train'")
+        raise ValueError(f"{store.path}: no complete shapes in split 'train'")
     return rows
 
 
-def _read_rows(store: str | Path, array: str, shapes: np.ndarray, frame: int | None = None) -> np.ndarray:
-    """Verified reads of array[shape] (frames: of one frame) for the store rows `shapes`: (n, V, 3)."""
-    g = zarr.open_group(str(store), mode="r")
-    extra = () if frame is None else (frame,)
-    return np.stack([read_shape(g, array, int(s), *extra, where=str(store)) for s in shapes]).astype(np.float32)
-
-
-def _data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
-    """Frame 0 (the DDK's last state) of the complete training shapes `rows`: (n, V, 3)."""
-    return _read_rows(store, "frames", _training_rows(store)[rows], frame=0)
+def data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
+    """Frame 0 (the DDK's last state) of the complete training shapes `rows` (positions among
+    them, as :func:`replayed_training_shapes` picks them): (n, V, 3)."""
+    trajectories = TrajectoryStore(store)
+    return trajectories.data_ends(_training_rows(trajectories)[rows])
 
 
 def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "test", seed: int = 1,
@@ -87,7 +80,7 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
         elif row == "reconstructions" and latent:
             clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=refs).samples
         elif row == "ddk_data_ends":
-            clouds[row] = _data_ends(store, picked)
+            clouds[row] = data_ends(store, picked)
         elif row == "replayed":
             clouds[row] = replayed
     # the shapes each row's clouds stand for, one to one: the rows' own error in store units

@@ -19,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from data_specs import SPLITS, StoreError, StoreInfo, read_shape, validate_store
+from data_specs import SPLITS, StoreError, StoreInfo, TrajectoryStore
 
 
 @dataclass(frozen=True)
@@ -33,17 +32,17 @@ class Unit:
     k_stop: int
 
 
-def open_stores(paths: Sequence[str | Path]) -> list[StoreInfo]:
+def open_stores(paths: Sequence[str | Path]) -> list[TrajectoryStore]:
     """Validate every store and check they can be batched together (same V, M, task)."""
-    infos = [validate_store(p) for p in paths]
-    if not infos:
+    stores = [TrajectoryStore(p) for p in paths]
+    if not stores:
         raise StoreError("no trajectory store given (set [train].stores or pass --store)")
-    first = infos[0]
-    for info in infos[1:]:
+    first = stores[0].info
+    for info in (s.info for s in stores[1:]):
         if (info.n_vertices, info.n_target_points, info.task) != (first.n_vertices, first.n_target_points, first.task):
             raise StoreError(f"{info.path}: V={info.n_vertices}, M={info.n_target_points}, task={info.task} differ from "
                              f"{first.path}; stores trained together must match")
-    return infos
+    return stores
 
 
 def make_units(infos: Sequence[StoreInfo], split: str | None, chunk_frames: Sequence[int]) -> list[Unit]:
@@ -86,9 +85,9 @@ class TrajectoryPairs(IterableDataset):
                  shuffle: bool = True, repeats: Sequence[tuple[np.ndarray, np.ndarray]] | None = None):
         super().__init__()
         self.paths = [str(p) for p in stores]
-        self.infos = open_stores(self.paths)
-        self.chunk_frames = [int(zarr.open_group(p, mode="r")["frames"].chunks[1]) for p in self.paths]
-        self.units = make_units(self.infos, split, self.chunk_frames)
+        self.stores = open_stores(self.paths)
+        self.infos = [s.info for s in self.stores]
+        self.units = make_units(self.infos, split, [s.frames_per_chunk for s in self.stores])
         if not self.units:
             raise StoreError(f"{self.paths}: no complete shapes in split {split!r}")
         self.split = split
@@ -123,21 +122,18 @@ class TrajectoryPairs(IterableDataset):
     def pairs_per_epoch(self) -> int:
         return sum(self._visits(u.store, k)[0] for u in self.units for k in range(u.k_start, u.k_stop))
 
-    def _per_shape(self, array: str, max_shapes: int | None = None) -> Iterator[np.ndarray]:
-        """array[shape] for each shape of this split (at most `max_shapes`), one read at a time, in
-        store order (the same on every rank and every resume)."""
-        groups = [zarr.open_group(p, mode="r") for p in self.paths]
-        firsts = [u for u in self.units if u.k_start == 1]  # one unit per shape starts at the first pair
-        for unit in firsts[:max_shapes]:
-            yield read_shape(groups[unit.store], array, unit.shape, where=self.paths[unit.store])
+    def _first_units(self, max_shapes: int | None = None) -> list[Unit]:
+        """One unit per shape of this split (the one starting at the first pair), at most
+        `max_shapes`, in store order (the same on every rank and every resume)."""
+        return [u for u in self.units if u.k_start == 1][:max_shapes]
 
     def training_trajectories(self, max_shapes: int) -> Iterator[np.ndarray]:
-        """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split."""
-        return self._per_shape("frames", max_shapes)
+        """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split, one read at a time."""
+        return (self.stores[u.store].frames(u.shape) for u in self._first_units(max_shapes))
 
     def shape_targets(self) -> Iterator[np.ndarray]:
-        """The target points (M, 3) of every shape of this split."""
-        return self._per_shape("target_points")
+        """The target points (M, 3) of every shape of this split, one read at a time."""
+        return (self.stores[u.store].target_points(u.shape) for u in self._first_units())
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -155,10 +151,9 @@ class TrajectoryPairs(IterableDataset):
     def __iter__(self) -> Iterator[dict]:
         units, slot = self._my_units()
         rng = np.random.default_rng([self.seed, self.epoch, 1 + slot])
-        groups = [zarr.open_group(p, mode="r") for p in self.paths]
         buffer: list[dict] = []
         for unit in units:
-            for item in self._read(groups, unit):
+            for item in self._read(unit):
                 if not self.shuffle:
                     yield item
                     continue
@@ -172,15 +167,14 @@ class TrajectoryPairs(IterableDataset):
             for j in rng.permutation(len(buffer)):
                 yield buffer[j]
 
-    def _read(self, groups: list[zarr.Group], unit: Unit) -> Iterator[dict]:
-        g = groups[unit.store]
-        info = self.infos[unit.store]
-        where = self.paths[unit.store]
+    def _read(self, unit: Unit) -> Iterator[dict]:
+        store = self.stores[unit.store]
+        info = store.info
         # verified reads: a damaged or missing chunk is an error naming the shape, never NaN pairs
-        frames = read_shape(g, "frames", unit.shape, slice(unit.k_start - 1, unit.k_stop), where)  # (n+1, V, 3)
+        frames = store.frames(unit.shape, slice(unit.k_start - 1, unit.k_stop))  # (n+1, V, 3)
         # frame 0 is in this unit's read unless the trajectory spans several chunks
-        x_end = torch.from_numpy(frames[0] if unit.k_start == 1 else read_shape(g, "frames", unit.shape, 0, where))
-        x_data = torch.from_numpy(read_shape(g, "target_points", unit.shape, where=where))
+        x_end = torch.from_numpy(frames[0] if unit.k_start == 1 else store.frames(unit.shape, 0))
+        x_data = torch.from_numpy(store.target_points(unit.shape))
         T = float(info.steps)
         for k in range(unit.k_start, unit.k_stop):
             row = k - unit.k_start + 1

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from data_specs import SPLITS, read_shape, validate_store
+from data_specs import SPLITS, TrajectoryStore
 
 POINT_FILES = (".npy", ".ply", ".pts", ".txt", ".xyz")
 
@@ -32,20 +32,10 @@ def _load_clouds(path: Path, split: str) -> np.ndarray:
     if not path.exists():
         raise FileNotFoundError(f"{path}: not found")
     if path.suffix == ".zarr" or (path / "zarr.json").exists():
-        import zarr
-
-        info = validate_store(path)
-        keep = info.complete.copy()
-        if split != "all":
-            if split not in SPLITS:
-                raise ValueError(f"--split must be train, val, test or all, got {split!r}")
-            keep &= info.split == SPLITS[split]
-        if not keep.any():
-            raise ValueError(f"{path}: no complete shapes in split {split!r}")
-        g = zarr.open_group(str(path), mode="r")
+        if split != "all" and split not in SPLITS:
+            raise ValueError(f"--split must be train, val, test or all, got {split!r}")
         # verified reads: a damaged chunk is an error naming the shape and the fix, never NaN clouds
-        return np.stack([read_shape(g, "target_points", int(s), where=str(path))
-                         for s in np.flatnonzero(keep)]).astype(np.float32)
+        return TrajectoryStore(path).target_clouds(split)
     if path.is_dir():
         files = sorted(f for f in path.iterdir() if f.suffix.lower() in POINT_FILES)
         if not files:
@@ -111,8 +101,8 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
 
     ckpt = load_checkpoint(checkpoint)
     template = ckpt["template_vertices"].numpy()
-    info = validate_store(store, check_values=False)
-    present = [s for s in ("val", "test") if (info.complete & (info.split == SPLITS[s])).any()]
+    trajectories = TrajectoryStore(store, check_values=False)
+    present = [s for s in ("val", "test") if len(trajectories.shapes(s))]
     parts = [load_clouds(store, s) for s in present]
     if not parts:
         raise ValueError(f"{store}: no val or test shapes to judge the samples on; give [source] a held-out split")

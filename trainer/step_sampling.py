@@ -25,9 +25,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import zarr
 
-from data_specs import SPLITS, StoreInfo, read_shape
+from data_specs import TrajectoryStore
 
 __all__ = ["EPOCH_FACTOR", "step_motion", "motion_repeats", "uniform_repeats", "template_repeats",
            "template_only_repeats", "store_repeats"]
@@ -90,9 +89,9 @@ def template_only_repeats(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     return repeats, weights
 
 
-def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
+def store_repeats(stores: Sequence[TrajectoryStore], mode: str,
                   max_shapes: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(repeats, weights) per store for `mode` ("uniform" | "motion").
+    """(repeats, weights) per store (`data_specs.TrajectoryStore`) for `mode`.
 
     The motion is measured on the first `max_shapes` complete training shapes of each store,
     one shape read at a time (memory: one trajectory), so every rank and every resume computes
@@ -100,6 +99,7 @@ def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
     w_k = (sum_s N_s sum_k m_sk) / (sum_s N_s (K_s - 1)) / m_k with N_s the store's training
     shapes, so the epoch's weighted mean is still the uniform mean over all pairs.
     """
+    infos = [store.info for store in stores]
     if mode == "uniform":
         return [uniform_repeats(info.n_frames) for info in infos]
     if mode == "template":
@@ -109,15 +109,13 @@ def store_repeats(paths: Sequence[str], infos: Sequence[StoreInfo], mode: str,
     if mode != "motion":
         raise ValueError(f"step_sampling must be 'uniform', 'motion', 'template' or 'template_only', got {mode!r}")
     repeats, counts = [], []
-    for path, info in zip(paths, infos):
-        train = info.complete & (info.split == SPLITS["train"])
-        shapes = np.flatnonzero(train)[:max_shapes]
-        group = zarr.open_group(str(path), mode="r")
+    for store, info in zip(stores, infos):
+        train = store.shapes("train")
         ms = np.zeros(info.n_frames)
-        for s in shapes:  # verified reads: a damaged chunk is an error naming the shape and the fix
-            ms += step_motion(read_shape(group, "frames", int(s), where=str(path))[None]) ** 2
-        repeats.append(motion_repeats(np.sqrt(ms / max(len(shapes), 1)))[0])
-        counts.append(int(train.sum()))
+        for s in train[:max_shapes]:  # verified reads: a damaged chunk is an error naming the shape and the fix
+            ms += step_motion(store.frames(s)[None]) ** 2
+        repeats.append(motion_repeats(np.sqrt(ms / max(len(train[:max_shapes]), 1)))[0])
+        counts.append(len(train))
     visits = sum(n * int(m.sum()) for n, m in zip(counts, repeats))
     pairs = sum(n * (len(m) - 1) for n, m in zip(counts, repeats))
     factor = visits / pairs if pairs else 1.0

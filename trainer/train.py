@@ -23,13 +23,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
-import zarr
 from rich.console import Console
 from torch.utils.data import DataLoader
 
-from data_specs import StoreError, TrainSection
+from data_specs import StoreError, TrainSection, TrajectoryStore
 
 from .checkpoint import CheckpointError, load_checkpoint, network_state, save_checkpoint
 from .data import TrajectoryPairs
@@ -166,7 +164,7 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     rule = None if resuming else build_rule(opts.kernel, opts.target, dataset, meta, opts.beta, opts.gdk_steps,
                                                 chamfer_weight=opts.chamfer_weight, inputs=opts.inputs)
     if opts.step_sampling != "uniform":
-        dataset.set_repeats(store_repeats(dataset.paths, dataset.infos, opts.step_sampling))
+        dataset.set_repeats(store_repeats(dataset.stores, opts.step_sampling))
     torch.manual_seed(opts.seed)  # same initial weights on every rank
     net = build_network(opts).to(device)
     net.standard_kl = opts.latent_schedule == "staged"
@@ -413,30 +411,18 @@ def _check_same_stores(path: Path, ckpt: dict, meta: dict) -> None:
                               f"(shapes added or removed since); resume on the same stores, or use another --output")
 
 
-def _inputs_digest(store) -> str:
-    """sha256 over what a store was built from, shape by shape: each source file's content hash,
-    shape id, split and completion. Two stores of one spec from other inputs differ here."""
-    import hashlib
-
-    g = zarr.open_group(str(store), mode="r")
-    h = hashlib.sha256()
-    for name in ("shape_id", "source_sha256"):
-        h.update("\n".join(str(v) for v in np.asarray(g[name][:])).encode())
-    for name in ("split", "complete"):
-        h.update(np.ascontiguousarray(np.asarray(g[name][:]).astype(np.int64)).tobytes())
-    return h.hexdigest()
-
-
 def _store_meta(stores) -> dict:
-    g = zarr.open_group(str(stores[0]), mode="r")
-    attrs = dict(g.attrs)
+    """What a checkpoint records of its stores: the first one's template and frame times, and per
+    store its spec hash and inputs digest (a resume refuses stores rebuilt from other inputs)."""
+    opened = [TrajectoryStore(s, check_values=False) for s in stores]
+    first = opened[0].info
     return {
-        "template_vertices": torch.from_numpy(np.asarray(g["template_vertices"][:])),
-        "template_faces": torch.from_numpy(np.asarray(g["template_faces"][:])),
-        "frame_times": list(attrs["frame_times"]), "steps": int(attrs["steps"]), "task": attrs["task"],
-        "store_specs": {str(s): dict(zarr.open_group(str(s), mode="r").attrs)["spec_sha256"] for s in stores},
-        "store_inputs": {str(s): _inputs_digest(s) for s in stores},
-        "n_target_points": int(attrs["n_target_points"]),
+        "template_vertices": torch.from_numpy(opened[0].template_vertices),
+        "template_faces": torch.from_numpy(opened[0].template_faces),
+        "frame_times": [int(t) for t in first.frame_times], "steps": first.steps, "task": first.task,
+        "store_specs": {str(s): t.info.spec_sha256 for s, t in zip(stores, opened)},
+        "store_inputs": {str(s): t.inputs_digest() for s, t in zip(stores, opened)},
+        "n_target_points": first.n_target_points,
     }
 
 

@@ -47,6 +47,8 @@ from dataclasses import dataclass
 
 import torch
 
+from data_specs import DDKSection
+
 from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
 from .neighbors import PointIndex, drop_self
@@ -54,37 +56,18 @@ from .topology import MeshTopology
 
 
 @dataclass(frozen=True)
-class DDKConfig:
-    """Hyper-parameters of one DDK run (the [ddk] section of a spec)."""
+class DDKConfig(DDKSection):
+    """Hyper-parameters of one DDK run: the [ddk] section's fields (declared once, in
+    `data_specs.DDKSection`, with `tau` its property: `relaxation_steps`, or steps / 2.5) plus the
+    run's CPU threads. The section's storage fields (batch_size, store_quantum_bits) do not
+    affect the kernel."""
 
-    steps: int = 500
-    interval: int = 50
-    eta: float = 1.0
-    lambda_c: float = 1.0
-    lambda_e: float = 0.0
-    lambda_n: float = 0.0
-    lambda_l: float = 0.0
-    lambda_p: float = 0.01
-    potential_k: int = 8
-    tau: float = 200.0
-    noise_std_start: float = 1e-4
-    noise_std_end: float = 0.0
-    laplacian_reference: str = "previous"
-    solver: str = "gradient"
-    arap_weight_start: float = 100.0
-    arap_weight_end: float = 1.0
-    point_to_plane: float = 0.5
-    reverse_weight: float = 0.1
-    smoothing_passes: int = 0
-    smoothing_passes_end: int = 0
-    smoothing_k: int = 8
     workers: int = 1
 
     @classmethod
-    def from_section(cls, ddk, workers: int = 1) -> "DDKConfig":
-        """From a `data_specs.DDKSection`: every field of the same name, `tau` from its property."""
-        names = [f.name for f in dataclasses.fields(cls) if f.name not in ("tau", "workers")]
-        return cls(**{n: getattr(ddk, n) for n in names}, tau=ddk.tau, workers=workers)
+    def from_section(cls, ddk: DDKSection, workers: int = 1) -> "DDKConfig":
+        """From a `data_specs.DDKSection`: every field, and the run's threads."""
+        return cls(**{f.name: getattr(ddk, f.name) for f in dataclasses.fields(ddk)}, workers=workers)
 
     def smoothing(self, j: int) -> int:
         """Gradient-smoothing passes of step j: linear from smoothing_passes (j = 0) to smoothing_passes_end."""

@@ -210,6 +210,25 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
     return zarr.open_group(str(store), mode="r+")
 
 
+def plan_work(n_shapes: int, batch_size: int, shard: Shard, complete: np.ndarray,
+              limit: int = 0) -> tuple[list[int], list[tuple[int, list[int]]]]:
+    """Which batches shard I/N owns (b % N == I, batch b = shapes [b*B, (b+1)*B)), and of them
+    (batch, shapes still to compute) in order, cut after `limit` shapes in all (0 = no limit)."""
+    B = batch_size
+    batches = [b for b in range((n_shapes + B - 1) // B) if b % shard.count == shard.index]
+    todo = [(b, [s for s in range(b * B, min(n_shapes, (b + 1) * B)) if not complete[s]]) for b in batches]
+    todo = [(b, pending) for b, pending in todo if pending]
+    if limit:
+        kept, total = [], 0
+        for b, pending in todo:
+            if total >= limit:
+                break
+            kept.append((b, pending[: limit - total]))
+            total += len(kept[-1][1])
+        todo = kept
+    return batches, todo
+
+
 def run_ddk(
     spec: Spec,
     shard: Shard = Shard(),
@@ -234,17 +253,7 @@ def run_ddk(
     if not resume:
         complete[:] = False
     B = spec.ddk.batch_size
-    batches = [b for b in range((S + B - 1) // B) if b % shard.count == shard.index]
-    todo = [(b, [s for s in range(b * B, min(S, (b + 1) * B)) if not complete[s]]) for b in batches]
-    todo = [(b, pending) for b, pending in todo if pending]
-    if limit:
-        kept, total = [], 0
-        for b, pending in todo:
-            if total >= limit:
-                break
-            kept.append((b, pending[: limit - total]))
-            total += len(kept[-1][1])
-        todo = kept
+    batches, todo = plan_work(S, B, shard, complete, limit)
     n_todo = sum(len(p) for _, p in todo)
     n_mine = sum(min(S, (b + 1) * B) - b * B for b in batches)
     console.print(f"ddk: {spec.trajectory_store}: shard {shard.index}/{shard.count} owns {n_mine} of {S} shapes, "

@@ -64,7 +64,7 @@ def build_template(spec: Spec, norm: zarr.Group | None, console: Console, device
     shapes = torch.tensor(np.asarray(norm["points"][np.sort(train)]), dtype=torch.float32, device=device)
     init = torch.tensor(gaussian_points(t.n_vertices, t.gaussian_std, spec.experiment.seed), dtype=torch.float32, device=device)
     cfg = DDKConfig(steps=t.average_steps, interval=t.average_steps, eta=t.average_eta, lambda_c=1.0,
-                    lambda_p=t.average_lambda_p, potential_k=spec.ddk.potential_k, tau=t.average_steps / 2.5,
+                    lambda_p=t.average_lambda_p, potential_k=spec.ddk.potential_k,  # tau: steps / 2.5
                     noise_std_start=0.0, workers=workers)
     with progress_bar(console, unit="steps") as bar:
         task = bar.add_task(f"average shape over {train.size} training shapes", total=t.average_steps)
