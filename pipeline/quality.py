@@ -41,13 +41,15 @@ def triangle_quality(v: np.ndarray, f: np.ndarray) -> dict[str, float]:
 
 def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_points: np.ndarray | None = None,
                  target_normals: np.ndarray | None = None, true_vertices: np.ndarray | None = None,
-                 region: np.ndarray | None = None) -> dict:
+                 regions: dict[str, np.ndarray] | None = None) -> dict:
     """Quality report of one mesh output v (V, 3) with the template's faces f and vertices template.
 
     With target_points/normals: chamfer (mean-reduced, both directions) and normal consistency
     (mean |cos| between face normals and the normals of the nearest target points).  With
-    true_vertices (same topology): per-vertex error (mean, p95, in the data's units), also on
-    the vertex subset `region` (e.g. the mouth), and the mean true displacement for reference.
+    true_vertices (same topology): per-vertex error (mean, p95, in the data's units), the mean
+    true displacement, their ratio `error_to_displacement` (1 = no better than not moving), and
+    per vertex subset of `regions` ({"mouth": indices, ...}) `<name>_error_mean` and
+    `<name>_error_to_displacement` (the region's mean error over its mean true displacement).
     """
     topo = mesh_topology(v, f)
     ref = mesh_topology(template, f)
@@ -72,7 +74,19 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
         out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
                     "true_displacement_mean": float(moved.mean()),
                     "error_to_displacement": float(err.mean() / max(moved.mean(), 1e-12))})
-        if region is not None and len(region):
-            out.update({"region_error_mean": float(err[region].mean()),
-                        "region_error_p95": float(np.percentile(err[region], 95))})
+        for name, idx in (regions or {}).items():
+            if len(idx):
+                out[f"{name}_error_mean"] = float(err[idx].mean())
+                out[f"{name}_error_to_displacement"] = float(err[idx].mean() / max(moved[idx].mean(), 1e-12))
     return out
+
+
+def path_to_displacement(frames: np.ndarray) -> float:
+    """How straight the vertices travel: (K, V, 3) frames (t = 0 first) -> the summed per-vertex
+    path length over the summed straight-line displacement from t = T to t = 0 (1 = every vertex
+    on a straight line at monotone pace; larger = detours and back-and-forth).  Sums, not a mean
+    of ratios, so vertices that barely move cannot dominate."""
+    frames = np.asarray(frames, np.float64)
+    path = np.linalg.norm(np.diff(frames, axis=0), axis=-1).sum()
+    straight = np.linalg.norm(frames[0] - frames[-1], axis=-1).sum()
+    return float(path / max(straight, 1e-12))

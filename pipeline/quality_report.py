@@ -12,11 +12,12 @@ from rich.table import Table
 
 from data_specs import Spec, TrajectoryStore
 
-from .quality import mesh_quality
+from .quality import mesh_quality, path_to_displacement
 from .stages.interim import StageError
 
-# Multi-PIE 68-landmark convention: points 48-67 outline the mouth.
-MOUTH_LANDMARKS = range(48, 68)
+# Multi-PIE 68-landmark convention: 0-16 the jaw line, 36-47 the eyes, 48-67 the mouth.
+FACE_REGIONS = {"mouth": range(48, 68), "jaw": range(0, 17), "eyes": range(36, 48)}
+MOUTH_LANDMARKS = FACE_REGIONS["mouth"]
 
 
 FACE_META = "face_meta.json"
@@ -36,16 +37,26 @@ def find_face_meta(spec: Spec, source_paths: list[str]) -> Path | None:
     return None
 
 
-def mouth_region(template: np.ndarray, meta: Path, radius: float = 0.08) -> np.ndarray | None:
-    """Template vertices within `radius` (normalised units) of a mouth landmark of `meta`
-    (a face_meta.json); None when it has no 68-landmark list."""
+def face_regions(template: np.ndarray, meta: Path, radius: float = 0.08) -> dict[str, np.ndarray] | None:
+    """{region: template vertex indices within `radius` (normalised units) of its landmarks} for
+    the FACE_REGIONS of a face_meta.json; None when it has no 68-landmark vertex-id list."""
     data = json.loads(meta.read_text())
     ids = next((v for k, v in data.items() if "landmark" in k.lower() and isinstance(v, list)), None)
     if not ids or len(ids) < 68:
         return None
-    mouth = template[[ids[i] for i in MOUTH_LANDMARKS]]
-    d = np.linalg.norm(template[:, None] - mouth[None], axis=-1).min(1)
-    return np.flatnonzero(d < radius)
+    out = {}
+    for name, landmarks in FACE_REGIONS.items():
+        points = template[[ids[i] for i in landmarks]]
+        d = np.linalg.norm(template[:, None] - points[None], axis=-1).min(1)
+        out[name] = np.flatnonzero(d < radius)
+    return out
+
+
+def mouth_region(template: np.ndarray, meta: Path, radius: float = 0.08) -> np.ndarray | None:
+    """Template vertices within `radius` (normalised units) of a mouth landmark of `meta`
+    (a face_meta.json); None when it has no 68-landmark list."""
+    regions = face_regions(template, meta, radius)
+    return None if regions is None else regions["mouth"]
 
 
 def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
@@ -59,25 +70,26 @@ def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
     norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
     ids = store.shape_ids
     src_paths = store.source_paths
-    region = None
+    regions = None
     if spec.experiment.task == "face":
         meta = find_face_meta(spec, src_paths)
-        region = mouth_region(template, meta) if meta else None
-        if region is None and console is not None:
+        regions = face_regions(template, meta) if meta else None
+        if regions is None and console is not None:
             where = Path(spec.template.path).parent if spec.template.path else Path(src_paths[0]).parent
-            console.print(f"quality: no mouth-region columns: no {FACE_META} with a 68-landmark vertex-id list beside "
+            console.print(f"quality: no face-region columns: no {FACE_META} with a 68-landmark vertex-id list beside "
                           f"the template or the targets (put one in {where}; see ../shared/data/faces/{FACE_META})",
                           soft_wrap=True)
     rows = []
     for s in store.shapes():
-        v = store.frames(s, 0).astype(np.float64)
+        frames = store.frames(s)
+        v = frames[0].astype(np.float64)
         true = None
         if norm is not None and "meshes" in norm and spec.experiment.task == "face":
             tv = np.asarray(norm["meshes"][str(s)]["vertices"][:], np.float64)
             true = tv if tv.shape == v.shape else None
         q = mesh_quality(v, faces, template, store.target_points(s), store.target_normals(s),
-                         true_vertices=true, region=region)
-        rows.append({"shape_id": ids[s], **q})
+                         true_vertices=true, regions=regions)
+        rows.append({"shape_id": ids[s], **q, "path_to_displacement": path_to_displacement(frames)})
     return rows
 
 
@@ -116,7 +128,8 @@ def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
 
 def print_quality(rows: list[dict], console: Console, title: str = "mesh quality of the DDK final frames (t = 0)") -> None:
     cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction", "self_intersecting_faces",
-            "min_angle_p5", "aspect_p95", "chamfer", "normal_consistency", "error_to_displacement", "region_error_mean"]
+            "min_angle_p5", "aspect_p95", "chamfer", "normal_consistency", "error_to_displacement",
+            *(f"{name}_error_to_displacement" for name in FACE_REGIONS), "path_to_displacement"]
     cols = [c for c in cols if any(c in r for r in rows)]
     table = Table(title=title)
     for c in cols:

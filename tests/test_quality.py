@@ -36,10 +36,27 @@ def test_flips_and_self_intersections_are_counted():
 def test_vertex_error_against_true_topology():
     v, f = sphere_mesh(100)
     true = v * 1.1
-    q = mesh_quality(v, f, v, true_vertices=true, region=np.arange(10))
+    q = mesh_quality(v, f, v, true_vertices=true, regions={"mouth": np.arange(10), "eyes": np.array([], int)})
     assert q["vertex_error_mean"] == pytest.approx(0.1)
     assert q["error_to_displacement"] == pytest.approx(1.0)
-    assert q["region_error_mean"] == pytest.approx(0.1)
+    assert q["mouth_error_mean"] == pytest.approx(0.1) and q["mouth_error_to_displacement"] == pytest.approx(1.0)
+    assert "eyes_error_mean" not in q  # an empty region has no column
+    # half-way to the truth on the first 10 vertices only: their ratio 0.5, the rest's 1
+    half = v.copy()
+    half[:10] = v[:10] * 1.05
+    q = mesh_quality(half, f, v, true_vertices=true, regions={"mouth": np.arange(10)})
+    assert q["mouth_error_to_displacement"] == pytest.approx(0.5)
+    assert q["error_to_displacement"] == pytest.approx((90 + 10 * 0.5) / 100)
+
+
+def test_path_to_displacement_by_hand():
+    from pipeline.quality import path_to_displacement
+
+    # one vertex: t = T at 0, then 2, then back to 1 (t = 0 first in the array): path 2 + 1, straight 1
+    frames = np.array([[[1.0, 0, 0]], [[2.0, 0, 0]], [[0.0, 0, 0]]])
+    assert path_to_displacement(frames) == pytest.approx(3.0)
+    line = np.linspace(0, 1, 6)[:, None, None] * np.array([[[0.0, 3.0, 4.0]]])
+    assert path_to_displacement(line) == pytest.approx(1.0)
 
 
 def test_face_meta_is_found_beside_the_template_first(tmp_path):
@@ -71,4 +88,9 @@ def test_face_meta_is_found_beside_the_template_first(tmp_path):
     expect = np.flatnonzero(np.linalg.norm(verts[:, None] - mouth[None], axis=-1).min(1) < 0.08)
     np.testing.assert_array_equal(region, expect)
     assert set(range(48, 68)) <= set(region.tolist())
+    from pipeline.quality_report import face_regions
+
+    regions = face_regions(verts, meta, radius=0.08)
+    np.testing.assert_array_equal(regions["mouth"], region)
+    assert set(range(0, 17)) <= set(regions["jaw"].tolist()) and set(range(36, 48)) <= set(regions["eyes"].tolist())
     assert mouth_region(verts, tmp_path / "targets" / "face_meta.json") is None  # no landmark list
