@@ -73,7 +73,8 @@ def print_description(d: dict, console: Console) -> None:
 
 def export_frames(path: str | Path, shape: str, out_dir: str | Path) -> list[Path]:
     """Every frame of one shape as PLY (point clouds) or OBJ with normals (meshes)."""
-    from .io.meshes import vertex_normals, write_obj, write_ply_points
+    from .geometry.surface import vertex_normals
+    from .io.meshes import write_obj, write_ply_points
 
     store = TrajectoryStore(path, check_values=False)
     s = store.row(shape)

@@ -15,7 +15,8 @@ from data_specs import SPECS_DIR, load_spec
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.normalize import normalize_vertices
 from pipeline.geometry.topology import topology_from_faces
-from pipeline.io.meshes import load_mesh, sample_surface
+from pipeline.geometry.surface import sample_surface
+from pipeline.io.meshes import load_mesh
 
 EXPRESSIONS = ("jawOpen", "mouthSmile_L")
 STEPS = 100  # reduced from the specs' 500, with the same total pull (tau and eta scaled below)

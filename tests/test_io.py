@@ -19,13 +19,12 @@ from pipeline.io.meshes import (
     file_sha256,
     load_mesh,
     mesh_topology,
-    sample_surface,
-    vertex_normals,
     write_obj,
     write_ply_mesh,
     write_ply_points,
 )
 from conftest import SHARED_DATA
+from pipeline.geometry.surface import sample_surface, vertex_normals
 from pipeline.io.points import MIN_POINTS, load_points
 from pipeline.render import render_meshes, render_points, render_strip
 from pipeline.synthetic import synthetic_shapes

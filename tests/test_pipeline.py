@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from data_specs import load_spec, validate_store
 from pipeline.cli import app
-from pipeline.io.meshes import sample_surface
+from pipeline.geometry.surface import sample_surface
 from pipeline.sources import shape_seed
 from pipeline.synthetic import synthetic_shapes
 

@@ -22,7 +22,8 @@ from rich.table import Table
 from data_specs import SPLITS, Spec
 
 from ..geometry.normalize import normalize_vertices
-from ..io.meshes import InputError, clean_mesh, decimate, load_mesh, sample_surface
+from ..geometry.surface import sample_surface
+from ..io.meshes import InputError, clean_mesh, decimate, load_mesh
 from ..progress import progress_bar
 from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
 from .interim import StageError, content_fingerprint, files_fingerprint, is_up_to_date, open_checked, partial_path, publish

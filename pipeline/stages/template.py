@@ -16,7 +16,8 @@ from data_specs import SPLITS, Spec
 
 from ..geometry.ddk import DDKConfig
 from ..geometry.template import average_shape, gaussian_points, sphere_mesh
-from ..io.meshes import load_mesh, vertex_normals, write_obj, write_ply_points
+from ..geometry.surface import vertex_normals
+from ..io.meshes import load_mesh, write_obj, write_ply_points
 from ..progress import progress_bar
 from .interim import StageError, content_fingerprint, content_sha256, is_up_to_date, open_checked, partial_path, publish
 from .normalize import normalize_sha256, read_normalized
