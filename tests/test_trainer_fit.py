@@ -375,3 +375,28 @@ def test_a_non_finite_loss_is_one_line_and_writes_no_checkpoint(store, tmp_path)
     assert cli.exit_code == 2, cli.output
     assert "non-finite loss at step" in cli.output and "Traceback" not in cli.output
     assert not (out / "checkpoint.pt").exists()
+
+
+def test_every_train_field_is_a_fit_option_that_reaches_the_run(tmp_path, monkeypatch):
+    """The fit command's options are the FitOptions fields by name (one list: the dataclass); each
+    given option lands in the run's options, each omitted one keeps the spec's value."""
+    import dataclasses
+    import inspect
+
+    import trainer.train as train_module
+    from data_specs import SPECS_DIR
+    from trainer import cli
+    from trainer.train import FitOptions
+
+    params = set(inspect.signature(cli.fit).parameters)
+    fields = {f.name for f in dataclasses.fields(FitOptions)}
+    assert fields - params == {"stores", "sample_steps"}  # from --store / the spec's [sample]
+    seen = {}
+    monkeypatch.setattr(train_module, "fit", lambda opts, console=None: seen.setdefault("opts", opts))
+    spec = SPECS_DIR / "demo.toml"
+    result = CliRunner().invoke(cli.app, ["fit", str(spec), "--output", str(tmp_path / "o"), "--gdk-steps", "37",
+                                          "--prior-hidden", "48", "--lr", "0.0123", "--stop-at", "5", "--kernel", "gdk"])
+    assert result.exit_code == 0, result.output
+    opts = seen["opts"]
+    assert (opts.gdk_steps, opts.prior_hidden, opts.lr, opts.stop_at, opts.kernel) == (37, 48, 0.0123, 5, "gdk")
+    assert opts.max_steps == 900 and opts.latent_schedule == "staged"  # the spec's, not overridden

@@ -101,23 +101,21 @@ def fit(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run in OUTPUT (checkpoint.pt, metrics.jsonl). Without it or --resume, fit refuses to touch a folder that holds a run.")] = False,
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch (1 is usually fastest on a small, shared CPU).")] = 1,
     stop_at: Annotated[int, typer.Option("--stop-at", min=0, help="Stop after this many steps (checkpointed; --resume continues). The schedule still spans --max-steps.")] = 0,
+    gdk_steps: Annotated[Optional[int], typer.Option("--gdk-steps", min=1, help="--kernel gdk only: DDPM steps, trained and sampled (DPM3D: 100).")] = None,
 ):
     """Fit the regressor phi(x_t + eps, t) -> x_{t-1} on the equispaced DDK frames (paper Alg. 2)."""
+    given = dict(locals())  # the options, by the names of the FitOptions fields they override
+    import dataclasses
+
     from data_specs import load_spec
 
     from .train import FitOptions, fit as run_fit
 
     s = _guard(load_spec, spec)
-    stores = store or s.train_stores
-    opts = _guard(FitOptions.from_section, s.train, stores, output or s.train_output, sample_steps=s.sample.steps,
-                  kernel=kernel, model_size=model_size,
-                  conditioning=conditioning, prior=prior, latent_dim=latent_dim, kl_weight=kl_weight,
-                  step_sampling=step_sampling, target=target, chamfer_weight=chamfer_weight, inputs=inputs, latent_pathway=latent_pathway, point_encoding=point_encoding,
-                  latent_schedule=latent_schedule, prior_steps=prior_steps, prior_layers=prior_layers,
-                  prior_hidden=prior_hidden, ema_decay=ema_decay, grad_clip=grad_clip,
-                  warmup_steps=warmup_steps, max_steps=max_steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
-                  beta=beta, checkpoint_every=checkpoint_every, log_every=log_every, shuffle_buffer=shuffle_buffer, workers=workers, seed=seed, device=device, resume=resume,
-                  overwrite=overwrite, allow_incomplete=allow_incomplete, stop_at=stop_at, threads=threads)
+    fields = {f.name for f in dataclasses.fields(FitOptions)} - {"stores", "output", "sample_steps"}
+    overrides = {name: value for name, value in given.items() if name in fields}
+    opts = _guard(FitOptions.from_section, s.train, store or s.train_stores, output or s.train_output,
+                  sample_steps=s.sample.steps, **overrides)
     _guard(run_fit, opts, console)
 
 
