@@ -1,23 +1,9 @@
-"""The writer's version string, recorded in every store."""
+"""The writer's version string, recorded in every store (`data_specs.version.code_version`)."""
 
 from __future__ import annotations
 
-import subprocess
-from functools import lru_cache
-from importlib import metadata
-from pathlib import Path
+from data_specs.version import code_version
 
 
-@lru_cache(maxsize=1)
 def pipeline_version() -> str:
-    try:
-        version = metadata.version("ddm3d")
-    except metadata.PackageNotFoundError:
-        version = "0+unknown"
-    try:
-        described = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5,
-        ).stdout.strip()
-    except (OSError, subprocess.TimeoutExpired):
-        described = ""
-    return f"{version}+{described}" if described else version
+    return code_version()

@@ -85,3 +85,14 @@ def test_readers_name_no_store_array():
     hits = [f"{f.relative_to(ROOT)}:{i + 1}" for f in files for i, line in enumerate(f.read_text().splitlines())
             if pattern.search(line)]
     assert not hits, hits
+
+
+def test_one_version_helper_for_both_sides(tmp_path):
+    """The pipeline's store version and the report's commit come from data_specs.version."""
+    from data_specs.version import code_version, git_commit
+    from pipeline.version import pipeline_version
+
+    assert pipeline_version() == code_version()
+    commit = git_commit()
+    assert commit == "unknown" or re.fullmatch(r"[0-9a-f]{40}", commit)
+    assert git_commit(tmp_path) == "unknown"  # not a checkout

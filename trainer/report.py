@@ -23,7 +23,6 @@ import hashlib
 import json
 import platform
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ import torch
 from rich.console import Console
 
 from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
+from data_specs.version import git_commit
 
 from .ceilings import replayed_training_shapes
 from .checkpoint import load_checkpoint
@@ -50,7 +50,6 @@ BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior
                  "ema_decay", "grad_clip", "warmup_steps")
 # DDK-only fields: what the regressor imitates and which pairs it sees (GDK has no trajectories)
 DDK_FIELDS = ("step_sampling", "target", "chamfer_weight", "inputs")
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
 class ReportError(ValueError):
@@ -81,16 +80,6 @@ class ReportOptions:
     train_only: str | None = None  # train this kernel and stop (what `--jobs 2` runs per kernel)
 
 
-def git_commit(root: Path = PROJECT_ROOT) -> str:
-    """The checked-out commit of the project, or 'unknown' (no git, not a checkout)."""
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else "unknown"
-
-
 def reference_clouds(spec: Spec, split: str) -> np.ndarray:
     """(R, M, 3) target points of the complete shapes of `split` in the spec's own trajectory store."""
     store = spec.trajectory_store
@@ -119,6 +108,15 @@ def _read_json(path: Path) -> dict | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def _reusable(path: Path, key: dict, field: str = "key", artifacts: tuple[Path, ...] = ()) -> dict | None:
+    """The record at `path` if it was written for `key` (its `field`) and its artifacts exist,
+    else None: the one reuse rule of the report's stages (samples, metrics)."""
+    record = _read_json(path)
+    if record and record.get(field) == key and all(p.exists() for p in artifacts):
+        return record
+    return None
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -186,7 +184,7 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
         console.print(f"report: {kernel}: training {fo.max_steps} steps" + (f" (resuming at {done})" if done else ""))
         t0 = time.perf_counter()
         try:
-            fit(fo, console)
+            done = fit(fo, console).steps
         finally:
             record["wall_seconds"] += time.perf_counter() - t0
             record["fit_runs"] += 1
@@ -195,7 +193,8 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
 
     rows = read_metrics_jsonl(out / "metrics.jsonl")
     rates = [r["samples_per_s"] for r in rows]
-    return {**record, "checkpoint": str(fo.checkpoint), "steps": fo.max_steps, "metrics_jsonl": str(out / "metrics.jsonl"),
+    return {**record, "checkpoint": str(fo.checkpoint), "checkpoint_step": done, "steps": fo.max_steps,
+            "metrics_jsonl": str(out / "metrics.jsonl"),
             "final_loss": rows[-1]["loss"] if rows else None,
             "samples_per_s_median": float(np.median(rates)) if rates else None, "device": fo.device}
 
@@ -207,12 +206,11 @@ def sample_kernel(kernel: str, train: dict, n: int, opts: ReportOptions, spec: S
     out = opts.output / kernel / "samples"
     steps = spec.sample.steps if opts.sample_steps is None else opts.sample_steps
     seed = spec.sample.seed if opts.sample_seed is None else opts.sample_seed
-    ckpt_step = load_checkpoint(train["checkpoint"])["step"]
     # the checkpoint's mtime too: a model retrained into the same folder must not reuse old samples
     key = {"n": n, "steps": steps if kernel == "ddk" else opts.gdk_steps, "seed": seed, "beta": spec.sample.beta,
-           "checkpoint_step": ckpt_step, "checkpoint_mtime_ns": Path(train["checkpoint"]).stat().st_mtime_ns}
-    record = _read_json(out / "report_sample.json")
-    if record and record.get("key") == key and (out / "samples.npy").exists():
+           "checkpoint_step": train["checkpoint_step"], "checkpoint_mtime_ns": Path(train["checkpoint"]).stat().st_mtime_ns}
+    record = _reusable(out / "report_sample.json", key, artifacts=(out / "samples.npy",))
+    if record:
         console.print(f"report: {kernel}: reusing {n} samples in {out}")
         return np.load(out / "samples.npy"), record
     device = resolve_device(opts.device)
@@ -237,8 +235,8 @@ def evaluate_kernel(kernel: str, samples: np.ndarray, refs: np.ndarray, opts: Re
     settings = {"normalization": opts.normalization, "emd": opts.emd, "emd_points": opts.emd_points,
                 "jsd_mode": opts.jsd_mode, "data": _digest(samples, refs)}
     path = opts.output / kernel / "metrics.json"
-    cached = _read_json(path)
-    if cached and cached.get("settings") == settings:
+    cached = _reusable(path, settings, field="settings")
+    if cached:
         console.print(f"report: {kernel}: reusing metrics in {path}")
         return cached["result"]
     t0 = time.perf_counter()
