@@ -280,20 +280,20 @@ def test_fourier_features_by_hand():
 def test_fourier_stem_fits_a_sharp_offset_the_coordinate_stem_smooths():
     """A per-point offset that flips sign every 1/8 of the box: with the same budget the Fourier
     stem fits it several times better than raw coordinates (why pottery lips need it)."""
-    x, t = _cloud(2, 512, seed=3), torch.ones(2)
+    x, t = _cloud(1, 256, seed=3), torch.ones(1)
     target = 0.1 * torch.sign(torch.sin(8 * math.pi * x[..., :1])).expand(-1, -1, 3)
     final = {}
     for encoding in POINT_ENCODINGS:
         torch.manual_seed(0)
         model = build_model(ModelConfig.from_size("tiny", point_encoding=encoding))
         opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-        for _ in range(150):
+        for _ in range(60):  # measured: 2.5e-6 vs 6.6e-3, a 2600x margin
             loss = (model(x, t) - target).square().mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
         final[encoding] = loss.item()
-    assert final["fourier"] < 0.5 * final["xyz"], final
+    assert final["fourier"] < 0.1 * final["xyz"], final
 
 
 def test_configs_written_before_the_point_encoding_load_with_coordinates():

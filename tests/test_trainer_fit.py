@@ -103,10 +103,10 @@ def test_resume_is_bit_identical_for_every_kernel_and_conditioning(store, tmp_pa
 def test_resume_equals_uninterrupted_with_the_generator_recipe(store, tmp_path):
     """Data-end target, template step sampling, warm-up, clipping and the weights' average: a resumed
     run ends bit for bit where an uninterrupted one does, EMA included, and samples with the EMA."""
-    kw = dict(max_steps=30, checkpoint_every=10, target="data_end", step_sampling="template", warmup_steps=5,
+    kw = dict(max_steps=18, checkpoint_every=6, target="data_end", step_sampling="template", warmup_steps=4,
               grad_clip=0.5, ema_decay=0.9)
     straight = fit(_opts(store, tmp_path / "a", **kw))
-    fit(_opts(store, tmp_path / "b", stop_at=13, **kw))
+    fit(_opts(store, tmp_path / "b", stop_at=8, **kw))
     resumed = fit(_opts(store, tmp_path / "b", resume=True, **kw))
     a = torch.load(straight.checkpoint, weights_only=False)
     b = torch.load(resumed.checkpoint, weights_only=False)
@@ -127,15 +127,15 @@ def test_resume_cuts_the_log_back_to_its_checkpoint(store, tmp_path):
     keeps each step once, in order, as an uninterrupted run writes it."""
     import json
 
-    kw = dict(max_steps=30, checkpoint_every=10, log_every=5)
+    kw = dict(max_steps=12, checkpoint_every=4, log_every=2)
     fit(_opts(store, tmp_path / "a", **kw))
-    fit(_opts(store, tmp_path / "b", stop_at=10, **kw))
+    fit(_opts(store, tmp_path / "b", stop_at=4, **kw))
     log = tmp_path / "b" / "metrics.jsonl"
     with log.open("a") as f:  # what the killed run logged after its checkpoint, and a line cut by the kill
-        f.write(json.dumps({"step": 15, "loss": 9.0}) + "\n" + '{"step": 2')
+        f.write(json.dumps({"step": 6, "loss": 9.0}) + "\n" + '{"step": 2')
     fit(_opts(store, tmp_path / "b", resume=True, **kw))
     steps = lambda p: [json.loads(line)["step"] for line in p.read_text().splitlines()]  # noqa: E731
-    assert steps(log) == steps(tmp_path / "a" / "metrics.jsonl") == [5, 10, 15, 20, 25, 30]
+    assert steps(log) == steps(tmp_path / "a" / "metrics.jsonl") == [2, 4, 6, 8, 10, 12]
     assert all(json.loads(line)["loss"] != 9.0 for line in log.read_text().splitlines())
 
 
