@@ -22,14 +22,12 @@ from trainer.model import (
     FOURIER_OCTAVES,
     ModelConfig,
     SinusoidalTimeEmbedding,
-    ball_query,
     build_model,
     count_parameters,
-    farthest_point_sample,
     fourier_features,
     fourier_width,
-    three_nn_interpolate,
 )
+from trainer.pointnet import ball_query, farthest_point_sample, three_nn_interpolate
 
 
 @pytest.fixture(autouse=True, scope="module")

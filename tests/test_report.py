@@ -224,3 +224,28 @@ def test_a_report_killed_during_the_prior_fit_fits_it_on_rerun(report, tmp_path)
     assert "report: ddk: reusing" not in result.output and "flow prior fitted" in result.output
     again = torch.load(ckpt_path, weights_only=True)
     assert again["prior_fit"] is not None and again["step"] == ckpt["step"]
+
+
+def test_markdown_and_terminal_tables_are_one_table():
+    """report.md's table and the terminal's transposed one come from the same rows (the terminal
+    one is no longer parsed back out of the Markdown), with the JSD grid in its header."""
+    from rich.console import Console
+
+    from trainer.report_text import render_table, rich_table
+
+    metrics = {"MMD-CD": 0.0123, "COV-CD": 0.25, "1-NNA-CD": 0.9, "MMD-EMD": float("nan"), "COV-EMD": None,
+               "1-NNA-EMD": None, "JSD": 0.2}
+    kernel = {"metrics": metrics, "sampling": {"sampling_steps": 1, "nfe_per_shape": 1, "seconds_per_shape": 0.0161},
+              "train": {"wall_seconds": 2545.4}}
+    report = {"kernels": {"ddk": kernel, "gdk": {**kernel, "metrics": {**metrics, "COV-CD": 0.5}}},
+              "replayed": {"n": 7, "metrics": metrics}, "evaluation": {"jsd_mode": "dpm3d"},
+              "data": {"n_references": 7, "reference_split": "test"}}
+    md = render_table(report).splitlines()
+    assert "JSD dpm3d (x10^2)" in md[0] and len(md) == 5
+    assert md[2].startswith("| DDK | 12.30 | 25.00 | 90.00 | n/a | n/a | n/a | 20.00 | 1 | 1 | 0.016 | 2545 |")
+    assert md[3].split(" | ")[2] == "50.00" and md[4].startswith("| 7 training shapes replayed")
+    console = Console(record=True, width=200)
+    console.print(rich_table(report))
+    text = console.export_text()
+    for cell in ("DDK vs GDK on 7 test shapes", "JSD dpm3d (x10^2)", "12.30", "50.00", "2545", "0.016"):
+        assert cell in text
