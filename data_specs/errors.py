@@ -4,7 +4,25 @@ from __future__ import annotations
 
 import errno
 
-__all__ = ["os_error_message"]
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+__all__ = ["os_error_message", "run_reporting"]
+
+
+def run_reporting(fn: Callable[..., Any], expected: tuple[type[BaseException], ...], fail: Callable[[str], NoReturn],
+                  *args: Any, **kwargs: Any) -> Any:
+    """fn(*args, **kwargs), with an `expected` error or an OS error turned into fail(one line).
+
+    The two command lines' guard: `fail` prints the message and exits (their own console and
+    exit code), `expected` are the errors whose messages already name the file and the fix.
+    """
+    try:
+        return fn(*args, **kwargs)
+    except expected as exc:
+        fail(str(exc))
+    except OSError as exc:  # permission, read-only or full disk: one line naming the path and the fix
+        fail(os_error_message(exc))
 
 
 def os_error_message(exc: OSError) -> str:

@@ -51,18 +51,12 @@ def _fail(message: str) -> None:
 def _guard(fn, *args, **kwargs):
     """Run a stage, turning the project's expected errors into a one-line message and exit 2."""
     from data_specs import SpecError, StoreError
+    from data_specs.errors import run_reporting
 
     from .io.meshes import InputError
     from .stages.interim import StageError
 
-    try:
-        return fn(*args, **kwargs)
-    except (SpecError, StoreError, InputError, StageError, ValueError) as exc:
-        _fail(str(exc))
-    except OSError as exc:  # permission, read-only or full disk: one line naming the path and the fix
-        from data_specs.errors import os_error_message
-
-        _fail(os_error_message(exc))
+    return run_reporting(fn, (SpecError, StoreError, InputError, StageError, ValueError), _fail, *args, **kwargs)
 
 
 @app.command()

@@ -258,3 +258,28 @@ def test_help_lists_the_choices_and_a_wrong_one_is_refused_before_any_work():
     bad = runner.invoke(trainer_app, ["fit", "no_such_spec.toml", "--point-encoding", "polar"])
     words = " ".join(bad.output.replace("│", " ").split())
     assert bad.exit_code != 0 and "'polar' is not one of 'xyz', 'fourier'" in words, words
+
+
+def test_run_reporting_turns_expected_and_os_errors_into_one_line():
+    """The CLIs' shared guard: expected errors keep their message, OS errors get the path and the
+    fix, anything else propagates (a bug must show its traceback)."""
+    from data_specs.errors import run_reporting
+
+    said = []
+
+    def fail(message):
+        said.append(message)
+        raise SystemExit(2)
+
+    def boom(exc):
+        raise exc
+
+    with pytest.raises(SystemExit):
+        run_reporting(boom, (ValueError,), fail, ValueError("spec.toml: [ddk].steps: must be >= 1"))
+    with pytest.raises(SystemExit):
+        run_reporting(boom, (ValueError,), fail, PermissionError(13, "Permission denied", "/out/store.zarr"))
+    assert said[0] == "spec.toml: [ddk].steps: must be >= 1"
+    assert said[1].startswith("/out/store.zarr: permission denied") and "rerun the same command" in said[1]
+    with pytest.raises(KeyError):
+        run_reporting(boom, (ValueError,), fail, KeyError("a bug"))
+    assert run_reporting(lambda a, b=0: a + b, (ValueError,), fail, 2, b=3) == 5

@@ -47,18 +47,14 @@ def _fail(message: str) -> None:
 
 
 def _guard(fn, *args, **kwargs):
+    """Run a command's work, turning the project's expected errors into a one-line message and exit 2."""
     from data_specs import SpecError, StoreError
+    from data_specs.errors import run_reporting
 
     from .checkpoint import CheckpointError
 
-    try:
-        return fn(*args, **kwargs)
-    except (SpecError, StoreError, CheckpointError, ValueError, FileNotFoundError, FloatingPointError) as exc:
-        _fail(str(exc))
-    except OSError as exc:  # permission, read-only or full disk: one line naming the path and the fix
-        from data_specs.errors import os_error_message
-
-        _fail(os_error_message(exc))
+    expected = (SpecError, StoreError, CheckpointError, ValueError, FileNotFoundError, FloatingPointError)
+    return run_reporting(fn, expected, _fail, *args, **kwargs)
 
 
 @app.command()
