@@ -14,6 +14,11 @@ z), three hidden layers of 256 (a FoldingNet-style decoder): a yardstick for phi
 
 ``--loss set``: the chamfer to the target points alone; ``data_end``: the recipe's per-point error
 to the DDK data end plus 4x its chamfer.
+
+``--train-points N``: each step trains on a random N of the template's points (the same indices in
+the template and the data ends, a random N of the target points for the encoder and the set
+term), so a step costs less; the printed figure is always the full-resolution prediction's. Compare
+runs at equal seconds, not equal steps.
 """
 
 from __future__ import annotations
@@ -64,6 +69,8 @@ def main() -> None:
     parser.add_argument("--kl-weight", type=float, default=1e-3, help="weight of KL(q(z|x) || N(0, I))")
     parser.add_argument("--posterior", choices=("sample", "mean"), default="sample",
                         help="z drawn from q(z|x) (training as fit does) or its mean (a plain autoencoder)")
+    parser.add_argument("--train-points", type=int, default=0,
+                        help="train each step on a random subset of this many points (0 = all)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -82,23 +89,33 @@ def main() -> None:
     if args.decoder == "mlp":
         net.regressor = PointMLP(args.latent_dim)
     optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr)
-    start = time.perf_counter()
+    start, evaluating = time.perf_counter(), 0.0
+    subset = torch.Generator().manual_seed(args.seed + 1)
+    V, M = x.shape[1], x_data.shape[1]
     for step in range(1, args.steps + 1):
-        z, kl = net.encode(x_data, sample=args.posterior == "sample")
-        phi = net.regressor(x, t, z)
-        pred = x + _SCALE * phi
+        xs, ends_s, data_s = x, x_end, x_data
+        if 0 < args.train_points < V:
+            idx = torch.randperm(V, generator=subset)[:args.train_points]
+            xs, ends_s = x[:, idx], x_end[:, idx]
+            data_s = x_data[:, torch.randperm(M, generator=subset)[:args.train_points]]
+        z, kl = net.encode(data_s, sample=args.posterior == "sample")
+        pred = xs + _SCALE * net.regressor(xs, t, z)
         if args.loss == "set":
-            loss = set_chamfer(pred, x_data)
+            loss = set_chamfer(pred, data_s)
         else:
-            loss = (pred - x_end).square().sum(-1).mean(-1) + 4.0 * set_chamfer(pred, x_end)
+            loss = (pred - ends_s).square().sum(-1).mean(-1) + 4.0 * set_chamfer(pred, ends_s)
         loss = loss.mean() / _SCALE**2 + args.kl_weight * kl.mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         if step % 50 == 0 or step == args.steps:
-            with torch.no_grad():
-                own = float(set_chamfer(pred, x_data).mean())
-            print(f"step {step}: chamfer to own points {own:.5f} ({time.perf_counter() - start:.0f} s)", flush=True)
+            t_eval = time.perf_counter()
+            with torch.no_grad():  # always at full resolution, from the full target cloud
+                z, _ = net.encode(x_data, sample=False)
+                own = float(set_chamfer(x + _SCALE * net.regressor(x, t, z), x_data).mean())
+            print(f"step {step}: chamfer to own points {own:.5f} ({t_eval - start - evaluating:.0f} s training)",
+                  flush=True)
+            evaluating += time.perf_counter() - t_eval
 
 
 if __name__ == "__main__":

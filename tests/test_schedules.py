@@ -213,3 +213,18 @@ def test_sampler_inputs_are_the_states_the_reverse_steps_visit():
     assert back.inputs == "sampler"
     with pytest.raises(ValueError, match="inputs must be one of"):
         DataEndStep(template, [0, 10], 10, beta=0.0, scale=1.0, remaining=[0.0, 1.0], inputs="line")
+
+
+def test_what_a_rule_samples_is_a_rule_attribute_not_a_kind_string():
+    """fit, sample and score ask the rule whether its samples deform the template (faces kept,
+    pairs scoreable, a beta to set) instead of branching on kernel names."""
+    import inspect
+
+    import trainer.cli as cli
+    import trainer.sample as sample_module
+    from trainer.schedules import DataEndStep, GaussianStep, PaperStep
+
+    assert PaperStep.deforms_template and DataEndStep.deforms_template and not GaussianStep.deforms_template
+    for module in (sample_module, cli):
+        source = inspect.getsource(module)
+        assert 'kind.startswith("ddk")' not in source and 'kind == "gdk"' not in source

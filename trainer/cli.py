@@ -292,7 +292,7 @@ def score(
     torch.set_num_threads(threads)
     net, ckpt = _guard(load_network, checkpoint, torch.device("cpu"))
     rule = _guard(rule_from_checkpoint, ckpt)
-    if rule.kind.startswith("ddk"):
+    if rule.deforms_template:
         r = _guard(evaluate_pairs, net, store, rule, split=None if split == "all" else split, limit=limit)
         console.print(f"score on {r['pairs']} {split} pairs: model {r['model']:.4g}, identity {r['identity']:.4g}, "
                       f"ratio {r['model'] / r['identity']:.3f}")

@@ -70,11 +70,11 @@ def sample(checkpoint: str | Path, n: int = 16, steps: int | None = None, seed: 
     rule = rule_from_checkpoint(ckpt)
     if steps is None:
         steps = int(ckpt.get("sample_steps", 0))
-    if beta is not None and beta >= 0 and rule.kind.startswith("ddk"):
+    if beta is not None and beta >= 0 and rule.deforms_template:
         rule = dataclasses.replace(rule, beta=float(beta))
     gen = torch.Generator().manual_seed(seed)
     # GDK samples are point clouds of the target size: the template's faces do not index them
-    faces = np.empty((0, 3), np.int64) if rule.kind == "gdk" else ckpt["template_faces"].numpy()
+    faces = ckpt["template_faces"].numpy() if rule.deforms_template else np.empty((0, 3), np.int64)
     out, trajs = [], []
     t0 = time.perf_counter()
     for start in range(0, n, batch_size):

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -82,6 +83,9 @@ class StepRule:
     """Interface of every rule; see the module docstring."""
 
     kind: str = ""
+    # Whether samples are the template deformed (its vertices moved, its faces valid, pairs of
+    # stored frames scoreable, a sampling-noise beta to set) or fresh clouds (GDK).
+    deforms_template: ClassVar[bool] = False
 
     def training_input(self, batch: dict, generator: torch.Generator) -> TrainingInput:
         raise NotImplementedError
@@ -113,6 +117,7 @@ class StepRule:
 
 @dataclass
 class _DDKRule(StepRule):
+    deforms_template: ClassVar[bool] = True
     template: Tensor  # (V, 3)
     frame_times: list[int]  # (K,) t_k, data end first
     steps: int  # T

@@ -434,7 +434,7 @@ def evaluate_pairs(net: DDMNetwork, stores, rule: StepRule, split: str | None = 
     its noise is replaced by `beta`)."""
     from .schedules import ReverseStep
 
-    if not rule.kind.startswith("ddk"):
+    if not rule.deforms_template:
         raise ValueError(f"evaluate_pairs scores DDK reverse steps; a {rule.kind} model has none")
     rule = dataclasses.replace(rule, beta=beta)
     data = TrajectoryPairs(stores, split=split, shuffle=False)
