@@ -20,31 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-TASKS = ("pointcloud", "mesh", "face")
-NORMALIZATIONS = ("unit_bbox", "unit_sphere", "none")
-SAMPLINGS = ("montecarlo", "poisson")
-TEMPLATE_KINDS = ("average", "sphere", "given", "gaussian")
-LAPLACIAN_REFERENCES = ("previous", "template")
-DDK_SOLVERS = ("gradient", "arap")
-MODEL_SIZES = ("tiny", "small", "paper")
-CONDITIONINGS = ("none", "latent")
-PRIORS = ("normal", "flow")
-KERNELS = ("ddk", "gdk")
-STEP_SAMPLINGS = ("uniform", "motion", "template", "template_only")
-TARGETS = ("step", "data_end")
-# What the data-end rule feeds phi: the stored DDK frames, or the states its sampler passes through
-DATA_END_INPUTS = ("frames", "sampler")
-LATENT_PATHWAYS = ("film", "concat")
-# How phi sees a point: its coordinates, or those plus sin/cos of them at octave frequencies
-POINT_ENCODINGS = ("xyz", "fourier")
-LATENT_SCHEDULES = ("joint", "staged")
-DEVICES = ("auto", "cpu", "cuda")  # --device of both command lines: auto = CUDA when visible
-# The evaluation protocol's choices (trainer.metrics): per-cloud normalisation before the metrics
-# (shape_unit is DPM3D's: std of the coordinates; shape_sphere: the unit ball), the JSD's grid
-# (dpm3d: PointFlow/DPM3D's published one; cube: [-1, 1]^3) and how EMD is computed.
-METRIC_NORMALIZATIONS = ("shape_bbox", "shape_unit", "shape_sphere", "global", "none")
-JSD_MODES = ("dpm3d", "cube")
-EMD_MODES = ("approx", "exact", "none")
+# re-exported: callers name them data_specs.spec.X
+from .choices import (  # noqa: F401
+    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, DDK_SOLVERS,
+    MODEL_SIZES, CONDITIONINGS, PRIORS, KERNELS, STEP_SAMPLINGS, TARGETS, DATA_END_INPUTS,
+    LATENT_PATHWAYS, POINT_ENCODINGS, LATENT_SCHEDULES, DEVICES, METRIC_NORMALIZATIONS, JSD_MODES,
+    EMD_MODES, device_kind,
+)
 
 
 class SpecError(ValueError):

@@ -96,3 +96,24 @@ def test_one_version_helper_for_both_sides(tmp_path):
     commit = git_commit()
     assert commit == "unknown" or re.fullmatch(r"[0-9a-f]{40}", commit)
     assert git_commit(tmp_path) == "unknown"  # not a checkout
+
+
+def test_one_device_rule_for_both_command_lines():
+    import torch
+
+    from data_specs.spec import device_kind
+    from pipeline.stages.deform import resolve_device as pipeline_device
+    from pipeline.stages.interim import StageError
+    from trainer.train import resolve_device as trainer_device
+
+    assert device_kind("auto", True) == "cuda" and device_kind("auto", False) == "cpu" and device_kind("cpu", True) == "cpu"
+    with pytest.raises(ValueError, match="torch sees no CUDA device"):
+        device_kind("cuda", False)
+    with pytest.raises(ValueError, match="auto, cpu, cuda"):
+        device_kind("tpu", True)
+    assert pipeline_device("cpu") == trainer_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(StageError, match="torch sees no CUDA device"):
+            pipeline_device("cuda")
+        with pytest.raises(ValueError, match="torch sees no CUDA device"):
+            trainer_device("cuda")

@@ -14,6 +14,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from data_specs.spec import PRIORS
+
 __all__ = [
     "PRIORS",
     "PointNetEncoder",
@@ -26,7 +28,6 @@ __all__ = [
     "build_prior",
 ]
 
-PRIORS = ("normal", "flow")
 _LOG_2PI = math.log(2 * math.pi)
 
 

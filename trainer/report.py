@@ -32,16 +32,15 @@ import torch
 from rich.console import Console
 
 from data_specs import SPLITS, Spec, StoreError, load_spec, validate_store
+from data_specs.spec import EMD_MODES, JSD_MODES, KERNELS, METRIC_NORMALIZATIONS as NORMALIZATIONS
 from data_specs.version import git_commit
 
 from .ceilings import replayed_training_shapes
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
-from data_specs.spec import EMD_MODES, JSD_MODES, METRIC_NORMALIZATIONS as NORMALIZATIONS
 from .report_text import render_markdown, rich_table
 from .train import FitOptions, fit, resolve_device, run_is_finished
 
-KERNELS = ("ddk", "gdk")
 # The [train] fields that make up the shared budget: a model trained under other values is not reused.
 BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior", "batch_size", "max_steps", "lr",
                  "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "point_encoding", "latent_schedule", "prior_steps",

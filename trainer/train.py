@@ -72,15 +72,11 @@ class FitResult:
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda: torch sees no CUDA device (install a CUDA build of torch, or use --device cpu)")
-        return torch.device("cuda", local_rank)
-    if name != "cpu":
-        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
-    return torch.device("cpu")
+    """The torch device of a --device value (`data_specs.spec.device_kind`); CUDA: GPU local_rank."""
+    from data_specs.spec import device_kind
+
+    kind = device_kind(name, torch.cuda.is_available())
+    return torch.device("cuda", local_rank) if kind == "cuda" else torch.device("cpu")
 
 
 def _distributed(device_name: str) -> tuple[int, int, int]:

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-CONVENTIONS = ("unit_bbox", "unit_sphere", "none")
+from data_specs.spec import NORMALIZATIONS as CONVENTIONS
+
 
 
 def normalize_vertices(v: np.ndarray, convention: str = "unit_bbox") -> tuple[np.ndarray, np.ndarray, float]:

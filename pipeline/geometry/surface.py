@@ -12,7 +12,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-SAMPLING_METHODS = ("montecarlo", "poisson")
+from data_specs.spec import SAMPLINGS as SAMPLING_METHODS
+
 
 # Poisson-disk by weighted sample elimination (Yuksel 2015, "Sample Elimination for
 # Generating Poisson Disk Sample Sets"): candidate pool size and the paper's constants.

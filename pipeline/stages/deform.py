@@ -116,13 +116,13 @@ class DeformReport:
 
 
 def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise StageError("--device cuda: no CUDA device is visible to torch (install a CUDA build of torch, or use --device cpu)")
-    if device not in ("cpu", "cuda"):
-        raise StageError(f"--device must be auto, cpu or cuda, got {device!r}")
-    return torch.device(device)
+    """The torch device of a --device value (`data_specs.spec.device_kind`); StageError if unusable."""
+    from data_specs.spec import device_kind
+
+    try:
+        return torch.device(device_kind(device, torch.cuda.is_available()))
+    except ValueError as exc:
+        raise StageError(str(exc)) from None
 
 
 # A `.creating-*` folder older than this is a killed run's leftover, not a shard creating the store now.
