@@ -132,3 +132,26 @@ def test_inspect_shows_the_precision(tmp_path):
     print_description(describe(tmp_path / "x.zarr"), console)
     text = console.export_text()
     assert "multiples of 2^-13, max error 6.1e-05" in text and "lossless float32" in text
+
+
+def test_a_grid_coarser_than_the_motion_is_reported():
+    """Every kept step moving 1e-5 (a face with interval 1) on the default 2^-13 grid: most steps
+    round to zero, and the DDK stage says so with the fix; ordinary motion says nothing."""
+    from rich.console import Console
+
+    from pipeline.stages.deform import _warn_if_quantum_too_coarse
+
+    t = np.arange(50, dtype=np.float32)[None, :, None, None]
+    slow = (0.3 + 1e-5 * t * np.ones((1, 1, 20, 3))).astype(np.float32)
+    console = Console(record=True, width=300)
+    assert _warn_if_quantum_too_coarse(slow, 13, console)
+    said = console.export_text()
+    assert "round to zero at store_quantum_bits = 13" in said and "store_quantum_bits = 0 (lossless)" in said
+    assert not _warn_if_quantum_too_coarse(slow, 0, console)  # lossless: nothing to say
+    fast = (0.3 + 1e-2 * t * np.ones((1, 1, 20, 3))).astype(np.float32)
+    assert not _warn_if_quantum_too_coarse(fast, 13, console)
+
+
+def test_the_face_specs_keep_every_step_lossless():
+    for name in ("face_ict.toml", "face_ict_paper.toml"):
+        assert load_spec(SPECS_DIR / name).ddk.store_quantum_bits == 0

@@ -30,7 +30,7 @@ import torch
 import zarr
 from rich.console import Console
 
-from data_specs import Spec, StoreError, create_store, validate_store, write_shape
+from data_specs import Spec, StoreError, create_store, snap_to_quantum, validate_store, write_shape
 
 from ..geometry.ddk import DDKConfig, DeformationKernel
 from ..geometry.topology import topology_from_faces
@@ -261,6 +261,7 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
+    warned = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
         for b, pending in todo:
@@ -274,6 +275,8 @@ def run_ddk(
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds)
             frames = result.frames.cpu().numpy()
             chamfer = result.final_chamfer.cpu().numpy()
+            if not warned:
+                warned = _warn_if_quantum_too_coarse(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), console)
             for row, m in enumerate(members):
                 if m in pending:
                     write_shape(group, m, frames[row], float(chamfer[row]))
@@ -281,6 +284,21 @@ def run_ddk(
     seconds = time.perf_counter() - t0
     console.print(f"ddk: wrote {n_todo} shapes in {seconds:.1f} s -> {spec.trajectory_store}")
     return DeformReport(spec.trajectory_store, n_todo, n_mine - n_todo, seconds)
+
+
+def _warn_if_quantum_too_coarse(frames: np.ndarray, quantum_bits: int, console: Console) -> bool:
+    """Say so when the store's grid is coarser than the motion between kept frames: then most
+    stored steps are zero and the trajectory a staircase (a face with every step kept). True if said."""
+    if quantum_bits <= 0 or frames.shape[1] < 2:
+        return False
+    zero = float((np.diff(snap_to_quantum(frames, quantum_bits), axis=1) == 0).mean())
+    if zero <= 0.5:
+        return False
+    console.print(f"[yellow]ddk: {zero:.0%} of the coordinate steps between kept frames round to zero at "
+                  f"store_quantum_bits = {quantum_bits} (a grid of {2.0 ** -quantum_bits:.2g}): the stored trajectories "
+                  f"are staircases. Set [ddk] store_quantum_bits = 0 (lossless) or higher, and rebuild with --force",
+                  soft_wrap=True)
+    return True
 
 
 def _mark_for_redo(group: zarr.Group, redo: tuple[str, ...], console: Console) -> None:
