@@ -37,9 +37,10 @@ DEFAULT_VIEW: View = (20.0, 30.0)
 TASK_VIEWS: dict[str, View] = {"face": (5.0, 20.0)}
 
 
-def view_for_task(task: str) -> View:
-    """The default (elevation, azimuth) of pictures of a task's shapes."""
-    return TASK_VIEWS.get(task, DEFAULT_VIEW)
+def view_for_task(task: str, default: View = DEFAULT_VIEW) -> View:
+    """The default (elevation, azimuth) of pictures of a task's shapes (`default` for tasks
+    without a view of their own)."""
+    return TASK_VIEWS.get(task, default)
 
 
 def parse_view(text: str, option: str = "--view") -> View:

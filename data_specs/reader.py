@@ -129,9 +129,13 @@ class TrajectoryStore:
         """(n, V, 3) frame t=0 (the DDK's last state) of each store row of `shapes`."""
         return np.stack([self.frames(s, 0) for s in shapes]).astype(np.float32)
 
+    def targets(self, shapes) -> np.ndarray:
+        """(n, M, 3) float32 target points of each store row of `shapes`."""
+        return np.stack([self.target_points(s) for s in shapes]).astype(np.float32)
+
     def target_clouds(self, split: str | None = None) -> np.ndarray:
         """(n, M, 3) float32 target points of every complete shape of `split`."""
         rows = self.shapes(split)
         if not len(rows):
             raise StoreError(f"{self.path}: no complete shapes in split {split or 'all'!r}")
-        return np.stack([self.target_points(s) for s in rows]).astype(np.float32)
+        return self.targets(rows)

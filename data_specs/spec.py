@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .store import MAX_QUANTUM_BITS
+
 # re-exported: callers name them data_specs.spec.X
 from .choices import (  # noqa: F401
     TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, DDK_SOLVERS,
@@ -132,8 +134,8 @@ class DDKSection:
     def check(self, where: str) -> None:
         _at_least(where, "steps", self.steps, 1)
         _at_least(where, "store_quantum_bits", self.store_quantum_bits, 0)
-        if self.store_quantum_bits > 20:
-            raise SpecError(f"{where}.store_quantum_bits: at most 20 (2^-20 is below float32's resolution at 1), "
+        if self.store_quantum_bits > MAX_QUANTUM_BITS:
+            raise SpecError(f"{where}.store_quantum_bits: at most {MAX_QUANTUM_BITS} (2^-20 is below float32's resolution at 1), "
                             f"got {self.store_quantum_bits}; 0 stores lossless float32")
         _at_least(where, "smoothing_passes", self.smoothing_passes, 0)
         _at_least(where, "smoothing_passes_end", self.smoothing_passes_end, 0)

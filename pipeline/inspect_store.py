@@ -101,7 +101,7 @@ def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: in
     view: (elevation, azimuth) in degrees (`data_specs.camera`); default by the store's task
     (faces: near-frontal, since they look toward +z; others: three-quarter).
     """
-    from data_specs.camera import TASK_VIEWS
+    from data_specs.camera import view_for_task
 
     from .render import DEFAULT_VIEW, render_strip
 
@@ -114,5 +114,5 @@ def render_shape_strip(path: str | Path, shape: str, png: str | Path, panels: in
     pick = np.unique(np.linspace(len(times) - 1, 0, min(panels, len(times))).round().astype(int))[::-1]
     items = [frames[k] for k in pick]
     titles = [f"t = {times[k]}" for k in pick]
-    view = view or TASK_VIEWS.get(store.info.task, DEFAULT_VIEW)
+    view = view or view_for_task(store.info.task, DEFAULT_VIEW)
     return render_strip(items, faces if faces.size else None, png, titles=titles, view=view, points=targets)

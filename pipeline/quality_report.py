@@ -17,7 +17,6 @@ from .stages.interim import StageError
 
 # Multi-PIE 68-landmark convention: 0-16 the jaw line, 36-47 the eyes, 48-67 the mouth.
 FACE_REGIONS = {"mouth": range(48, 68), "jaw": range(0, 17), "eyes": range(36, 48)}
-MOUTH_LANDMARKS = FACE_REGIONS["mouth"]
 
 
 FACE_META = "face_meta.json"
@@ -52,16 +51,10 @@ def face_regions(template: np.ndarray, meta: Path, radius: float = 0.08) -> dict
     return out
 
 
-def mouth_region(template: np.ndarray, meta: Path, radius: float = 0.08) -> np.ndarray | None:
-    """Template vertices within `radius` (normalised units) of a mouth landmark of `meta`
-    (a face_meta.json); None when it has no 68-landmark list."""
-    regions = face_regions(template, meta, radius)
-    return None if regions is None else regions["mouth"]
-
-
 def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
-    """mesh_quality of every complete shape's final frame; for faces also the mouth-region error
-    (landmarks from :func:`find_face_meta`; ``console`` is told when there are none)."""
+    """mesh_quality of every complete shape's final frame and its path_to_displacement; for faces
+    also the error per FACE_REGIONS (landmarks from :func:`find_face_meta`; ``console`` is told
+    when there are none)."""
     store = TrajectoryStore(spec.trajectory_store)
     faces = store.template_faces
     if faces.size == 0:

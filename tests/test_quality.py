@@ -67,7 +67,7 @@ def test_face_meta_is_found_beside_the_template_first(tmp_path):
     import json
 
     from data_specs import SPECS_DIR, load_spec
-    from pipeline.quality_report import find_face_meta, mouth_region
+    from pipeline.quality_report import face_regions, find_face_meta
 
     spec = load_spec(SPECS_DIR / "face_ict.toml")
     (tmp_path / "neutral").mkdir()
@@ -83,14 +83,11 @@ def test_face_meta_is_found_beside_the_template_first(tmp_path):
     meta = tmp_path / "neutral" / "face_meta.json"
     meta.write_text(json.dumps({"landmarks_multi_pie68_vertex_ids": list(range(68))}))
     assert find_face_meta(spec, targets) == meta
-    region = mouth_region(verts, meta, radius=0.08)
+    regions = face_regions(verts, meta, radius=0.08)
+    region = regions["mouth"]
     mouth = verts[48:68]
     expect = np.flatnonzero(np.linalg.norm(verts[:, None] - mouth[None], axis=-1).min(1) < 0.08)
     np.testing.assert_array_equal(region, expect)
     assert set(range(48, 68)) <= set(region.tolist())
-    from pipeline.quality_report import face_regions
-
-    regions = face_regions(verts, meta, radius=0.08)
-    np.testing.assert_array_equal(regions["mouth"], region)
     assert set(range(0, 17)) <= set(regions["jaw"].tolist()) and set(range(36, 48)) <= set(regions["eyes"].tolist())
-    assert mouth_region(verts, tmp_path / "targets" / "face_meta.json") is None  # no landmark list
+    assert face_regions(verts, tmp_path / "targets" / "face_meta.json") is None  # no landmark list

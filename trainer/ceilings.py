@@ -20,9 +20,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from data_specs import TrajectoryStore
 
-from .evaluate import load_clouds
 from .metrics import chamfer_distance, compute_all_metrics
 
 __all__ = ["CEILING_ROWS", "replayed_training_shapes", "data_ends", "generator_ceilings", "format_ceilings"]
@@ -31,14 +31,18 @@ CEILING_ROWS = ("samples", "reconstructions", "ddk_data_ends", "replayed")
 _KEYS = ("MMD-CD", "COV-CD", "1-NNA-CD")
 
 
-def replayed_training_shapes(store: str | Path, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def _opened(store: str | Path | TrajectoryStore) -> TrajectoryStore:
+    return store if isinstance(store, TrajectoryStore) else TrajectoryStore(store)
+
+
+def replayed_training_shapes(store: str | Path | TrajectoryStore, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(clouds (n', M, 3), rows (n',)): a seeded random subset of n training shapes of the store,
     in store order (n' = min(n, training shapes)); `rows` index the store's complete training
     shapes. Random, because a store keeps its shapes in source order, often grouped."""
-    trajectories = TrajectoryStore(store)
+    trajectories = _opened(store)
     train = _training_rows(trajectories)
     rows = np.sort(np.random.default_rng(seed).choice(len(train), size=min(n, len(train)), replace=False))
-    return np.stack([trajectories.target_points(s) for s in train[rows]]).astype(np.float32), rows
+    return trajectories.targets(train[rows]), rows
 
 
 def _training_rows(store: TrajectoryStore) -> np.ndarray:
@@ -49,10 +53,10 @@ def _training_rows(store: TrajectoryStore) -> np.ndarray:
     return rows
 
 
-def data_ends(store: str | Path, rows: np.ndarray) -> np.ndarray:
+def data_ends(store: str | Path | TrajectoryStore, rows: np.ndarray) -> np.ndarray:
     """Frame 0 (the DDK's last state) of the complete training shapes `rows` (positions among
     them, as :func:`replayed_training_shapes` picks them): (n, V, 3)."""
-    trajectories = TrajectoryStore(store)
+    trajectories = _opened(store)
     return trajectories.data_ends(_training_rows(trajectories)[rows])
 
 
@@ -70,9 +74,10 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
     unknown = set(rows) - set(CEILING_ROWS)
     if unknown:
         raise ValueError(f"unknown rows {sorted(unknown)}; choose from {', '.join(CEILING_ROWS)}")
-    refs = load_clouds(store, split)
+    trajectories = TrajectoryStore(store)  # validated once for the three reads below
+    refs = trajectories.target_clouds(split)
     latent = load_checkpoint(checkpoint)["model_config"]["conditioning"] == "latent"
-    replayed, picked = replayed_training_shapes(store, len(refs), seed)
+    replayed, picked = replayed_training_shapes(trajectories, len(refs), seed)
     clouds = {}
     for row in rows:
         if row == "samples":
@@ -80,7 +85,7 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
         elif row == "reconstructions" and latent:
             clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=refs).samples
         elif row == "ddk_data_ends":
-            clouds[row] = data_ends(store, picked)
+            clouds[row] = data_ends(trajectories, picked)
         elif row == "replayed":
             clouds[row] = replayed
     # the shapes each row's clouds stand for, one to one: the rows' own error in store units

@@ -261,7 +261,7 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
-    warned = False
+    checked_grid = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
         for b, pending in todo:
@@ -275,8 +275,9 @@ def run_ddk(
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds)
             frames = result.frames.cpu().numpy()
             chamfer = result.final_chamfer.cpu().numpy()
-            if not warned:
-                warned = _warn_if_quantum_too_coarse(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), console)
+            if not checked_grid:  # the first batch tells: a spec's trajectories all move alike
+                _warn_if_quantum_too_coarse(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), console)
+                checked_grid = True
             for row, m in enumerate(members):
                 if m in pending:
                     write_shape(group, m, frames[row], float(chamfer[row]))
