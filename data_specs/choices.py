@@ -17,7 +17,7 @@ STEP_SAMPLINGS = ("uniform", "motion", "template", "template_only")
 TARGETS = ("step", "data_end")
 # What the data-end rule feeds phi: the stored DDK frames, or the states its sampler passes through
 DATA_END_INPUTS = ("frames", "sampler")
-LATENT_PATHWAYS = ("film", "concat")
+LATENT_PATHWAYS = ("film", "concat", "basis")
 # How phi sees a point: its coordinates, or those plus sin/cos of them at octave frequencies
 POINT_ENCODINGS = ("xyz", "fourier")
 LATENT_SCHEDULES = ("joint", "staged")

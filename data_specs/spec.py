@@ -222,6 +222,10 @@ class TrainSection:
             raise SpecError(f"{where}.inputs: {self.inputs!r} applies to target = \"data_end\" only (got target "
                             f"{self.target!r}); set inputs = \"frames\"")
         _choice(where, "latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
+        if self.latent_pathway == "basis" and (self.conditioning != "latent" or self.target != "data_end"):
+            raise SpecError(f"{where}.latent_pathway: \"basis\" (a linear shape basis over the template's vertices) "
+                            f"needs conditioning = \"latent\" and target = \"data_end\" (got {self.conditioning!r}, "
+                            f"{self.target!r}); set latent_pathway = \"film\"")
         _choice(where, "point_encoding", self.point_encoding, POINT_ENCODINGS)
         _choice(where, "latent_schedule", self.latent_schedule, LATENT_SCHEDULES)
         for name in ("latent_dim", "prior_layers", "prior_hidden", "batch_size", "max_steps", "checkpoint_every",

@@ -103,6 +103,8 @@ def test_unknown_spec_field_names_file_section_and_field(tmp_path):
     ('[train]\nbeta = nan\n', r"\[train\]\.beta: must be a finite number"),
     ('[train]\nlr = inf\n', r"\[train\]\.lr: must be a finite number, got inf"),
     ('[train]\ninputs = "sampler"\n', r"\[train\]\.inputs: 'sampler' applies to target = \"data_end\" only"),
+    ('[train]\nconditioning = "latent"\nlatent_pathway = "basis"\n',
+     r"\[train\]\.latent_pathway: \"basis\" .* needs conditioning = \"latent\" and target = \"data_end\""),
     ('[source]\nsplit_fractions = [0.5, nan, 0.5]\n', r"\[source\]\.split_fractions: must be a finite number"),
 ])
 def test_wrong_spec_values(tmp_path, body, match):
@@ -251,7 +253,7 @@ def test_help_lists_the_choices_and_a_wrong_one_is_refused_before_any_work():
 
     runner = CliRunner()
     text = runner.invoke(trainer_app, ["fit", "--help"], env={"COLUMNS": "250"}).output
-    for shown in ("<ddk|gdk>", "<tiny|small|paper>", "<xyz|fourier>", "<film|concat>", "<auto|cpu|cuda>",
+    for shown in ("<ddk|gdk>", "<tiny|small|paper>", "<xyz|fourier>", "<film|concat|basis>", "<auto|cpu|cuda>",
                   "<uniform|motion|template|template_only>"):
         assert shown in text, shown
     assert "<auto|cpu|cuda>" in runner.invoke(pipeline_app, ["ddk", "--help"], env={"COLUMNS": "250"}).output

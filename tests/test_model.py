@@ -457,3 +457,54 @@ def test_checkpoints_without_the_flow_affine_map_load_as_before():
     z = torch.randn(3, 4)
     assert torch.equal(again.prior.log_prob(z), net.prior.log_prob(z))
     assert model_config_dict(ckpt) == config.to_dict()
+
+
+def test_vertex_basis_is_the_identity_until_initialised_then_a_linear_map_of_z():
+    """Zero weights and unit gain at the start; after `initialize`, z = e_d gives direction d
+    exactly (gain 1), and the map is linear in z."""
+    from trainer.model import VertexBasis
+
+    basis = VertexBasis(n_vertices=5, latent_dim=3, time_dim=8)
+    temb = torch.randn(2, 8)
+    assert torch.equal(basis(torch.randn(2, 3), temb), torch.zeros(2, 5, 3))
+    directions = torch.randn(2, 5, 3)
+    basis.initialize(directions)  # 2 of the 3 columns; the third stays zero
+    e = torch.eye(3)
+    got = basis(e, temb.new_zeros(3, 8))
+    assert torch.allclose(got[0], directions[0]) and torch.allclose(got[1], directions[1])
+    assert torch.equal(got[2], torch.zeros(5, 3))
+    z = torch.tensor([[0.5, -2.0, 7.0]])
+    assert torch.allclose(basis(z, temb[:1]), 0.5 * directions[0] - 2.0 * directions[1])
+    with pytest.raises(ValueError, match="basis directions"):
+        basis.initialize(torch.randn(4, 5, 3))
+
+
+def test_basis_pathway_needs_latent_conditioning_and_the_template_size():
+    cfg = ModelConfig.from_size("tiny", "latent", 4, "basis", n_vertices=64)
+    model = build_model(cfg)
+    x, z = _cloud(2, 64), torch.randn(2, 4)
+    assert model(x, torch.ones(2), z).shape == (2, 64, 3)
+    with pytest.raises(ValueError, match="64 vertices; x has 32 points"):
+        model(_cloud(2, 32), torch.ones(2), z)
+    with pytest.raises(ValueError, match="basis"):
+        ModelConfig.from_size("tiny", "none", 4, "basis", n_vertices=64)
+    with pytest.raises(ValueError, match="n_vertices"):
+        ModelConfig.from_size("tiny", "latent", 4, "basis")
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_principal_displacements_by_hand():
+    """Three shapes = template + c u, c = -2, 0, 2 along one unit direction u: one principal
+    direction, u times the coefficients' std (2, Bessel) over the scale, sign-normalised."""
+    from trainer.shape_basis import principal_displacements
+
+    template = torch.zeros(4, 3).numpy()
+    u = torch.zeros(4, 3)
+    u[1, 2], u[3, 0] = -0.8, 0.6  # unit norm; its largest entry is negative, so the sign flips
+    ends = [template + c * u.numpy() for c in (-2.0, 0.0, 2.0)]
+    got = principal_displacements(ends, template, n=5, scale=0.5)
+    assert got.shape == (2, 4, 3)  # min(n, S - 1) directions
+    assert torch.allclose(got[0], -u * 2.0 / 0.5, atol=1e-6)
+    assert torch.allclose(got[1], torch.zeros(4, 3), atol=1e-6)  # no second direction of variance
+    with pytest.raises(ValueError, match="at least 2"):
+        principal_displacements(ends[:1], template, 3, 1.0)

@@ -249,3 +249,14 @@ def test_markdown_and_terminal_tables_are_one_table():
     text = console.export_text()
     for cell in ("DDK vs GDK on 7 test shapes", "JSD dpm3d (x10^2)", "12.30", "50.00", "2545", "0.016"):
         assert cell in text
+
+
+def test_the_report_names_each_models_pathway_where_they_differ():
+    """The basis pathway is DDK-only (GDK's points are not template vertices): the budget line says so."""
+    from trainer.report_text import _pathways
+
+    def kernel(pathway):
+        return {"train": {"budget": {"latent_pathway": pathway}}}
+
+    assert _pathways(kernel("film"), kernel("film")) == "film"
+    assert _pathways(kernel("basis"), kernel("film")).startswith("DDK basis, GDK film")

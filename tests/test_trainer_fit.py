@@ -400,3 +400,23 @@ def test_every_train_field_is_a_fit_option_that_reaches_the_run(tmp_path, monkey
     opts = seen["opts"]
     assert (opts.gdk_steps, opts.prior_hidden, opts.lr, opts.stop_at, opts.kernel) == (37, 48, 0.0123, 5, "gdk")
     assert opts.max_steps == 900 and opts.latent_schedule == "staged"  # the spec's, not overridden
+
+
+def test_basis_pathway_starts_at_the_data_ends_principal_directions_and_samples(store, tmp_path):
+    """The basis is initialised from the training data ends (before any step it equals
+    `principal_displacements` of them), trains, resumes and samples; GDK falls back to FiLM."""
+    from data_specs import TrajectoryStore
+    from trainer.shape_basis import principal_displacements
+
+    kw = dict(conditioning="latent", latent_dim=4, target="data_end", latent_pathway="basis", inputs="sampler")
+    first = fit(_opts(store, tmp_path / "b0", max_steps=1, lr=1e-12, **kw))
+    ckpt = load_checkpoint(first.checkpoint)
+    trajectories = TrajectoryStore(store)
+    expected = principal_displacements(trajectories.data_ends(trajectories.shapes("train")),
+                                       trajectories.template_vertices, 4, ckpt["step_rule"]["scale"])
+    weight = ckpt["model"]["regressor.basis.weight"]
+    assert torch.allclose(weight[:, :, :expected.shape[0]].permute(2, 0, 1), expected, atol=1e-5)
+    result = fit(_opts(store, tmp_path / "b", max_steps=6, **kw))
+    assert sample(result.checkpoint, n=2, seed=0).samples.shape == (2, 256, 3)
+    gdk = fit(_opts(store, tmp_path / "g", max_steps=2, kernel="gdk", **kw))
+    assert load_checkpoint(gdk.checkpoint)["model_config"]["latent_pathway"] == "film"

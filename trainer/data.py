@@ -131,6 +131,10 @@ class TrajectoryPairs(IterableDataset):
         """The whole trajectories (K, V, 3) of the first `max_shapes` shapes of this split, one read at a time."""
         return (self.stores[u.store].frames(u.shape) for u in self._first_units(max_shapes))
 
+    def training_data_ends(self, max_shapes: int | None = None) -> Iterator[np.ndarray]:
+        """Frame 0 (V, 3) of the first `max_shapes` shapes of this split (all by default), one read at a time."""
+        return (self.stores[u.store].frames(u.shape, 0) for u in self._first_units(max_shapes))
+
     def shape_targets(self) -> Iterator[np.ndarray]:
         """The target points (M, 3) of every shape of this split, one read at a time."""
         return (self.stores[u.store].target_points(u.shape) for u in self._first_units())

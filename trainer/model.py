@@ -35,6 +35,7 @@ __all__ = [
     "FeaturePropagation",
     "TransformerBlock",
     "FiLM",
+    "VertexBasis",
     "sinusoidal_embedding",
     "fourier_features",
     "fourier_width",
@@ -45,7 +46,8 @@ __all__ = [
 
 SIZES = MODEL_SIZES
 # LATENT_PATHWAYS, how z reaches the per-point features: "film" only through the FiLM modulations
-# (with the time embedding); "concat" also concatenated to every point's input and to the head's.
+# (with the time embedding); "concat" also concatenated to every point's input and to the head's;
+# "basis" FiLM plus a linear shape basis over the template's vertices (`VertexBasis`).
 
 # --------------------------------------------------------------------------------------------
 # Time embedding and modulation
@@ -196,6 +198,45 @@ class TransformerBlock(nn.Module):
         return h + self.mlp(self.norm2(h))
 
 
+class VertexBasis(nn.Module):
+    """A linear shape basis over the template's vertices, gated by time: the "basis" z pathway.
+
+    forward(z (B, D), temb (B, E)) -> (B, V, 3) = g(t) * sum_d z_d W_d, with W (V, 3, D) and the
+    gain g(t) = 1 + a linear map of the time embedding (zero-initialised, so g = 1 at the start).
+
+    The DDK keeps every template vertex's identity along its trajectory, so a shape is a
+    displacement field over the template's V vertices, and a linear map from z to that field is
+    a morphable model (a learned PCA) of the data ends.  It carries the coarse shape, which a
+    per-point network reaches only slowly (measured: PCA of the data ends covers the pottery test
+    vessels better than phi's reconstructions); phi adds what is not linear in z.  The gain lets
+    the same basis serve every frame: with the data-end target and sampler inputs the remaining
+    displacement at frame k is a known fraction of the whole one.  V is fixed by the template.
+    """
+
+    def __init__(self, n_vertices: int, latent_dim: int, time_dim: int):
+        super().__init__()
+        if n_vertices < 1:
+            raise ValueError("the basis pathway needs the template's vertex count (ModelConfig.n_vertices >= 1)")
+        self.weight = nn.Parameter(torch.zeros(n_vertices, 3, latent_dim))
+        self.gain = nn.Linear(time_dim, 1)
+        nn.init.zeros_(self.gain.weight)
+        nn.init.zeros_(self.gain.bias)
+
+    @torch.no_grad()
+    def initialize(self, directions: Tensor) -> None:
+        """Set W from directions (D', V, 3), D' <= D (e.g. principal directions of the data ends
+        in phi's units); the remaining columns stay as they are."""
+        d = directions.shape[0]
+        if directions.shape[1:] != self.weight.shape[:2] or d > self.weight.shape[2]:
+            raise ValueError(f"basis directions must be (<= {self.weight.shape[2]}, {self.weight.shape[0]}, 3), "
+                             f"got {tuple(directions.shape)}")
+        self.weight[:, :, :d] = directions.permute(1, 2, 0).to(self.weight)
+
+    def forward(self, z: Tensor, temb: Tensor) -> Tensor:
+        field = torch.einsum("vcd,bd->bvc", self.weight, z)
+        return (1.0 + self.gain(temb)).unsqueeze(-1) * field
+
+
 # --------------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------------
@@ -260,6 +301,7 @@ class ModelConfig:
     point_encoding: str = "xyz"  # POINT_ENCODINGS: what the input stem sees of a point
     prior_layers: int = 4  # flow prior (latent mode, prior "flow"): coupling layers
     prior_hidden: int = 128  # and the width of their MLPs
+    n_vertices: int = 0  # the template's vertex count: the "basis" pathway's V (0: unknown, no basis)
 
     def __post_init__(self) -> None:
         _check_choice("size", self.size, SIZES)
@@ -284,16 +326,19 @@ class ModelConfig:
         for name in ("latent_dim", "prior_layers", "prior_hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.latent_pathway == "basis" and (self.conditioning != "latent" or self.n_vertices < 1):
+            raise ValueError("latent_pathway 'basis' needs conditioning 'latent' and n_vertices >= 1 (the template's "
+                             f"vertex count), got {self.conditioning!r}, {self.n_vertices}")
 
     @classmethod
     def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64,
                   latent_pathway: str = "film", prior_layers: int = 4, prior_hidden: int = 128,
-                  point_encoding: str = "xyz") -> "ModelConfig":
+                  point_encoding: str = "xyz", n_vertices: int = 0) -> "ModelConfig":
         """Preset widths for size in SIZES ("tiny" | "small" | "paper")."""
         _check_choice("size", size, SIZES)
         return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, latent_pathway=latent_pathway,
                    prior_layers=prior_layers, prior_hidden=prior_hidden, point_encoding=point_encoding,
-                   **_PRESETS[size])
+                   n_vertices=n_vertices, **_PRESETS[size])
 
     @property
     def cond_dim(self) -> int:
@@ -384,11 +429,13 @@ class PointTransformerRegressor(nn.Module):
         # Zero last layer: the untrained model predicts no offset, i.e. the identity step.
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
+        self.basis = (VertexBasis(config.n_vertices, config.latent_dim, config.time_dim)
+                      if config.latent_pathway == "basis" else None)
 
-    def _condition(self, t: Tensor, z: Tensor | None) -> Tensor:
-        """t (B,), z (B, D) | None -> conditioning vector (B, cond_dim)."""
-        cond = self.cond_act(self.time_embed(t))
-        return cond if z is None else torch.cat([cond, z], dim=-1)
+    def _condition(self, t: Tensor, z: Tensor | None) -> tuple[Tensor, Tensor]:
+        """t (B,), z (B, D) | None -> (conditioning vector (B, cond_dim), time embedding (B, E))."""
+        temb = self.cond_act(self.time_embed(t))
+        return (temb if z is None else torch.cat([temb, z], dim=-1)), temb
 
     def _check_inputs(self, x: Tensor, t: Tensor, z: Tensor | None) -> Tensor:
         """Validate shapes; returns t broadcast to (B,)."""
@@ -406,6 +453,9 @@ class PointTransformerRegressor(nn.Module):
         elif z is None or z.shape != (b, self.config.latent_dim):
             got = None if z is None else tuple(z.shape)
             raise ValueError(f"conditioning='latent' needs z of shape ({b}, {self.config.latent_dim}), got {got}")
+        if self.basis is not None and x.shape[1] != self.config.n_vertices:
+            raise ValueError(f"this model's basis pathway is over the template's {self.config.n_vertices} vertices; "
+                             f"x has {x.shape[1]} points")
         return t
 
     def forward(self, x: Tensor, t: Tensor, z: Tensor | None = None) -> Tensor:
@@ -413,7 +463,7 @@ class PointTransformerRegressor(nn.Module):
         t = self._check_inputs(x, t, z)
         dtype = self.head[-1].weight.dtype
         xyz = x.to(dtype)
-        cond = self._condition(t.to(dtype), None if z is None else z.to(dtype))
+        cond, temb = self._condition(t.to(dtype), None if z is None else z.to(dtype))
 
         zp = None
         if self.config.point_latent_dim:
@@ -436,7 +486,10 @@ class PointTransformerRegressor(nn.Module):
             h = fp(xyzs[dense], xyzs[dense + 1], level_feats[dense], h, cond)
         if zp is not None:
             h = torch.cat([h, zp], -1)
-        return self.head(h).to(x.dtype)
+        out = self.head(h)
+        if self.basis is not None:
+            out = out + self.basis(z.to(dtype), temb)
+        return out.to(x.dtype)
 
 
 def build_model(config: ModelConfig) -> PointTransformerRegressor:

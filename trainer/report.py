@@ -151,6 +151,8 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
     fo = FitOptions.from_section(spec.train, spec.train_stores, out, kernel=kernel, device=opts.device, resume=True,
                                  sample_steps=spec.sample.steps,
                                  threads=opts.threads, gdk_steps=opts.gdk_steps, **opts.train_overrides)
+    if kernel == "gdk" and fo.latent_pathway == "basis":
+        fo = dataclasses.replace(fo, latent_pathway="film")  # as fit does: GDK's points have no template vertices
     budget = {name: getattr(fo, name) for name in BUDGET_FIELDS}
     if kernel == "gdk":  # the DDK model does not depend on the DDPM step count
         budget["gdk_steps"] = fo.gdk_steps

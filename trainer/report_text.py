@@ -82,7 +82,7 @@ def render_markdown(report: dict) -> str:
         f"- **budget (both kernels)**: model {b['model_size']}, conditioning {b['conditioning']} "
         f"(latent {b['latent_dim']}, prior {b['prior']}, KL weight {b['kl_weight']:g}), batch {b['batch_size']}, "
         f"{b['max_steps']} steps, lr {b['lr']:g}, weight decay {b['weight_decay']:g}; DDK training noise beta "
-        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}, target {ddk['train']['budget'].get('target', 'step')}, set term {ddk['train']['budget'].get('chamfer_weight', 0):g}, inputs {ddk['train']['budget'].get('inputs', 'frames')}; both: latent pathway {b.get('latent_pathway', 'film')}, latent schedule {b.get('latent_schedule', 'joint')}, EMA {b.get('ema_decay', 0):g}, gradient clip {b.get('grad_clip', 0):g}, warm-up {b.get('warmup_steps', 0)}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
+        f"{b['beta']:g}, step sampling {ddk['train']['budget'].get('step_sampling', 'uniform')}, target {ddk['train']['budget'].get('target', 'step')}, set term {ddk['train']['budget'].get('chamfer_weight', 0):g}, inputs {ddk['train']['budget'].get('inputs', 'frames')}; both: latent pathway {_pathways(ddk, gdk)}, latent schedule {b.get('latent_schedule', 'joint')}, EMA {b.get('ema_decay', 0):g}, gradient clip {b.get('grad_clip', 0):g}, warm-up {b.get('warmup_steps', 0)}; GDK {gdk['train']['budget']['gdk_steps']} DDPM steps, betas linear "
         f"{GaussianSchedule.beta_start:g} .. {GaussianSchedule.beta_end:g}",
         f"- **training**: DDK {ddk['train']['wall_seconds']:.0f} s, GDK {gdk['train']['wall_seconds']:.0f} s wall "
         f"(median {_rate(ddk)} / {_rate(gdk)} samples/s; device {env['device']}, {env['threads']} thread(s))",
@@ -120,3 +120,10 @@ def _ratio(a: dict, b: dict) -> str:
 def _rate(k: dict) -> str:
     r = k["train"]["samples_per_s_median"]
     return "n/a" if r is None else f"{r:.1f}"
+
+
+def _pathways(ddk: dict, gdk: dict) -> str:
+    """The latent pathway of both models, or of each where they differ (GDK has no basis pathway)."""
+    a = ddk["train"]["budget"].get("latent_pathway", "film")
+    b = gdk["train"]["budget"].get("latent_pathway", "film")
+    return a if a == b else f"DDK {a}, GDK {b} (the basis is over the DDK template's vertices)"

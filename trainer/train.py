@@ -32,6 +32,7 @@ from data_specs import StoreError, TrainSection, TrajectoryStore
 from .checkpoint import CheckpointError, load_checkpoint, network_state, save_checkpoint
 from .data import TrajectoryPairs
 from .model import ModelConfig
+from .shape_basis import principal_displacements
 from .network import DDMNetwork
 from .schedules import StepRule, build_rule, rule_from_checkpoint
 from .step_sampling import store_repeats
@@ -97,9 +98,11 @@ def run_is_finished(ckpt: dict, opts: FitOptions) -> bool:
     return ckpt["step"] >= opts.max_steps and (opts.latent_schedule != "staged" or ckpt.get("prior_fit") is not None)
 
 
-def build_network(opts: FitOptions) -> DDMNetwork:
+def build_network(opts: FitOptions, n_vertices: int = 0) -> DDMNetwork:
+    """The network of a run; n_vertices: the template's vertex count (the "basis" pathway's V)."""
     return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway,
-                                            opts.prior_layers, opts.prior_hidden, opts.point_encoding), opts.prior)
+                                            opts.prior_layers, opts.prior_hidden, opts.point_encoding,
+                                            n_vertices if opts.latent_pathway == "basis" else 0), opts.prior)
 
 
 def lr_lambda(warmup_steps: int, max_steps: int):
@@ -143,6 +146,11 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
         if is_main:
             console.print("fit: step_sampling applies to the DDK kernel only; GDK trains with 'uniform'")
         opts = dataclasses.replace(opts, step_sampling="uniform")
+    if opts.kernel == "gdk" and opts.latent_pathway == "basis":
+        # the basis is over the template's vertices; GDK's points are fresh noise with no template identity
+        if is_main:
+            console.print("fit: latent_pathway 'basis' needs the DDK's template vertices; GDK trains with 'film'")
+        opts = dataclasses.replace(opts, latent_pathway="film")
     dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
                               rank=rank, world_size=world)
     for info in dataset.infos:
@@ -162,7 +170,12 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     if opts.step_sampling != "uniform":
         dataset.set_repeats(store_repeats(dataset.stores, opts.step_sampling))
     torch.manual_seed(opts.seed)  # same initial weights on every rank
-    net = build_network(opts).to(device)
+    net = build_network(opts, int(meta["template_vertices"].shape[0]))
+    if net.regressor.basis is not None and not resuming:
+        # the same store reads on every rank: the same initial basis
+        net.regressor.basis.initialize(principal_displacements(
+            dataset.training_data_ends(), meta["template_vertices"].numpy(), opts.latent_dim, rule.scale))
+    net = net.to(device)
     net.standard_kl = opts.latent_schedule == "staged"
     if net.standard_kl:  # the prior is fitted after training (stage 2): no gradient reaches it before
         net.prior.requires_grad_(False)
@@ -341,7 +354,7 @@ def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Consol
         state = ckpt.get(key)
         if state is None:
             continue
-        net = build_network(opts)
+        net = DDMNetwork(ModelConfig.from_dict(ckpt["model_config"]), opts.prior)
         net.load_state_dict(state)
         net.eval()
         mu, logvar = encode_shapes(net, dataset.shape_targets())
