@@ -39,7 +39,7 @@ from .ceilings import replayed_training_shapes
 from .checkpoint import load_checkpoint
 from .evaluate import load_clouds, run_evaluation
 from .report_text import render_markdown, rich_table
-from .train import FitOptions, fit, resolve_device, run_is_finished
+from .train import FitOptions, fit, kernel_options, resolve_device, run_is_finished
 
 # The [train] fields that make up the shared budget: a model trained under other values is not reused.
 BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior", "batch_size", "max_steps", "lr",
@@ -151,9 +151,8 @@ def train_kernel(spec: Spec, kernel: str, opts: ReportOptions, console: Console)
     fo = FitOptions.from_section(spec.train, spec.train_stores, out, kernel=kernel, device=opts.device, resume=True,
                                  sample_steps=spec.sample.steps,
                                  threads=opts.threads, gdk_steps=opts.gdk_steps, **opts.train_overrides)
-    if kernel == "gdk" and fo.latent_pathway == "basis":
-        fo = dataclasses.replace(fo, latent_pathway="film")  # as fit does: GDK's points have no template vertices
-    budget = {name: getattr(fo, name) for name in BUDGET_FIELDS}
+    trains_as, _ = kernel_options(fo)  # the budget is what the kernel trains with, as fit records it (and says)
+    budget = {name: getattr(trains_as, name) for name in BUDGET_FIELDS}
     if kernel == "gdk":  # the DDK model does not depend on the DDPM step count
         budget["gdk_steps"] = fo.gdk_steps
     else:  # nor the GDK model on the DDK step sampling and target

@@ -105,6 +105,20 @@ def build_network(opts: FitOptions, n_vertices: int = 0) -> DDMNetwork:
                                             n_vertices if opts.latent_pathway == "basis" else 0), opts.prior)
 
 
+def kernel_options(opts: FitOptions) -> tuple[FitOptions, list[str]]:
+    """The options as the kernel trains with them (the checkpoint records these), and a note per
+    DDK-only option GDK replaces: GDK draws its noise level per sample (no step sampling), and its
+    points are fresh noise with no template identity (no basis over the template's vertices)."""
+    notes = []
+    if opts.kernel == "gdk" and opts.step_sampling != "uniform":
+        notes.append("step_sampling applies to the DDK kernel only; GDK trains with 'uniform'")
+        opts = dataclasses.replace(opts, step_sampling="uniform")
+    if opts.kernel == "gdk" and opts.latent_pathway == "basis":
+        notes.append("latent_pathway 'basis' needs the DDK's template vertices; GDK trains with 'film'")
+        opts = dataclasses.replace(opts, latent_pathway="film")
+    return opts, notes
+
+
 def lr_lambda(warmup_steps: int, max_steps: int):
     """Multiplier of the base learning rate at step s: linear warm-up to 1, then a cosine to 0."""
     import math
@@ -141,16 +155,10 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
                               f"--overwrite to replace it, or --output for a new folder")
     out.mkdir(parents=True, exist_ok=True)
 
-    if opts.kernel == "gdk" and opts.step_sampling != "uniform":
-        # GDK draws its noise level per sample; the checkpoint records what was actually used
-        if is_main:
-            console.print("fit: step_sampling applies to the DDK kernel only; GDK trains with 'uniform'")
-        opts = dataclasses.replace(opts, step_sampling="uniform")
-    if opts.kernel == "gdk" and opts.latent_pathway == "basis":
-        # the basis is over the template's vertices; GDK's points are fresh noise with no template identity
-        if is_main:
-            console.print("fit: latent_pathway 'basis' needs the DDK's template vertices; GDK trains with 'film'")
-        opts = dataclasses.replace(opts, latent_pathway="film")
+    opts, notes = kernel_options(opts)
+    if is_main:
+        for note in notes:
+            console.print(f"fit: {note}")
     dataset = TrajectoryPairs(opts.stores, split="train", shuffle_buffer=opts.shuffle_buffer, seed=opts.seed,
                               rank=rank, world_size=world)
     for info in dataset.infos:
