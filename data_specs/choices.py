@@ -18,6 +18,9 @@ TARGETS = ("step", "data_end")
 # What the data-end rule feeds phi: the stored DDK frames, or the states its sampler passes through
 DATA_END_INPUTS = ("frames", "sampler")
 LATENT_PATHWAYS = ("film", "concat", "basis")
+# Where a training shape's z comes from: a PointNet encoder of its target points, or the
+# standardised coefficients of its DDK data end on the basis's principal directions
+LATENT_CODES = ("encoder", "projection")
 # How phi sees a point: its coordinates, or those plus sin/cos of them at octave frequencies
 POINT_ENCODINGS = ("xyz", "fourier")
 LATENT_SCHEDULES = ("joint", "staged")

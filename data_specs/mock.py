@@ -19,16 +19,20 @@ def mock_trajectory_store(
     complete: bool = True,
     task: str = "pointcloud",
     quantum_bits: int = 0,
+    shared_directions: bool = False,
 ):
     """Write a store whose frames move linearly from a Gaussian template to random ellipsoids.
 
     Frame k (t = k * interval) is ``target + (t / steps) * (template - target)``, so frame
     K-1 is exactly the template and frame 0 the target, as the schema requires.
+    With `shared_directions` every shape scales the same unit directions (its points in
+    correspondence, as a DDK's data ends are), so the shapes differ by their three axes alone.
     Returns the zarr group.
     """
     rng = np.random.default_rng(seed)
     template = rng.normal(0.0, 0.3, size=(n_points, 3)).astype(np.float32)
-    directions = rng.normal(size=(n_shapes, n_points, 3))
+    directions = rng.normal(size=(1 if shared_directions else n_shapes, n_points, 3)).repeat(
+        n_shapes if shared_directions else 1, axis=0)
     directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
     axes = rng.uniform(0.2, 0.5, size=(n_shapes, 1, 3))
     targets = (directions * axes).astype(np.float32)

@@ -26,7 +26,7 @@ from .store import MAX_QUANTUM_BITS
 from .choices import (  # noqa: F401
     TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, DDK_SOLVERS,
     MODEL_SIZES, CONDITIONINGS, PRIORS, KERNELS, STEP_SAMPLINGS, TARGETS, DATA_END_INPUTS,
-    LATENT_PATHWAYS, POINT_ENCODINGS, LATENT_SCHEDULES, DEVICES, METRIC_NORMALIZATIONS, JSD_MODES,
+    LATENT_PATHWAYS, LATENT_CODES, POINT_ENCODINGS, LATENT_SCHEDULES, DEVICES, METRIC_NORMALIZATIONS, JSD_MODES,
     EMD_MODES, device_kind,
 )
 
@@ -194,6 +194,7 @@ class TrainSection:
     chamfer_weight: float = 0.0
     inputs: str = "frames"
     latent_pathway: str = "film"
+    latent_codes: str = "encoder"
     point_encoding: str = "xyz"
     latent_schedule: str = "joint"
     prior_steps: int = 2000
@@ -226,6 +227,11 @@ class TrainSection:
             raise SpecError(f"{where}.latent_pathway: \"basis\" (a linear shape basis over the template's vertices) "
                             f"needs conditioning = \"latent\" and target = \"data_end\" (got {self.conditioning!r}, "
                             f"{self.target!r}); set latent_pathway = \"film\"")
+        _choice(where, "latent_codes", self.latent_codes, LATENT_CODES)
+        if self.latent_codes == "projection" and self.latent_pathway != "basis":
+            raise SpecError(f"{where}.latent_codes: \"projection\" (z = the data end's coefficients on the basis's "
+                            f"principal directions) needs latent_pathway = \"basis\" (got {self.latent_pathway!r}); "
+                            f"set latent_codes = \"encoder\"")
         _choice(where, "point_encoding", self.point_encoding, POINT_ENCODINGS)
         _choice(where, "latent_schedule", self.latent_schedule, LATENT_SCHEDULES)
         for name in ("latent_dim", "prior_layers", "prior_hidden", "batch_size", "max_steps", "checkpoint_every",

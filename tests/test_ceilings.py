@@ -73,3 +73,35 @@ def test_score_cli_prints_the_ceilings(latent_run, tmp_path):
     assert cli.exit_code != 0 and "unknown rows ['posterior']" in cli.output
     cli = CliRunner().invoke(app, ["score", str(ckpt), str(store), "--split", "all", "--ceilings", "train"])
     assert cli.exit_code != 0 and "--ceilings must be val or test" in cli.output
+
+
+def test_projection_models_reconstruct_the_test_shapes_from_their_data_ends(tmp_path):
+    """A latent_codes 'projection' model encodes data ends, not points: its reconstructions row is
+    the metric set of the test shapes' own data ends decoded (rows mapped to the right shapes)."""
+    from data_specs import TrajectoryStore
+    from trainer.sample import sample
+
+    # the mock's data ends are its target points in vertex order: shuffle the test shapes' points,
+    # so that encoding the points instead of the data ends gives other codes
+    store = tmp_path / "s.zarr"
+    g = mock_trajectory_store(store, n_shapes=12, steps=10, interval=2, n_points=64)
+    split = np.zeros(12, np.uint8)
+    split[TEST_ROWS] = 2
+    g["split"][:] = split
+    rng = np.random.default_rng(0)
+    for row in TEST_ROWS:
+        g["target_points"][row] = np.asarray(g["target_points"][row])[rng.permutation(64)]
+    opts = FitOptions(stores=(str(store),), output=str(tmp_path / "fit"), batch_size=4, max_steps=4, lr=1e-3, beta=1e-6,
+                      conditioning="latent", latent_dim=4, target="data_end", latent_pathway="basis",
+                      latent_codes="projection", log_every=2, checkpoint_every=4, device="cpu")
+    ckpt = fit(opts).checkpoint
+    result = generator_ceilings(ckpt, store, split="test", seed=1, rows=("reconstructions",))
+    ends = TrajectoryStore(store).data_ends(TEST_ROWS)
+    refs = np.asarray(zarr.open_group(str(store), mode="r")["target_points"][:])[TEST_ROWS]
+    direct = compute_all_metrics(sample(ckpt, n=len(ends), seed=1, condition=ends).samples, refs,
+                                 normalization="shape_bbox", emd="none")
+    assert result["rows"]["reconstructions"]["MMD-CD"] == pytest.approx(direct["MMD-CD"])
+    assert result["rows"]["reconstructions"]["COV-CD"] == direct["COV-CD"]
+    from_points = compute_all_metrics(sample(ckpt, n=len(refs), seed=1, condition=refs).samples, refs,
+                                      normalization="shape_bbox", emd="none")
+    assert from_points["MMD-CD"] != pytest.approx(direct["MMD-CD"])  # the test can tell them apart

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -508,3 +509,51 @@ def test_principal_displacements_by_hand():
     assert torch.allclose(got[1], torch.zeros(4, 3), atol=1e-6)  # no second direction of variance
     with pytest.raises(ValueError, match="at least 2"):
         principal_displacements(ends[:1], template, 3, 1.0)
+
+
+def test_shape_basis_coefficients_by_hand():
+    """Three shapes = template + m + c u, c = -2, 0, 2, u of unit norm: the mean displacement is
+    m, the axis -u (sign-normalised), std 2, so the c = 2 shape has coefficient <2u, -u> / 2 = -1,
+    and coefficient times direction gives back its displacement from the mean, in phi's units."""
+    from trainer.shape_basis import fit_shape_basis
+
+    template = np.arange(12, dtype=np.float64).reshape(4, 3) / 10
+    m = np.full((4, 3), 0.25)
+    u = np.zeros((4, 3))
+    u[1, 2], u[3, 0] = -0.8, 0.6
+    ends = [template + m + c * u for c in (-2.0, 0.0, 2.0)]
+    basis = fit_shape_basis(ends, template, n=2)
+    assert np.allclose(basis.mean, m) and np.allclose(basis.axes[0], -u) and np.allclose(basis.std[0], 2.0)
+    codes = basis.coefficients(torch.tensor(np.stack(ends)))
+    assert codes.dtype == torch.float64
+    assert torch.allclose(codes[:, 0], torch.tensor([1.0, 0.0, -1.0], dtype=torch.float64))
+    assert torch.allclose(codes[:, 1], torch.zeros(3, dtype=torch.float64))  # no variance: coefficient 0
+    field = torch.einsum("bd,dvc->bvc", codes.float(), basis.directions(0.5))
+    assert torch.allclose(field[2], torch.from_numpy(2.0 * u / 0.5).float(), atol=1e-6)
+    with pytest.raises(ValueError, match="data ends must be"):
+        basis.coefficients(torch.zeros(2, 5, 3))
+
+
+def test_data_end_projection_gives_the_basis_coefficients():
+    """DataEndProjection codes nothing until set, then exactly ShapeBasis.coefficients (the
+    coordinates past the basis's directions stay 0), with one learned width per coordinate."""
+    from trainer.latent import DataEndProjection
+    from trainer.shape_basis import fit_shape_basis
+
+    rng = np.random.default_rng(0)
+    template = rng.normal(size=(10, 3))
+    ends = template + rng.normal(size=(6, 10, 3))
+    basis = fit_shape_basis(ends, template, n=3)
+    enc = DataEndProjection(10, 4)
+    x = torch.from_numpy(ends).float()
+    assert torch.equal(enc(x)[0], torch.zeros(6, 4))
+    enc.set_projection(*basis.projection())
+    mu, logvar = enc(x)
+    assert torch.allclose(mu[:, :3].double(), basis.coefficients(torch.from_numpy(ends)), atol=1e-5)
+    assert torch.equal(mu[:, 3], torch.zeros(6)) and logvar.shape == (6, 4)
+    assert torch.allclose(logvar, torch.full((6, 4), 2 * math.log(0.1)))
+    assert enc.logvar.requires_grad and not any(b.requires_grad for b in enc.buffers())
+    with pytest.raises(ValueError, match="data ends"):
+        enc(torch.zeros(2, 9, 3))
+    with pytest.raises(ValueError, match="projection must be"):
+        enc.set_projection(torch.zeros(10, 3), torch.zeros(5, 10, 3))

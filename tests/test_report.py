@@ -255,8 +255,9 @@ def test_the_report_names_each_models_pathway_where_they_differ():
     """The basis pathway is DDK-only (GDK's points are not template vertices): the budget line says so."""
     from trainer.report_text import _pathways
 
-    def kernel(pathway):
-        return {"train": {"budget": {"latent_pathway": pathway}}}
+    def kernel(pathway, codes="encoder"):
+        return {"train": {"budget": {"latent_pathway": pathway, "latent_codes": codes}}}
 
     assert _pathways(kernel("film"), kernel("film")) == "film"
     assert _pathways(kernel("basis"), kernel("film")).startswith("DDK basis, GDK film")
+    assert _pathways(kernel("basis", "projection"), kernel("film")).startswith("DDK basis with projection codes, GDK film")

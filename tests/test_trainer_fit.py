@@ -420,3 +420,52 @@ def test_basis_pathway_starts_at_the_data_ends_principal_directions_and_samples(
     assert sample(result.checkpoint, n=2, seed=0).samples.shape == (2, 256, 3)
     gdk = fit(_opts(store, tmp_path / "g", max_steps=2, kernel="gdk", **kw))
     assert load_checkpoint(gdk.checkpoint)["model_config"]["latent_pathway"] == "film"
+
+
+def test_projection_codes_are_the_data_ends_coefficients_and_the_prior_fits_them(tmp_path):
+    """latent_codes 'projection': a training shape's code is its data end's standardised
+    coefficients on the basis (set from the store before the first step and kept through
+    training), the staged prior is fitted to those codes, the model reconstructs from data ends,
+    resumes bit for bit, and GDK falls back to the PointNet encoder."""
+    from data_specs import TrajectoryStore
+    from trainer.shape_basis import fit_shape_basis
+
+    store = tmp_path / "axes.zarr"
+    mock_trajectory_store(store, n_shapes=8, steps=10, interval=2, n_points=128, shared_directions=True)
+    kw = dict(conditioning="latent", latent_dim=3, target="data_end", latent_pathway="basis", inputs="sampler",
+              latent_codes="projection", prior="flow", latent_schedule="staged", prior_steps=30,
+              max_steps=16, checkpoint_every=8, lr=3e-3)
+    straight = fit(_opts(store, tmp_path / "a", **kw))
+    fit(_opts(store, tmp_path / "b", stop_at=9, **kw))
+    resumed = fit(_opts(store, tmp_path / "b", resume=True, **kw))
+    a = torch.load(straight.checkpoint, weights_only=False)
+    b = torch.load(resumed.checkpoint, weights_only=False)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+
+    trajectories = TrajectoryStore(store)
+    ends = trajectories.data_ends(trajectories.shapes("train"))
+    expected = fit_shape_basis(ends, trajectories.template_vertices, 3).coefficients(torch.from_numpy(ends).double())
+    net, _ = load_network(straight.checkpoint, torch.device("cpu"))
+    assert net.code_input == "x_end" and "encoder.point_mlp.0.weight" not in a["model"]
+    mu, logvar = net.encoder(torch.from_numpy(ends))
+    assert torch.allclose(mu.double(), expected, atol=1e-4)  # fixed by the basis, not trained away
+    assert bool((logvar < 0).all())  # a learned width, narrower than the N(0, I) prior
+    assert a["prior_fit"]["ema" if a.get("ema") else "model"]["shapes"] == len(ends)
+    # the flow's affine map is the codes' spread: mean 0 and variance (S-1)/S (standardised with
+    # Bessel's correction, spread without) plus the posterior's own variance
+    spread = torch.sqrt((len(ends) - 1) / len(ends) + logvar.exp().mean(0))
+    assert torch.allclose(net.prior.loc, torch.zeros(3), atol=1e-4)
+    assert torch.allclose(net.prior.log_scale.exp(), spread, atol=1e-3)
+    recon = sample(straight.checkpoint, n=len(ends), condition=ends, seed=0).samples
+    assert recon.shape == ends.shape and np.isfinite(recon).all()
+    with pytest.raises(ValueError, match="data ends"):
+        sample(straight.checkpoint, n=2, condition=trajectories.targets(trajectories.shapes("train"))[:2, :64])
+    gdk = fit(_opts(store, tmp_path / "g", **{**kw, "max_steps": 2, "kernel": "gdk", "latent_schedule": "joint"}))
+    assert load_checkpoint(gdk.checkpoint)["model_config"]["latent_codes"] == "encoder"
+
+
+def test_projection_codes_need_the_basis_pathway():
+    from data_specs import SpecError
+
+    with pytest.raises(SpecError, match="latent_codes"):
+        FitOptions(stores=("s",), output="o", conditioning="latent", latent_codes="projection").check("[train]")

@@ -76,14 +76,18 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
         raise ValueError(f"unknown rows {sorted(unknown)}; choose from {', '.join(CEILING_ROWS)}")
     trajectories = TrajectoryStore(store)  # validated once for the three reads below
     refs = trajectories.target_clouds(split)
-    latent = load_checkpoint(checkpoint)["model_config"]["conditioning"] == "latent"
+    config = load_checkpoint(checkpoint)["model_config"]
+    latent = config["conditioning"] == "latent"
+    # a projection model encodes a shape's DDK data end, not its points
+    codes_of = (trajectories.data_ends(trajectories.shapes(split)) if config.get("latent_codes") == "projection"
+                else refs)
     replayed, picked = replayed_training_shapes(trajectories, len(refs), seed)
     clouds = {}
     for row in rows:
         if row == "samples":
             clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device).samples
         elif row == "reconstructions" and latent:
-            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=refs).samples
+            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=codes_of).samples
         elif row == "ddk_data_ends":
             clouds[row] = data_ends(trajectories, picked)
         elif row == "replayed":

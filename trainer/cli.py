@@ -19,7 +19,7 @@ import typer
 from rich.console import Console
 
 from data_specs.camera import parse_view
-from data_specs.spec import (CONDITIONINGS, DATA_END_INPUTS, DEVICES, EMD_MODES, JSD_MODES, KERNELS, LATENT_PATHWAYS,
+from data_specs.spec import (CONDITIONINGS, DATA_END_INPUTS, DEVICES, EMD_MODES, JSD_MODES, KERNELS, LATENT_CODES, LATENT_PATHWAYS,
                              LATENT_SCHEDULES, METRIC_NORMALIZATIONS, MODEL_SIZES, POINT_ENCODINGS, PRIORS,
                              STEP_SAMPLINGS, TARGETS)
 
@@ -75,6 +75,7 @@ def fit(
     chamfer_weight: Annotated[Optional[float], typer.Option("--chamfer-weight", min=0.0, help="DDK only: weight of a set term, the chamfer distance of phi's prediction to its target frame, beside the per-point error (0 = the paper's per-point loss alone).", show_default=_FROM_SPEC)] = None,
     inputs: Annotated[Optional[Literal[DATA_END_INPUTS]], typer.Option("--inputs", help="--target data_end only: what phi sees at frame k. frames (the stored DDK frames) or sampler (the state the reverse steps reach there when every prediction is the data end: x_0 + (r_k / r_K)(template - x_0), so training and sampling see the same states).", show_default=_FROM_SPEC)] = None,
     latent_pathway: Annotated[Optional[Literal[LATENT_PATHWAYS]], typer.Option("--latent-pathway", help="How z reaches the points (latent mode): film (FiLM with the time embedding), concat (also concatenated to every point's input and head) or basis (FiLM plus a linear shape basis over the template's vertices, initialised from the principal displacements of the training data ends; DDK with target data_end only).", show_default=_FROM_SPEC)] = None,
+    latent_codes: Annotated[Optional[Literal[LATENT_CODES]], typer.Option("--latent-codes", help="Where a training shape's z comes from (latent mode): encoder (a PointNet of its target points) or projection (its DDK data end's standardised coefficients on the basis's principal directions, with a learned width; needs --latent-pathway basis; reconstructions then take data ends in the template's vertex order).", show_default=_FROM_SPEC)] = None,
     point_encoding: Annotated[Optional[Literal[POINT_ENCODINGS]], typer.Option("--point-encoding", help="What phi's input stem sees of a point: xyz (its coordinates, the paper) or fourier (plus sin/cos of them at 6 octave frequencies: sharper per-point offsets).", show_default=_FROM_SPEC)] = None,
     latent_schedule: Annotated[Optional[Literal[LATENT_SCHEDULES]], typer.Option("--latent-schedule", help="joint (prior trained with the model) or staged (KL to N(0, I) while training, then the flow prior fitted to the posterior; needs --prior flow).", show_default=_FROM_SPEC)] = None,
     prior_steps: Annotated[Optional[int], typer.Option("--prior-steps", min=0, help="Staged schedule: optimizer steps of the prior fit.", show_default=_FROM_SPEC)] = None,
@@ -125,7 +126,7 @@ def sample(
     seed: Annotated[int, typer.Option("--seed", help="Seed of the noise and latent draws.")] = 0,
     trajectory: Annotated[bool, typer.Option("--trajectory", help="Also keep every step (trajectory.npy).")] = False,
     output: Annotated[Optional[Path], typer.Option("--output", help="Output folder (default: next to the checkpoint, samples/).")] = None,
-    condition: Annotated[Optional[Path], typer.Option("--condition", help=".npy (n, M, 3) shapes to reconstruct through the encoder (latent models).")] = None,
+    condition: Annotated[Optional[Path], typer.Option("--condition", help=".npy shapes to reconstruct through the encoder (latent models): (n, M, 3) target points, or for --latent-codes projection models (n, V, 3) DDK data ends in the template's vertex order.")] = None,
     beta: Annotated[float, typer.Option("--beta", help="Sampling noise variance (-1 = the training beta).")] = -1.0,
     device: Annotated[Literal[DEVICES], typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch.")] = 1,

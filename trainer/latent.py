@@ -19,6 +19,7 @@ from data_specs.spec import PRIORS
 __all__ = [
     "PRIORS",
     "PointNetEncoder",
+    "DataEndProjection",
     "reparameterize",
     "kl_divergence",
     "gaussian_log_prob",
@@ -52,6 +53,45 @@ class PointNetEncoder(nn.Module):
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         g = self.point_mlp(x).amax(dim=1)  # (B, 512)
         return self.mu_head(g), self.logvar_head(g)
+
+
+class DataEndProjection(nn.Module):
+    """Posterior of the "projection" codes: a DDK data end (B, V, 3), in the template's vertex
+    order, -> (mu, logvar), each (B, D).
+
+    mu is the data end's standardised coefficients on fixed principal directions
+    (:meth:`trainer.shape_basis.ShapeBasis.projection`, set with `set_projection`; zero until
+    then); logvar is one learned width per coordinate, shared by every shape.  The map is exact
+    and linear, so every training shape's code is what a linear shape model gives it, whatever a
+    point-cloud encoder could learn to read off its points (measured on pottery: a tiny PointNet
+    regresses 25% of the coefficients' test variance).  It needs the data end, so it encodes only
+    shapes the DDK has deformed the template to.
+    """
+
+    def __init__(self, n_vertices: int, latent_dim: int, initial_std: float = 0.1):
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.register_buffer("offset", torch.zeros(n_vertices, 3))
+        self.register_buffer("axes", torch.zeros(latent_dim, n_vertices, 3))
+        self.logvar = nn.Parameter(torch.full((latent_dim,), 2.0 * math.log(initial_std)))
+
+    @torch.no_grad()
+    def set_projection(self, offset: Tensor, axes: Tensor) -> None:
+        """offset (V, 3), axes (D', V, 3) with D' <= D: the first D' coordinates of z; the rest stay 0."""
+        d = axes.shape[0]
+        if offset.shape != self.offset.shape or axes.shape[1:] != self.axes.shape[1:] or d > self.latent_dim:
+            raise ValueError(f"projection must be offset {tuple(self.offset.shape)} and axes (<= {self.latent_dim}, "
+                             f"{self.offset.shape[0]}, 3), got {tuple(offset.shape)} and {tuple(axes.shape)}")
+        self.offset.copy_(offset)
+        self.axes.zero_()
+        self.axes[:d] = axes.to(self.axes)
+
+    def forward(self, data_end: Tensor) -> tuple[Tensor, Tensor]:
+        if data_end.dim() != 3 or data_end.shape[1:] != self.offset.shape:
+            raise ValueError(f"projection codes encode data ends of the template's {self.offset.shape[0]} vertices "
+                             f"(B, {self.offset.shape[0]}, 3), got {tuple(data_end.shape)}")
+        mu = torch.einsum("bvc,dvc->bd", data_end.to(self.axes) - self.offset, self.axes)
+        return mu, self.logvar.expand_as(mu)
 
 
 def _head(in_dim: int, out_dim: int) -> nn.Sequential:

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from data_specs.spec import CONDITIONINGS, LATENT_PATHWAYS, MODEL_SIZES, POINT_ENCODINGS
+from data_specs.spec import CONDITIONINGS, LATENT_CODES, LATENT_PATHWAYS, MODEL_SIZES, POINT_ENCODINGS
 
 from .pointnet import ball_query, farthest_point_sample, index_points, three_nn_interpolate
 
@@ -302,11 +302,13 @@ class ModelConfig:
     prior_layers: int = 4  # flow prior (latent mode, prior "flow"): coupling layers
     prior_hidden: int = 128  # and the width of their MLPs
     n_vertices: int = 0  # the template's vertex count: the "basis" pathway's V (0: unknown, no basis)
+    latent_codes: str = "encoder"  # LATENT_CODES: z from a PointNet encoder, or the data end's projection
 
     def __post_init__(self) -> None:
         _check_choice("size", self.size, SIZES)
         _check_choice("conditioning", self.conditioning, CONDITIONINGS)
         _check_choice("latent_pathway", self.latent_pathway, LATENT_PATHWAYS)
+        _check_choice("latent_codes", self.latent_codes, LATENT_CODES)
         _check_choice("point_encoding", self.point_encoding, POINT_ENCODINGS)
         levels = len(self.sa_npoint)
         if levels < 2:
@@ -329,16 +331,18 @@ class ModelConfig:
         if self.latent_pathway == "basis" and (self.conditioning != "latent" or self.n_vertices < 1):
             raise ValueError("latent_pathway 'basis' needs conditioning 'latent' and n_vertices >= 1 (the template's "
                              f"vertex count), got {self.conditioning!r}, {self.n_vertices}")
+        if self.latent_codes == "projection" and self.latent_pathway != "basis":
+            raise ValueError(f"latent_codes 'projection' needs latent_pathway 'basis', got {self.latent_pathway!r}")
 
     @classmethod
     def from_size(cls, size: str, conditioning: str = "none", latent_dim: int = 64,
                   latent_pathway: str = "film", prior_layers: int = 4, prior_hidden: int = 128,
-                  point_encoding: str = "xyz", n_vertices: int = 0) -> "ModelConfig":
+                  point_encoding: str = "xyz", n_vertices: int = 0, latent_codes: str = "encoder") -> "ModelConfig":
         """Preset widths for size in SIZES ("tiny" | "small" | "paper")."""
         _check_choice("size", size, SIZES)
         return cls(size=size, conditioning=conditioning, latent_dim=latent_dim, latent_pathway=latent_pathway,
                    prior_layers=prior_layers, prior_hidden=prior_hidden, point_encoding=point_encoding,
-                   n_vertices=n_vertices, **_PRESETS[size])
+                   n_vertices=n_vertices, latent_codes=latent_codes, **_PRESETS[size])
 
     @property
     def cond_dim(self) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .latent import PointNetEncoder, build_prior, gaussian_log_prob, kl_divergence, reparameterize
+from .latent import DataEndProjection, PointNetEncoder, build_prior, gaussian_log_prob, kl_divergence, reparameterize
 from .model import ModelConfig, build_model
 
 
@@ -16,7 +16,9 @@ class DDMNetwork(nn.Module):
     rule's business (:mod:`trainer.schedules`).  With conditioning 'latent', x_data (the target
     shape) is encoded to q(z | x_data), z is drawn by reparameterisation and fed to phi; kl is
     KL(q || prior) (closed form for N(0, I), a one-sample estimate for the flow prior).  With
-    'none', kl is zero and x_data unused.
+    'none', kl is zero and x_data unused.  With latent_codes 'projection' the encoder is
+    :class:`~trainer.latent.DataEndProjection` and x_data is the shape's DDK data end (V, 3) in
+    the template's vertex order instead of its target points: `code_input` names the batch key.
     """
 
     def __init__(self, config: ModelConfig, prior: str = "normal"):
@@ -26,10 +28,14 @@ class DDMNetwork(nn.Module):
         self.regressor = build_model(config)
         self.latent = config.conditioning == "latent"
         self.standard_kl = False  # training only: KL to N(0, I) whatever the prior (staged schedule)
-        if self.latent:
+        self.code_input = "x_end" if config.latent_codes == "projection" else "x_data"
+        if self.latent and config.latent_codes == "projection":
+            self.encoder = DataEndProjection(config.n_vertices, config.latent_dim)
+        elif self.latent:
             # The tiny size is for CPUs: a narrower encoder (the full one costs as much as phi).
             widths = (3, 64, 128, 256) if config.size == "tiny" else (3, 128, 128, 256, 512)
             self.encoder = PointNetEncoder(config.latent_dim, widths)
+        if self.latent:
             self.prior = build_prior(prior, config.latent_dim, config.prior_layers, config.prior_hidden)
 
     def encode(self, x_data: Tensor, generator: torch.Generator | None = None, sample: bool = True) -> tuple[Tensor, Tensor]:

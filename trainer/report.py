@@ -43,7 +43,7 @@ from .train import FitOptions, fit, kernel_options, resolve_device, run_is_finis
 
 # The [train] fields that make up the shared budget: a model trained under other values is not reused.
 BUDGET_FIELDS = ("model_size", "conditioning", "latent_dim", "kl_weight", "prior", "batch_size", "max_steps", "lr",
-                 "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "point_encoding", "latent_schedule", "prior_steps",
+                 "weight_decay", "beta", "shuffle_buffer", "seed", "latent_pathway", "latent_codes", "point_encoding", "latent_schedule", "prior_steps",
                  "prior_layers", "prior_hidden",
                  "ema_decay", "grad_clip", "warmup_steps")
 # DDK-only fields: what the regressor imitates and which pairs it sees (GDK has no trajectories)

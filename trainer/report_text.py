@@ -123,7 +123,12 @@ def _rate(k: dict) -> str:
 
 
 def _pathways(ddk: dict, gdk: dict) -> str:
-    """The latent pathway of both models, or of each where they differ (GDK has no basis pathway)."""
-    a = ddk["train"]["budget"].get("latent_pathway", "film")
-    b = gdk["train"]["budget"].get("latent_pathway", "film")
+    """The latent pathway (and codes) of both models, or of each where they differ (GDK has no
+    basis pathway, so no projection codes)."""
+    def name(k: dict) -> str:
+        budget = k["train"]["budget"]
+        codes = budget.get("latent_codes", "encoder")
+        return budget.get("latent_pathway", "film") + ("" if codes == "encoder" else f" with {codes} codes")
+
+    a, b = name(ddk), name(gdk)
     return a if a == b else f"DDK {a}, GDK {b} (the basis is over the DDK template's vertices)"

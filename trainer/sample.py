@@ -59,7 +59,9 @@ def reverse(net: DDMNetwork, rule: StepRule, x: torch.Tensor, z: torch.Tensor | 
 def sample(checkpoint: str | Path, n: int = 16, steps: int | None = None, seed: int = 0, trajectory: bool = False,
            device: str | torch.device = "cpu", condition: np.ndarray | None = None, beta: float | None = None,
            batch_size: int = 32, weights: str = "ema") -> SampleResult:
-    """Generate n shapes. `condition` (n, M, 3): reconstruct these shapes through the encoder (latent mode).
+    """Generate n shapes. `condition`: reconstruct these shapes through the encoder (latent mode):
+    (n, M, 3) target points, or (n, V, 3) DDK data ends in the template's vertex order for a
+    model with latent_codes 'projection' (`net.code_input` is "x_end").
 
     steps: reverse steps (0 = every trained frame); None = the checkpoint's default, the [sample].steps
     of the spec it was trained from. beta: the sampling noise variance of a DDK rule (None or < 0:

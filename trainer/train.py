@@ -32,7 +32,7 @@ from data_specs import StoreError, TrainSection, TrajectoryStore
 from .checkpoint import CheckpointError, load_checkpoint, network_state, save_checkpoint
 from .data import TrajectoryPairs
 from .model import ModelConfig
-from .shape_basis import principal_displacements
+from .shape_basis import fit_shape_basis
 from .network import DDMNetwork
 from .schedules import StepRule, build_rule, rule_from_checkpoint
 from .step_sampling import store_repeats
@@ -102,7 +102,8 @@ def build_network(opts: FitOptions, n_vertices: int = 0) -> DDMNetwork:
     """The network of a run; n_vertices: the template's vertex count (the "basis" pathway's V)."""
     return DDMNetwork(ModelConfig.from_size(opts.model_size, opts.conditioning, opts.latent_dim, opts.latent_pathway,
                                             opts.prior_layers, opts.prior_hidden, opts.point_encoding,
-                                            n_vertices if opts.latent_pathway == "basis" else 0), opts.prior)
+                                            n_vertices if opts.latent_pathway == "basis" else 0,
+                                            opts.latent_codes), opts.prior)
 
 
 def kernel_options(opts: FitOptions) -> tuple[FitOptions, list[str]]:
@@ -114,8 +115,9 @@ def kernel_options(opts: FitOptions) -> tuple[FitOptions, list[str]]:
         notes.append("step_sampling applies to the DDK kernel only; GDK trains with 'uniform'")
         opts = dataclasses.replace(opts, step_sampling="uniform")
     if opts.kernel == "gdk" and opts.latent_pathway == "basis":
-        notes.append("latent_pathway 'basis' needs the DDK's template vertices; GDK trains with 'film'")
-        opts = dataclasses.replace(opts, latent_pathway="film")
+        notes.append("latent_pathway 'basis' needs the DDK's template vertices; GDK trains with 'film'"
+                     + (" and latent_codes 'encoder'" if opts.latent_codes != "encoder" else ""))
+        opts = dataclasses.replace(opts, latent_pathway="film", latent_codes="encoder")
     return opts, notes
 
 
@@ -181,8 +183,10 @@ def fit(opts: FitOptions, console: Console | None = None) -> FitResult:
     net = build_network(opts, int(meta["template_vertices"].shape[0]))
     if net.regressor.basis is not None and not resuming:
         # the same store reads on every rank: the same initial basis
-        net.regressor.basis.initialize(principal_displacements(
-            dataset.training_data_ends(), meta["template_vertices"].numpy(), opts.latent_dim, rule.scale))
+        basis = fit_shape_basis(dataset.training_data_ends(), meta["template_vertices"].numpy(), opts.latent_dim)
+        net.regressor.basis.initialize(basis.directions(rule.scale))
+        if opts.latent_codes == "projection":
+            net.encoder.set_projection(*basis.projection())
     net = net.to(device)
     net.standard_kl = opts.latent_schedule == "staged"
     if net.standard_kl:  # the prior is fitted after training (stage 2): no gradient reaches it before
@@ -365,7 +369,8 @@ def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Consol
         net = DDMNetwork(ModelConfig.from_dict(ckpt["model_config"]), opts.prior)
         net.load_state_dict(state)
         net.eval()
-        mu, logvar = encode_shapes(net, dataset.shape_targets())
+        codes_of = dataset.training_data_ends() if net.code_input == "x_end" else dataset.shape_targets()
+        mu, logvar = encode_shapes(net, codes_of)
         history = fit_flow_prior(net.prior, mu, logvar, opts.prior_steps, seed=opts.seed)
         records[key] = {"nll": history, "shapes": int(mu.shape[0]),
                         **latent_two_sample(net.prior, mu, logvar, seed=opts.seed)}
@@ -385,11 +390,16 @@ def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch
     noise_rng draws the rule's noise, latent_rng the reparameterisation of z."""
     w = batch["weight"]
     inp = rule.training_input(batch, noise_rng)
-    phi, kl = model(inp.x_in, inp.t, batch["x_data"], generator=latent_rng)
+    phi, kl = model(inp.x_in, inp.t, batch[_unwrap(model).code_input], generator=latent_rng)
     recon = (rule.loss(phi, inp) * w).mean()
     identity = (inp.identity * w).mean()
     kl_mean = kl.mean()
     return recon + opts.kl_weight * kl_mean, recon.detach(), kl_mean.detach(), identity
+
+
+def _unwrap(model: torch.nn.Module) -> DDMNetwork:
+    """The DDMNetwork inside a DistributedDataParallel wrapper (or the network itself)."""
+    return getattr(model, "module", model)
 
 
 def _weights_digest(net: torch.nn.Module) -> str:
@@ -461,7 +471,7 @@ def evaluate_pairs(net: DDMNetwork, stores, rule: StepRule, split: str | None = 
     net.eval()
     for batch in DataLoader(data, batch_size=32):
         x_t, x_prev = batch["x_t"], batch["x_prev"]
-        z = net.encode(batch["x_data"], sample=False)[0] if net.latent else None
+        z = net.encode(batch[net.code_input], sample=False)[0] if net.latent else None
         pred = torch.empty_like(x_t)
         for k in batch["k"].unique().tolist():  # one step (and one network call) per frame index
             rows = batch["k"] == k
