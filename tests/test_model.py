@@ -442,6 +442,35 @@ def test_prior_fit_reaches_the_spread_of_wide_codes():
     assert torch.allclose(z.mean(0), mu.mean(0), atol=0.25)
 
 
+def test_prior_fit_keeps_the_checked_state_closest_to_the_posterior():
+    """The fit scores the prior against posterior draws before its first step and every
+    check_every steps, and ends in the best of those states: on two clusters of codes the
+    likelihood steps help (a later state is kept), and a fit that runs away (lr 1) ends in the
+    affine map it started from, not in what it ran to."""
+    from trainer.prior_fit import fit_flow_prior
+
+    torch.manual_seed(0)  # the couplings' initial weights
+    gen = torch.Generator().manual_seed(0)
+    mu = torch.randn(300, 4, generator=gen)
+    mu[:, 0] += torch.where(torch.rand(300, generator=gen) < 0.5, -3.0, 3.0)
+    logvar = torch.full_like(mu, 2 * math.log(0.05))
+    flow = FlowPrior(4, n_layers=4, hidden=32)
+    fit_flow_prior(flow, mu, logvar, steps=500, seed=0, lr=3e-3, check_every=100)
+    sel = flow.fit_selection
+    assert [c[0] for c in sel["checks"]] == [0, 100, 200, 300, 400, 500]
+    assert sel["energy_distance"] == min(c[1] for c in sel["checks"]) < sel["checks"][0][1]
+    assert sel["step"] > 0 and [sel["step"], sel["energy_distance"]] in sel["checks"]
+
+    runaway = FlowPrior(4, n_layers=4, hidden=32)
+    fit_flow_prior(runaway, mu, logvar, steps=200, seed=0, lr=1.0, check_every=100)
+    assert runaway.fit_selection["step"] == 0
+    kept = runaway.fit_selection["energy_distance"]
+    assert all(not c[1] <= 10 * kept for c in runaway.fit_selection["checks"][1:])  # far off, or NaN
+    u = torch.randn(64, 4, generator=gen)
+    with torch.no_grad():  # the couplings are the identity again: samples are the affine map of u
+        assert torch.allclose(runaway.inverse(u), runaway.loc + u * runaway.log_scale.exp(), atol=1e-6)
+
+
 def test_checkpoints_without_the_flow_affine_map_load_as_before():
     # Checkpoints written before FlowPrior.standardize hold no prior.loc/log_scale and no
     # prior_layers/prior_hidden in their model config: they load, with the identity map.

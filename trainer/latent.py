@@ -63,8 +63,8 @@ class DataEndProjection(nn.Module):
     (:meth:`trainer.shape_basis.ShapeBasis.projection`, set with `set_projection`; zero until
     then); logvar is one learned width per coordinate, shared by every shape.  The map is exact
     and linear, so every training shape's code is what a linear shape model gives it, whatever a
-    point-cloud encoder could learn to read off its points (measured on pottery: a tiny PointNet
-    regresses 25% of the coefficients' test variance).  It needs the data end, so it encodes only
+    point-cloud encoder could learn to read off its points (`python -m bench.code_regression`
+    measures how much of them a tiny PointNet regresses on held-out shapes).  It needs the data end, so it encodes only
     shapes the DDK has deformed the template to.
     """
 

@@ -48,11 +48,19 @@ def encode_shapes(net: DDMNetwork, clouds: Iterable[Tensor], batch: int = 32) ->
 
 
 def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, seed: int = 0, lr: float = 1e-3,
-                   batch: int = 256) -> list[float]:
+                   batch: int = 256, check_every: int = 250, check_draws: int = 512) -> list[float]:
     """Maximum likelihood of `prior` on draws z = mu + sigma * eps of the posteriors (S, D), after
     setting the prior's data-end affine map to the aggregate posterior's mean and spread.
 
-    Returns the mean negative log-likelihood (nats) of every 100th step's batch and of the last.
+    Every `check_every` steps (and before the first) the prior is scored by the energy distance
+    of `check_draws` of its samples to as many posterior draws (the same draws and seeds each
+    time), and the prior ends in the best-scoring of those states: the fit never leaves a prior
+    that matches the posterior worse than the affine map it starts from (measured on pottery
+    codes: 2000 likelihood steps ended 5x farther from the posterior than N(0, I)).
+
+    Returns the mean negative log-likelihood (nats) of every 100th step's batch and of the last;
+    `prior.fit_selection` holds {"step": kept step, "energy_distance": its score, "checks": [[step,
+    score], ...]}.
     """
     if not isinstance(prior, FlowPrior):
         raise ValueError("the staged schedule fits a flow prior ([train] prior = \"flow\")")
@@ -62,9 +70,28 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
     # the aggregate posterior's mean and per-coordinate spread (law of total variance)
     spread = (mu.var(0, unbiased=False) + std.square().mean(0)).sqrt() if mu.shape[0] > 1 else std.mean(0)
     prior.standardize(mu.mean(0), spread.clamp(min=1e-6))
+    check_gen = torch.Generator().manual_seed(seed + 1)
+    rows = torch.randint(0, mu.shape[0], (check_draws,), generator=check_gen).to(device)
+    posterior = mu[rows] + std[rows] * torch.randn(check_draws, mu.shape[1], generator=check_gen).to(device)
+    check_noise = torch.randn(check_draws, mu.shape[1], generator=check_gen).to(device)
+
+    checks: list[list[float]] = []
+    best: tuple[float, int, dict] | None = None
+
+    def check(step: int) -> None:
+        nonlocal best
+        prior.eval()
+        with torch.no_grad():
+            score = energy_distance(prior.inverse(check_noise), posterior)
+        checks.append([step, score])
+        if best is None or score < best[0]:
+            best = (score, step, {k: v.detach().clone() for k, v in prior.state_dict().items()})
+        prior.train()
+
     opt = torch.optim.Adam(prior.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps))
     history = []
+    check(0)
     prior.train()
     for step in range(steps):
         rows = torch.randint(0, mu.shape[0], (batch,), generator=gen).to(device)
@@ -76,7 +103,12 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
         sched.step()
         if step % 100 == 0 or step == steps - 1:
             history.append(float(nll.detach()))
+        if (step + 1) % check_every == 0 or step == steps - 1:
+            check(step + 1)
+    score, kept, state = best
+    prior.load_state_dict(state)
     prior.eval()
+    prior.fit_selection = {"step": kept, "energy_distance": score, "checks": checks}
     return history
 
 

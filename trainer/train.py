@@ -372,14 +372,15 @@ def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Consol
         codes_of = dataset.training_data_ends() if net.code_input == "x_end" else dataset.shape_targets()
         mu, logvar = encode_shapes(net, codes_of)
         history = fit_flow_prior(net.prior, mu, logvar, opts.prior_steps, seed=opts.seed)
-        records[key] = {"nll": history, "shapes": int(mu.shape[0]),
+        records[key] = {"nll": history, "shapes": int(mu.shape[0]), "selection": net.prior.fit_selection,
                         **latent_two_sample(net.prior, mu, logvar, seed=opts.seed)}
         state.update({k: v for k, v in net.state_dict().items() if k.startswith("prior.")})
     ckpt["prior_fit"] = {"steps": opts.prior_steps, "seconds": time.perf_counter() - t0, **records}
     save_checkpoint(opts.checkpoint, {k: v for k, v in ckpt.items() if k not in ("format", "schema_version")})
     r = records.get("ema") or records["model"]
     console.print(f"fit: flow prior fitted to the posterior of {r['shapes']} training shapes in "
-                  f"{ckpt['prior_fit']['seconds']:.1f} s ({opts.prior_steps} steps); prior vs posterior energy distance "
+                  f"{ckpt['prior_fit']['seconds']:.1f} s ({opts.prior_steps} steps, kept the state after "
+                  f"{r['selection']['step']}: the closest to the posterior of those checked); prior vs posterior energy distance "
                   f"{r['energy_distance']:.3g} (p = {r['p_value']:.2f}; N(0, I) would give {r['energy_distance_standard_normal']:.3g})")
 
 
