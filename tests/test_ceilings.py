@@ -105,3 +105,14 @@ def test_projection_models_reconstruct_the_test_shapes_from_their_data_ends(tmp_
     from_points = compute_all_metrics(sample(ckpt, n=len(refs), seed=1, condition=refs).samples, refs,
                                       normalization="shape_bbox", emd="none")
     assert from_points["MMD-CD"] != pytest.approx(direct["MMD-CD"])  # the test can tell them apart
+
+    # the held-out figures of `ddm-train score --samples` reconstruct from the same data ends
+    from trainer.evaluate import generation_figures
+    from trainer.metrics import chamfer_distance
+
+    figures = generation_figures(ckpt, store, n=4, n_replayed=4, n_reconstruct=4, seed=1)
+    recon = sample(ckpt, n=len(ends), seed=1, condition=ends).samples
+    template = TrajectoryStore(store).template_vertices
+    expected = (np.mean([chamfer_distance(r, t) for r, t in zip(recon, refs)])
+                / np.mean([chamfer_distance(template, t) for t in refs]))
+    assert figures["reconstruction"] == pytest.approx(expected)

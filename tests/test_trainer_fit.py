@@ -449,7 +449,8 @@ def test_projection_codes_are_the_data_ends_coefficients_and_the_prior_fits_them
     assert net.code_input == "x_end" and "encoder.point_mlp.0.weight" not in a["model"]
     mu, logvar = net.encoder(torch.from_numpy(ends))
     assert torch.allclose(mu.double(), expected, atol=1e-4)  # fixed by the basis, not trained away
-    assert bool((logvar < 0).all())  # a learned width, narrower than the N(0, I) prior
+    initial = torch.full((3,), 2 * float(np.log(0.1)))  # DataEndProjection's initial width
+    assert not torch.allclose(net.encoder.logvar, initial, atol=1e-3)  # the width is learned
     assert a["prior_fit"]["ema" if a.get("ema") else "model"]["shapes"] == len(ends)
     # the flow's affine map is the codes' spread: mean 0 and variance (S-1)/S (standardised with
     # Bessel's correction, spread without) plus the posterior's own variance

@@ -78,16 +78,15 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
     refs = trajectories.target_clouds(split)
     config = load_checkpoint(checkpoint)["model_config"]
     latent = config["conditioning"] == "latent"
-    # a projection model encodes a shape's DDK data end, not its points
-    codes_of = (trajectories.data_ends(trajectories.shapes(split)) if config.get("latent_codes") == "projection"
-                else refs)
+    projection = config.get("latent_codes") == "projection"  # it encodes a shape's DDK data end, not its points
     replayed, picked = replayed_training_shapes(trajectories, len(refs), seed)
     clouds = {}
     for row in rows:
         if row == "samples":
             clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device).samples
         elif row == "reconstructions" and latent:
-            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=codes_of).samples
+            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device,
+                                   condition=trajectories.data_ends(trajectories.shapes(split)) if projection else refs).samples
         elif row == "ddk_data_ends":
             clouds[row] = data_ends(trajectories, picked)
         elif row == "replayed":

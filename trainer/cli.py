@@ -152,6 +152,12 @@ def sample(
     cond = np.load(condition) if condition else None
     if cond is not None:
         n = len(cond)
+        from .checkpoint import load_checkpoint
+
+        if _guard(load_checkpoint, checkpoint)["model_config"].get("latent_codes") == "projection":
+            # its encoder projects vertices in template order: unordered points give codes of nothing
+            console.print(f"sample: {checkpoint} encodes DDK data ends (latent_codes 'projection'): the rows of "
+                          f"{condition} are read as data ends in the template's vertex order, not as point clouds")
     if weights not in ("ema", "last"):
         _fail(f"--weights must be ema or last, got {weights!r}")
     result = _guard(run_sample, checkpoint, n=n, steps=steps, seed=seed, trajectory=trajectory, device=dev,

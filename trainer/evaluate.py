@@ -91,8 +91,9 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
 
     Held-out shapes: the val and test splits of `store`; yardsticks: the checkpoint's template and
     `n_replayed` training shapes (a random subset, drawn with `seed`).  In latent mode also the mean chamfer of
-    `n_reconstruct` held-out shapes reconstructed through the encoder, over their chamfer to the
-    template ("reconstruction"; 1 = no better than the template).
+    `n_reconstruct` held-out shapes reconstructed through the encoder (from their data ends for a
+    latent_codes 'projection' model), over their chamfer to the template ("reconstruction"; 1 =
+    no better than the template).
     """
     from .checkpoint import load_checkpoint
     from .heldout import heldout_figures
@@ -116,7 +117,11 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
     out = heldout_figures(generated, heldout, replayed, template).to_dict()
     if ckpt["model_config"]["conditioning"] == "latent" and n_reconstruct > 0:
         own = heldout[:n_reconstruct]
-        recon = sample(checkpoint, n=len(own), seed=seed, condition=own, device=device, steps=steps).samples
+        codes_of = own
+        if ckpt["model_config"].get("latent_codes") == "projection":  # it encodes data ends, not points
+            rows = np.concatenate([trajectories.shapes(s) for s in present])[:n_reconstruct]
+            codes_of = trajectories.data_ends(rows)
+        recon = sample(checkpoint, n=len(own), seed=seed, condition=codes_of, device=device, steps=steps).samples
         out["reconstruction"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)])
                                       / np.mean([chamfer_distance(template, s) for s in own]))
     return out

@@ -54,9 +54,10 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
 
     Every `check_every` steps (and before the first) the prior is scored by the energy distance
     of `check_draws` of its samples to as many posterior draws (the same draws and seeds each
-    time), and the prior ends in the best-scoring of those states: the fit never leaves a prior
-    that matches the posterior worse than the affine map it starts from (measured on pottery
-    codes: 2000 likelihood steps ended 5x farther from the posterior than N(0, I)).
+    time), and the prior ends in the best-scoring of those states, so on those draws it never
+    matches the posterior worse than the affine map it starts from (measured on pottery codes:
+    2000 likelihood steps ended 4.5x farther from them).  The two-sample test the fit reports
+    afterwards (:func:`latent_two_sample`) uses other draws.
 
     Returns the mean negative log-likelihood (nats) of every 100th step's batch and of the last;
     `prior.fit_selection` holds {"step": kept step, "energy_distance": its score, "checks": [[step,
@@ -64,6 +65,10 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
     """
     if not isinstance(prior, FlowPrior):
         raise ValueError("the staged schedule fits a flow prior ([train] prior = \"flow\")")
+    if check_every < 1 or check_draws < 2:
+        raise ValueError(f"check_every must be >= 1 and check_draws >= 2, got {check_every}, {check_draws}")
+    if not (torch.isfinite(mu).all() and torch.isfinite(logvar).all()):
+        raise ValueError("the posterior codes hold NaN or inf: the encoder is broken (retrain the model)")
     gen = torch.Generator().manual_seed(seed)
     device = next(prior.parameters()).device
     mu, std = mu.to(device), (0.5 * logvar).exp().to(device)
@@ -84,7 +89,7 @@ def fit_flow_prior(prior: FlowPrior, mu: Tensor, logvar: Tensor, steps: int, see
         with torch.no_grad():
             score = energy_distance(prior.inverse(check_noise), posterior)
         checks.append([step, score])
-        if best is None or score < best[0]:
+        if best is None or score < best[0]:  # a NaN score (a fit that ran away) is never kept
             best = (score, step, {k: v.detach().clone() for k, v in prior.state_dict().items()})
         prior.train()
 

@@ -5,8 +5,9 @@ minus the template).  The principal directions of those displacements are the ba
 shape model would use (PCA, as morphable models do), so :class:`trainer.model.VertexBasis` starts
 there, in phi's units, and training refines it together with the encoder that must produce the
 coefficients (Glow's data-initialised ActNorm and the flow prior's affine map do the same).
-A shape's own coefficients on those directions (:meth:`ShapeBasis.coefficients`) are what the
-encoder is pulled toward with ``basis_code_weight``.
+A shape's own coefficients on those directions (:meth:`ShapeBasis.coefficients`,
+:meth:`ShapeBasis.projection`) are its code with ``latent_codes = "projection"``
+(:class:`trainer.latent.DataEndProjection`) and the targets of ``bench.code_regression``.
 
 Shape letters: S shapes, B batch, V vertices, D directions.
 """

@@ -379,9 +379,13 @@ def _fit_prior_stage(opts: FitOptions, dataset: TrajectoryPairs, console: Consol
     save_checkpoint(opts.checkpoint, {k: v for k, v in ckpt.items() if k not in ("format", "schema_version")})
     r = records.get("ema") or records["model"]
     console.print(f"fit: flow prior fitted to the posterior of {r['shapes']} training shapes in "
-                  f"{ckpt['prior_fit']['seconds']:.1f} s ({opts.prior_steps} steps, kept the state after "
-                  f"{r['selection']['step']}: the closest to the posterior of those checked); prior vs posterior energy distance "
+                  f"{ckpt['prior_fit']['seconds']:.1f} s ({opts.prior_steps} steps; kept "
+                  f"{_kept_state(r['selection']['step'])}, the closest to the posterior of the states checked); prior vs posterior energy distance "
                   f"{r['energy_distance']:.3g} (p = {r['p_value']:.2f}; N(0, I) would give {r['energy_distance_standard_normal']:.3g})")
+
+
+def _kept_state(step: int) -> str:
+    return "the initial affine map (no coupling step)" if step == 0 else f"the state after {step} steps"
 
 
 def _loss(model, rule: StepRule, batch: dict, opts: FitOptions, noise_rng: torch.Generator,
