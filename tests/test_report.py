@@ -221,7 +221,8 @@ def test_a_report_killed_during_the_prior_fit_fits_it_on_rerun(report, tmp_path)
     save_checkpoint(ckpt_path, {k: v for k, v in ckpt.items() if k not in ("format", "schema_version")})
     result = _report(spec, copy)
     assert result.exit_code == 0, result.output
-    assert "report: ddk: reusing" not in result.output and "flow prior fitted" in result.output
+    # (its metrics may be reused: a refit that ends in the same prior draws the same samples)
+    assert f"report: ddk: reusing {ckpt_path}" not in result.output and "flow prior fitted" in result.output
     again = torch.load(ckpt_path, weights_only=True)
     assert again["prior_fit"] is not None and again["step"] == ckpt["step"]
 
