@@ -523,21 +523,21 @@ def test_basis_pathway_needs_latent_conditioning_and_the_template_size():
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
 
 
-def test_principal_displacements_by_hand():
+def test_principal_directions_by_hand():
     """Three shapes = template + c u, c = -2, 0, 2 along one unit direction u: one principal
     direction, u times the coefficients' std (2, Bessel) over the scale, sign-normalised."""
-    from trainer.shape_basis import principal_displacements
+    from trainer.shape_basis import fit_shape_basis
 
     template = torch.zeros(4, 3).numpy()
     u = torch.zeros(4, 3)
     u[1, 2], u[3, 0] = -0.8, 0.6  # unit norm; its largest entry is negative, so the sign flips
     ends = [template + c * u.numpy() for c in (-2.0, 0.0, 2.0)]
-    got = principal_displacements(ends, template, n=5, scale=0.5)
+    got = fit_shape_basis(ends, template, n=5).directions(scale=0.5)
     assert got.shape == (2, 4, 3)  # min(n, S - 1) directions
     assert torch.allclose(got[0], -u * 2.0 / 0.5, atol=1e-6)
     assert torch.allclose(got[1], torch.zeros(4, 3), atol=1e-6)  # no second direction of variance
     with pytest.raises(ValueError, match="at least 2"):
-        principal_displacements(ends[:1], template, 3, 1.0)
+        fit_shape_basis(ends[:1], template, 3)
 
 
 def test_shape_basis_coefficients_by_hand():

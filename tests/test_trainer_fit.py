@@ -404,16 +404,16 @@ def test_every_train_field_is_a_fit_option_that_reaches_the_run(tmp_path, monkey
 
 def test_basis_pathway_starts_at_the_data_ends_principal_directions_and_samples(store, tmp_path):
     """The basis is initialised from the training data ends (before any step it equals
-    `principal_displacements` of them), trains, resumes and samples; GDK falls back to FiLM."""
+    the principal directions of them), trains, resumes and samples; GDK falls back to FiLM."""
     from data_specs import TrajectoryStore
-    from trainer.shape_basis import principal_displacements
+    from trainer.shape_basis import fit_shape_basis
 
     kw = dict(conditioning="latent", latent_dim=4, target="data_end", latent_pathway="basis", inputs="sampler")
     first = fit(_opts(store, tmp_path / "b0", max_steps=1, lr=1e-12, **kw))
     ckpt = load_checkpoint(first.checkpoint)
     trajectories = TrajectoryStore(store)
-    expected = principal_displacements(trajectories.data_ends(trajectories.shapes("train")),
-                                       trajectories.template_vertices, 4, ckpt["step_rule"]["scale"])
+    expected = fit_shape_basis(trajectories.data_ends(trajectories.shapes("train")),
+                               trajectories.template_vertices, 4).directions(ckpt["step_rule"]["scale"])
     weight = ckpt["model"]["regressor.basis.weight"]
     assert torch.allclose(weight[:, :, :expected.shape[0]].permute(2, 0, 1), expected, atol=1e-5)
     result = fit(_opts(store, tmp_path / "b", max_steps=6, **kw))

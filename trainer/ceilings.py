@@ -60,6 +60,18 @@ def data_ends(store: str | Path | TrajectoryStore, rows: np.ndarray) -> np.ndarr
     return trajectories.data_ends(_training_rows(trajectories)[rows])
 
 
+def encodes_data_ends(model_config: dict) -> bool:
+    """Whether a checkpoint's model (its "model_config") encodes DDK data ends in the template's
+    vertex order (latent_codes 'projection') rather than target points."""
+    return model_config.get("latent_codes", "encoder") == "projection"
+
+
+def encoder_inputs(model_config: dict, trajectories: TrajectoryStore, rows, clouds: np.ndarray) -> np.ndarray:
+    """What the encoder of this model reconstructs the store `rows` from: their data ends for a
+    projection model, else `clouds` (their target points, already read)."""
+    return trajectories.data_ends(rows) if encodes_data_ends(model_config) else clouds
+
+
 def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "test", seed: int = 1,
                        steps: int | None = None, device: str = "cpu", rows: tuple[str, ...] = CEILING_ROWS,
                        normalization: str = "shape_bbox", progress=None, workers: int = -1) -> dict:
@@ -78,15 +90,14 @@ def generator_ceilings(checkpoint: str | Path, store: str | Path, split: str = "
     refs = trajectories.target_clouds(split)
     config = load_checkpoint(checkpoint)["model_config"]
     latent = config["conditioning"] == "latent"
-    projection = config.get("latent_codes") == "projection"  # it encodes a shape's DDK data end, not its points
     replayed, picked = replayed_training_shapes(trajectories, len(refs), seed)
     clouds = {}
     for row in rows:
         if row == "samples":
             clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device).samples
         elif row == "reconstructions" and latent:
-            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device,
-                                   condition=trajectories.data_ends(trajectories.shapes(split)) if projection else refs).samples
+            codes_of = encoder_inputs(config, trajectories, trajectories.shapes(split), refs)
+            clouds[row] = sample(checkpoint, n=len(refs), seed=seed, steps=steps, device=device, condition=codes_of).samples
         elif row == "ddk_data_ends":
             clouds[row] = data_ends(trajectories, picked)
         elif row == "replayed":

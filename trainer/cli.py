@@ -152,9 +152,10 @@ def sample(
     cond = np.load(condition) if condition else None
     if cond is not None:
         n = len(cond)
+        from .ceilings import encodes_data_ends
         from .checkpoint import load_checkpoint
 
-        if _guard(load_checkpoint, checkpoint)["model_config"].get("latent_codes") == "projection":
+        if encodes_data_ends(_guard(load_checkpoint, checkpoint)["model_config"]):
             # its encoder projects vertices in template order: unordered points give codes of nothing
             console.print(f"sample: {checkpoint} encodes DDK data ends (latent_codes 'projection'): the rows of "
                           f"{condition} are read as data ends in the template's vertex order, not as point clouds")

@@ -108,7 +108,7 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
     if not parts:
         raise ValueError(f"{store}: no val or test shapes to judge the samples on; give [source] a held-out split")
     heldout = np.concatenate(parts)
-    from .ceilings import replayed_training_shapes
+    from .ceilings import encoder_inputs, replayed_training_shapes
 
     replayed = replayed_training_shapes(store, n_replayed, seed)[0]
     generated = sample(checkpoint, n=n, seed=seed, device=device, steps=steps).samples
@@ -117,10 +117,8 @@ def generation_figures(checkpoint: str | Path, store: str | Path, n: int = 48, n
     out = heldout_figures(generated, heldout, replayed, template).to_dict()
     if ckpt["model_config"]["conditioning"] == "latent" and n_reconstruct > 0:
         own = heldout[:n_reconstruct]
-        codes_of = own
-        if ckpt["model_config"].get("latent_codes") == "projection":  # it encodes data ends, not points
-            rows = np.concatenate([trajectories.shapes(s) for s in present])[:n_reconstruct]
-            codes_of = trajectories.data_ends(rows)
+        rows = np.concatenate([trajectories.shapes(s) for s in present])[:n_reconstruct]
+        codes_of = encoder_inputs(ckpt["model_config"], trajectories, rows, own)
         recon = sample(checkpoint, n=len(own), seed=seed, condition=codes_of, device=device, steps=steps).samples
         out["reconstruction"] = float(np.mean([chamfer_distance(r, s) for r, s in zip(recon, own)])
                                       / np.mean([chamfer_distance(template, s) for s in own]))

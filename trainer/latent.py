@@ -16,6 +16,8 @@ from torch import Tensor, nn
 
 from data_specs.spec import PRIORS
 
+from .shape_basis import project_codes
+
 __all__ = [
     "PRIORS",
     "PointNetEncoder",
@@ -90,7 +92,7 @@ class DataEndProjection(nn.Module):
         if data_end.dim() != 3 or data_end.shape[1:] != self.offset.shape:
             raise ValueError(f"projection codes encode data ends of the template's {self.offset.shape[0]} vertices "
                              f"(B, {self.offset.shape[0]}, 3), got {tuple(data_end.shape)}")
-        mu = torch.einsum("bvc,dvc->bd", data_end.to(self.axes) - self.offset, self.axes)
+        mu = project_codes(data_end.to(self.axes), self.offset, self.axes)
         return mu, self.logvar.expand_as(mu)
 
 

@@ -29,13 +29,13 @@ class DDMNetwork(nn.Module):
         self.latent = config.conditioning == "latent"
         self.standard_kl = False  # training only: KL to N(0, I) whatever the prior (staged schedule)
         self.code_input = "x_end" if config.latent_codes == "projection" else "x_data"
-        if self.latent and config.latent_codes == "projection":
-            self.encoder = DataEndProjection(config.n_vertices, config.latent_dim)
-        elif self.latent:
-            # The tiny size is for CPUs: a narrower encoder (the full one costs as much as phi).
-            widths = (3, 64, 128, 256) if config.size == "tiny" else (3, 128, 128, 256, 512)
-            self.encoder = PointNetEncoder(config.latent_dim, widths)
         if self.latent:
+            if config.latent_codes == "projection":
+                self.encoder = DataEndProjection(config.n_vertices, config.latent_dim)
+            else:
+                # The tiny size is for CPUs: a narrower encoder (the full one costs as much as phi).
+                widths = (3, 64, 128, 256) if config.size == "tiny" else (3, 128, 128, 256, 512)
+                self.encoder = PointNetEncoder(config.latent_dim, widths)
             self.prior = build_prior(prior, config.latent_dim, config.prior_layers, config.prior_hidden)
 
     def encode(self, x_data: Tensor, generator: torch.Generator | None = None, sample: bool = True) -> tuple[Tensor, Tensor]:

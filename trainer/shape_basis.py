@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ShapeBasis", "fit_shape_basis", "principal_displacements", "project_codes"]
+__all__ = ["ShapeBasis", "fit_shape_basis", "project_codes"]
 
 
 @dataclass(frozen=True)
@@ -87,9 +87,3 @@ def fit_shape_basis(data_ends: Iterable[np.ndarray], template: np.ndarray, n: in
     std = sing[:d] / np.sqrt(len(ends) - 1)
     return ShapeBasis(template, mean.reshape(template.shape), (vt * signs[:, None]).reshape(d, *template.shape), std)
 
-
-def principal_displacements(data_ends: Iterable[np.ndarray], template: np.ndarray, n: int, scale: float) -> Tensor:
-    """(D, V, 3) float32: `fit_shape_basis(...).directions(scale)`, the basis's initial directions."""
-    if scale <= 0 or not np.isfinite(scale):
-        raise ValueError(f"scale must be positive, got {scale}")
-    return fit_shape_basis(data_ends, template, n).directions(scale)
