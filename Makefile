@@ -81,7 +81,7 @@ sample: $(STAMP)
 # Precompute is resumable and skips an up-to-date store, so this only builds what is missing.
 eval: $(STAMP)
 	$(BIN)/ddm-pipeline precompute $(EVAL_SPEC)
-	$(BIN)/ddm-train report $(EVAL_SPEC) --output $(REPORT) $(REPORT_ARGS)
+	$(BIN)/ddm-train report $(EVAL_SPEC) --output $(REPORT) --jobs 2 $(REPORT_ARGS)
 
 # Real data: two DDK processes, then both models trained at once (one process each).
 # Only the CD metrics (the issue's bar) by default: REPORT_ARGS="--emd approx" adds EMD (hours).
