@@ -44,8 +44,12 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
                  regions: dict[str, np.ndarray] | None = None) -> dict:
     """Quality report of one mesh output v (V, 3) with the template's faces f and vertices template.
 
-    With target_points/normals: chamfer (mean-reduced, both directions) and normal consistency
-    (mean |cos| between face normals and the normals of the nearest target points).  With
+    With target_points/normals: chamfer (mean-reduced, both directions), normal consistency
+    (mean |cos| between face normals and the normals of the nearest target points) and
+    `inverted_fraction`, the faces whose normal points against that target normal: folds, where
+    the surface turned inside out.  `flipped_fraction` compares with the template's own face
+    instead, so on a sphere deformed into a shape with protrusions it also counts faces that
+    rotated intact around a leg or a horn; `inverted_fraction` does not.  With
     true_vertices (same topology): per-vertex error (mean, p95, in the data's units), the mean
     true displacement, their ratio `error_to_displacement` (1 = no better than not moving), and
     per vertex subset of `regions` ({"mouth": indices, ...}) `<name>_error_mean` and
@@ -67,7 +71,9 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
         if target_normals is not None:
             centers = v[f].mean(1)
             _, idx = cKDTree(target_points).query(centers)
-            out["normal_consistency"] = float(np.abs(np.sum(face_normals(v, f) * target_normals[idx], axis=1)).mean())
+            cos = np.sum(face_normals(v, f) * target_normals[idx], axis=1)
+            out["normal_consistency"] = float(np.abs(cos).mean())
+            out["inverted_fraction"] = float((cos < 0).mean())
     if true_vertices is not None:
         err = np.linalg.norm(v - true_vertices, axis=1)
         moved = np.linalg.norm(true_vertices - template, axis=1)
@@ -79,6 +85,25 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
                 out[f"{name}_error_mean"] = float(err[idx].mean())
                 out[f"{name}_error_to_displacement"] = float(err[idx].mean() / max(moved[idx].mean(), 1e-12))
     return out
+
+
+def target_reference(vertices: np.ndarray, faces: np.ndarray, target_points: np.ndarray, n_points: int,
+                     seed: int = 0) -> dict:
+    """What the target mesh itself scores, the yardstick of a DDK output on it.
+
+    `target_self_intersecting_faces`: the target's own self-intersecting faces (a scanned or
+    modelled mesh may have some; an output is not asked to have fewer). `chamfer_floor`: the
+    chamfer (as in :func:`mesh_quality`) of ``n_points`` fresh surface samples of the target
+    (seeded) against ``target_points``: what a perfect fit with the output's vertex count scores,
+    since its vertices are a sample of the surface, not the stored one.
+    """
+    from .geometry.surface import sample_surface
+
+    fresh, _ = sample_surface(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), n_points, seed)
+    d_ft, _ = cKDTree(target_points).query(fresh)
+    d_tf, _ = cKDTree(fresh).query(target_points)
+    return {"target_self_intersecting_faces": self_intersecting_faces(vertices, faces),
+            "chamfer_floor": float((d_ft**2).mean() + (d_tf**2).mean())}
 
 
 def path_to_displacement(frames: np.ndarray) -> float:

@@ -12,7 +12,7 @@ from rich.table import Table
 
 from data_specs import Spec, TrajectoryStore
 
-from .quality import mesh_quality, path_to_displacement
+from .quality import mesh_quality, path_to_displacement, target_reference
 from .stages.interim import StageError
 
 # Multi-PIE 68-landmark convention: 0-16 the jaw line, 36-47 the eyes, 48-67 the mouth.
@@ -76,13 +76,20 @@ def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
     for s in store.shapes():
         frames = store.frames(s)
         v = frames[0].astype(np.float64)
-        true = None
-        if norm is not None and "meshes" in norm and spec.experiment.task == "face":
+        true, reference = None, {}
+        target_points = store.target_points(s)
+        if norm is not None and "meshes" in norm and str(s) in norm["meshes"]:
             tv = np.asarray(norm["meshes"][str(s)]["vertices"][:], np.float64)
-            true = tv if tv.shape == v.shape else None
-        q = mesh_quality(v, faces, template, store.target_points(s), store.target_normals(s),
+            tf = np.asarray(norm["meshes"][str(s)]["faces"][:], np.int64)
+            if spec.experiment.task == "face":
+                true = tv if tv.shape == v.shape else None
+            if tf.size:
+                reference = target_reference(tv, tf, target_points, v.shape[0], seed=s)
+        q = mesh_quality(v, faces, template, target_points, store.target_normals(s),
                          true_vertices=true, regions=regions)
-        rows.append({"shape_id": ids[s], **q, "path_to_displacement": path_to_displacement(frames)})
+        if reference:
+            reference["chamfer_to_floor"] = q["chamfer"] / max(reference["chamfer_floor"], 1e-300)
+        rows.append({"shape_id": ids[s], **q, **reference, "path_to_displacement": path_to_displacement(frames)})
     return rows
 
 
@@ -120,8 +127,9 @@ def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
 
 
 def print_quality(rows: list[dict], console: Console, title: str = "mesh quality of the DDK final frames (t = 0)") -> None:
-    cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction", "self_intersecting_faces",
-            "min_angle_p5", "aspect_p95", "chamfer", "normal_consistency", "error_to_displacement",
+    cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction", "inverted_fraction",
+            "self_intersecting_faces", "target_self_intersecting_faces",
+            "min_angle_p5", "aspect_p95", "chamfer", "chamfer_floor", "chamfer_to_floor", "normal_consistency", "error_to_displacement",
             *(f"{name}_error_to_displacement" for name in FACE_REGIONS), "path_to_displacement"]
     cols = [c for c in cols if any(c in r for r in rows)]
     table = Table(title=title)

@@ -132,6 +132,8 @@ def _face_spec(tmp_path, ddk: str):
     ('solver = "arap"\nlambda_p = 0.0\neta = 2.0', "ddk.eta"),
     ('solver = "newton"', "ddk.solver"),
     ('point_to_plane = 1.5', "ddk.point_to_plane"),
+    ('tangential_smoothing = 1.5', "ddk.tangential_smoothing"),
+    ('tangential_smoothing = -0.1', "ddk.tangential_smoothing"),
 ])
 def test_bad_arap_fields_are_named(tmp_path, ddk, field):
     section, name = field.split(".")

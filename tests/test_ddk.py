@@ -88,6 +88,28 @@ def test_sphere_mesh_deforms_to_box_and_stays_valid():
     assert largest_interval_share(result.frames[0]) <= 0.5
 
 
+def test_tangential_relaxation_keeps_a_sphere_from_crumpling_into_a_rod():
+    """Sphere (1200 vertices) to a capsule twice its width in length: the paper's kernel bunches the
+    vertices at the rod's ends and folds 3.6% of the faces there (measured); with
+    tangential_smoothing 0.2 none fold, none turn inside out against the target's normals, and
+    the fit is no worse."""
+    from pipeline.quality import mesh_quality
+
+    v, f = sphere_mesh(1200)
+    template = torch.tensor(v, dtype=torch.float32)
+    target, normals = sample(trimesh.creation.capsule(height=1.2, radius=0.2), 5000, seed=0)
+    quality = {}
+    for mu in (0.0, 0.2):
+        cfg = DDKConfig(steps=400, interval=10, tangential_smoothing=mu, **MESH)
+        result = DeformationKernel(cfg, template, topology_from_faces(f, len(v))).run(target[None], normals[None], seeds=[0])
+        quality[mu] = mesh_quality(result.frames[0, 0].double().numpy(), f, v, target.numpy(), normals.numpy())
+    assert quality[0.0]["flipped_fraction"] > 0.01 and quality[0.0]["inverted_fraction"] > 0.01  # the failure it mends
+    assert quality[0.2]["flipped_fraction"] == 0.0 and quality[0.2]["inverted_fraction"] == 0.0
+    assert quality[0.2]["self_intersecting_faces"] == 0 and quality[0.2]["watertight"]
+    assert quality[0.2]["chamfer"] <= quality[0.0]["chamfer"]
+    assert quality[0.2]["min_angle_p5"] > 2 * quality[0.0]["min_angle_p5"]  # no slivers
+
+
 def test_same_seed_gives_bit_identical_trajectories(blob):
     target, _ = sample(surface("torus"), 2048, seed=1)
     cfg = DDKConfig(**{**PCL, "steps": 50, "interval": 10, "noise_std_start": 1e-2})

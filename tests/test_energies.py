@@ -239,3 +239,41 @@ def test_queries_without_distances_give_the_same_assignments():
     out = drop_self(knn)
     own = torch.arange(dup.shape[1]).view(1, -1, 1)
     assert out.shape == (2, 301, 4) and not (out == own).any()
+
+
+def _hexagon_fan(centre):
+    """A flat fan of six unit-circle neighbours around vertex 0 (z = 0 plane, counter-clockwise)."""
+    ring = [[np.cos(a), np.sin(a), 0.0] for a in np.arange(6) * np.pi / 3]
+    v = torch.tensor([centre] + ring, dtype=torch.float64)[None]
+    f = np.array([[0, 1 + i, 1 + (i + 1) % 6] for i in range(6)])
+    return v, topology_from_faces(f, 7).to("cpu", torch.float64)
+
+
+def test_vertex_normals_hand_values(tetra):
+    v, topo = _hexagon_fan([0.0, 0.0, 0.0])
+    n = E.vertex_normals(v, topo)
+    assert torch.allclose(n[0, 0], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    # tetrahedron corner 0: its three faces have normals -x, -y, -z of area 1/2 each
+    x, t = tetra
+    assert torch.allclose(E.vertex_normals(x, t)[0, 0], -torch.ones(3, dtype=torch.float64) / np.sqrt(3))
+    sphere_v, sphere_f = sphere_mesh(400)
+    s = torch.tensor(sphere_v)[None]
+    cos = (E.vertex_normals(s, topology_from_faces(sphere_f, len(sphere_v)).to("cpu", torch.float64)) * s).sum(-1)
+    assert cos.min() > 0.99  # outward and radial
+
+
+def test_tangential_relaxation_hand_values():
+    # centre moved in the plane by (0.3, 0, 0): the umbrella vector (-0.3, 0, 0) is all tangential
+    v, topo = _hexagon_fan([0.3, 0.0, 0.0])
+    move = E.tangential_relaxation(v, topo)
+    assert torch.allclose(move[0, 0], torch.tensor([-0.3, 0.0, 0.0], dtype=torch.float64), atol=1e-12)
+    # centre lifted out of the plane: the umbrella vector is along the (symmetric) normal, removed
+    v, topo = _hexagon_fan([0.0, 0.0, 0.4])
+    assert torch.allclose(E.tangential_relaxation(v, topo)[0, 0], torch.zeros(3, dtype=torch.float64), atol=1e-12)
+    # on a sphere the move is orthogonal to every vertex normal
+    sphere_v, sphere_f = sphere_mesh(400)
+    s = torch.tensor(sphere_v)[None] * torch.tensor([1.0, 1.0, 0.5], dtype=torch.float64)
+    topo = topology_from_faces(sphere_f, len(sphere_v)).to("cpu", torch.float64)
+    move = E.tangential_relaxation(s, topo)
+    assert (move * E.vertex_normals(s, topo)).sum(-1).abs().max() < 1e-12
+    assert move.norm(dim=-1).max() > 1e-3  # and not zero: an ellipsoid's spacing is uneven

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from pipeline.geometry.template import sphere_mesh
-from pipeline.quality import flipped_fraction, mesh_quality, triangle_quality
+from pipeline.geometry.surface import sample_surface
+from pipeline.quality import flipped_fraction, mesh_quality, target_reference, triangle_quality
 
 
 def test_equilateral_triangle_quality():
@@ -31,6 +32,35 @@ def test_flips_and_self_intersections_are_counted():
     folded = v.copy()
     folded[v[:, 2] > 0.3, 2] = 0.3 - (v[v[:, 2] > 0.3, 2] - 0.3) * 3  # push the cap through the sphere
     assert mesh_quality(folded, f, v)["self_intersecting_faces"] > 0
+
+
+def test_inverted_counts_folds_not_rotations():
+    """A sphere turned 180 degrees keeps every face outward (flipped against the template's own
+    faces, not inverted against the target); the sphere mirrored through its centre is inside out."""
+    v, f = sphere_mesh(300)
+    turned = v * np.array([1.0, -1.0, -1.0])  # rotation by pi about x: orientation kept
+    q = mesh_quality(turned, f, v, target_points=v, target_normals=v / np.linalg.norm(v, axis=1, keepdims=True))
+    assert q["flipped_fraction"] > 0.3
+    assert q["inverted_fraction"] == 0.0
+    inside_out = -v  # a point reflection of R^3 reverses every face's orientation
+    q = mesh_quality(inside_out, f, v, target_points=v, target_normals=v / np.linalg.norm(v, axis=1, keepdims=True))
+    assert q["inverted_fraction"] == 1.0
+
+
+def test_target_reference_floor_and_self_intersections():
+    """The floor is the chamfer of a fresh seeded sample: zero when the targets are that very
+    sample, the sampling noise otherwise, and it shrinks as the output's vertex count grows."""
+    v, f = sphere_mesh(500)
+    same, _ = sample_surface(v, f, 2000, seed=3)
+    ref = target_reference(v, f, same, 2000, seed=3)
+    assert ref["chamfer_floor"] == 0.0 and ref["target_self_intersecting_faces"] == 0
+    targets, _ = sample_surface(v, f, 4000, seed=0)
+    coarse = target_reference(v, f, targets, 500, seed=1)["chamfer_floor"]
+    fine = target_reference(v, f, targets, 4000, seed=1)["chamfer_floor"]
+    assert 0 < fine < coarse
+    folded = v.copy()
+    folded[v[:, 2] > 0.3, 2] = 0.3 - (v[v[:, 2] > 0.3, 2] - 0.3) * 3
+    assert target_reference(folded, f, targets, 500)["target_self_intersecting_faces"] > 0
 
 
 def test_vertex_error_against_true_topology():

@@ -99,7 +99,15 @@ def test_synthetic_meshes_stay_valid(tmp_path):
     ids = list(g["shape_id"][:])
     assert [r["shape_id"] for r in rows[:2]] == [f"sample_{i:04d} (nearest {ids[1 - i]})" for i in range(2)]
     assert all(r["watertight"] and r["flipped_fraction"] < 0.01 for r in rows[:2])
-    assert rows[2]["flipped_fraction"] > 0.5
+    assert rows[2]["flipped_fraction"] > 0.5 and rows[2]["inverted_fraction"] > 0.5
+
+    # the store's report: the outputs against what their targets themselves score
+    from pipeline.quality_report import store_quality
+
+    rows = store_quality(spec)
+    for r in rows:
+        assert r["inverted_fraction"] < 0.01 and r["target_self_intersecting_faces"] == 0, r
+        assert r["chamfer_to_floor"] == pytest.approx(r["chamfer"] / r["chamfer_floor"]) and r["chamfer_floor"] > 0
     np.save(samples, finals[:, :10])
     with pytest.raises(InputError, match="samples.npy.*does not match the template"):
         samples_quality(spec, samples)

@@ -31,6 +31,15 @@ preconditioning whose fixed points are the plain kernel's (a zero gradient stays
 falls linearly from ``smoothing_passes`` at the template to ``smoothing_passes_end``: coherent
 motion first, detail last (coarse to fine).
 
+Tangential relaxation (``tangential_smoothing`` = mu > 0, mesh templates): the chamfer pulls
+the vertices of a shrinking sphere together on the parts of the target nearest to them and
+leaves others stretched; compressed regions crumple into folds and slivers.  After each step
+every vertex moves mu times the tangential part of its umbrella vector (mean of the neighbours
+minus itself, its component along the vertex normal removed): the vertex spacing evens out
+along the surface while the shape stays, to first order, where the step put it.  Not a gradient
+of the loss: a redistribution of the vertices over the surface, as shrink-wrapping remeshers
+do, with the topology kept.
+
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
 
@@ -76,7 +85,8 @@ class DDKConfig(DDKSection):
 
     @property
     def uses_mesh(self) -> bool:
-        return self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
+        return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
+                or self.tangential_smoothing > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -109,8 +119,9 @@ class DeformationKernel:
 
     def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None):
         if config.uses_mesh and topology is None:
-            raise ValueError("DDK: lambda_e/lambda_n/lambda_l and solver 'arap' need a mesh template (faces); "
-                             "for point clouds set them to 0 and use solver 'gradient'")
+            raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap' and "
+                             "tangential_smoothing need a mesh template (faces); for point clouds set them to 0 "
+                             "and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
             raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
         if config.laplacian_reference not in ("previous", "template"):
@@ -198,6 +209,8 @@ class DeformationKernel:
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
             x = x - self.config.eta * grad
+        if self.config.tangential_smoothing > 0:
+            x = x + self.config.tangential_smoothing * E.tangential_relaxation(x, self.topology)
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)

@@ -149,6 +149,26 @@ def potential_grad(x: torch.Tensor, knn_idx: torch.Tensor) -> torch.Tensor:
 
 
 # ---- smoothing ---------------------------------------------------------------------------------
+def vertex_normals(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    """Area-weighted unit vertex normals of x (B, V, 3) on topo's faces. (B, V, 3); zero at a vertex
+    whose faces are all degenerate."""
+    f = topo.faces
+    a, b, c = x[:, f[:, 0]], x[:, f[:, 1]], x[:, f[:, 2]]
+    face_n = torch.cross(b - a, c - a, dim=-1)  # length = twice the area: area weighting for free
+    n = add_rows(torch.cat([face_n, face_n, face_n], 1), torch.cat([f[:, 0], f[:, 1], f[:, 2]]), x.shape[1])
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+def tangential_relaxation(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    """The tangential part of the umbrella vector (mean of the neighbours minus p) at every vertex of
+    x (B, V, 3): the move that evens out the vertex spacing along the surface without changing its
+    shape to first order (the normal part, which would shrink the mesh, is removed). (B, V, 3)."""
+    p, k = topo.pairs[:, 0], topo.pairs[:, 1]
+    umbrella = add_rows(x[:, k], p, x.shape[1]) / topo.degree.to(x.dtype).view(1, -1, 1) - x
+    n = vertex_normals(x, topo)
+    return umbrella - (umbrella * n).sum(-1, keepdim=True) * n
+
+
 def smooth_over_graph(field: torch.Tensor, neighbours: torch.Tensor, passes: int) -> torch.Tensor:
     """`passes` rounds of f <- (f + mean of f over each vertex's neighbours) / 2.
 

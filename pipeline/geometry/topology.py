@@ -17,18 +17,21 @@ class MeshTopology:
         edges: (E, 2) int64 unique undirected edges (i < j).
         pairs: (2E, 2) int64 directed neighbour pairs (p, k), k in N(p): both directions of every edge.
         degree: (V,) float |N(p)| (at least 1, so isolated vertices do not divide by zero).
+        faces: (F, 3) int64 the triangles (outward-oriented for outward normals).
     """
 
     edges: torch.Tensor
     pairs: torch.Tensor
     degree: torch.Tensor
+    faces: torch.Tensor
 
     @property
     def n_vertices(self) -> int:
         return int(self.degree.shape[0])
 
     def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> "MeshTopology":
-        return MeshTopology(self.edges.to(device), self.pairs.to(device), self.degree.to(device, dtype))
+        return MeshTopology(self.edges.to(device), self.pairs.to(device), self.degree.to(device, dtype),
+                            self.faces.to(device))
 
 
 def topology_from_faces(faces: np.ndarray, n_vertices: int) -> MeshTopology:
@@ -46,4 +49,5 @@ def topology_from_faces(faces: np.ndarray, n_vertices: int) -> MeshTopology:
         edges=torch.from_numpy(np.ascontiguousarray(edges)),
         pairs=torch.from_numpy(np.ascontiguousarray(pairs)),
         degree=torch.from_numpy(np.maximum(degree, 1.0)),
+        faces=torch.from_numpy(np.ascontiguousarray(faces)),
     )

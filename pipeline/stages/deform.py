@@ -331,7 +331,8 @@ def _kernel(group: zarr.Group, spec: Spec, dev: torch.device, workers: int) -> D
     cfg = DDKConfig.from_section(spec.ddk, workers=workers)
     topo = topology_from_faces(faces, template.shape[0]) if cfg.uses_mesh else None
     if cfg.uses_mesh and faces.size == 0:
-        raise StageError("ddk: lambda_e/lambda_n/lambda_l > 0 need a mesh template; use template.kind = sphere/given or set them to 0")
+        raise StageError("ddk: lambda_e/lambda_n/lambda_l, solver 'arap' and tangential_smoothing "
+                         "need a mesh template; use template.kind = sphere/given or set them to 0")
     return DeformationKernel(cfg, template, topo)
 
 
