@@ -108,6 +108,16 @@ def test_synthetic_meshes_stay_valid(tmp_path):
     for r in rows:
         assert r["inverted_fraction"] < 0.01 and r["target_self_intersecting_faces"] == 0, r
         assert r["chamfer_to_floor"] == pytest.approx(r["chamfer"] / r["chamfer_floor"]) and r["chamfer_floor"] > 0
+
+    # bench.mesh_sweep reruns the kernel with overrides on the store's targets, writing nothing
+    from bench.mesh_sweep import sweep_rows
+
+    before = np.asarray(g["frames"][:])
+    swept = sweep_rows(spec, [ids[0]], {"steps": 200, "interval": 20})
+    assert swept[0]["shape"] == ids[0] and swept[0]["valid"]
+    # the same kernel gives the same fit (the store rounds its coordinates to 2^-13)
+    assert swept[0]["chamfer_e4"] == pytest.approx(1e4 * rows[0]["chamfer"], rel=0.05)
+    assert np.array_equal(np.asarray(g["frames"][:]), before)
     np.save(samples, finals[:, :10])
     with pytest.raises(InputError, match="samples.npy.*does not match the template"):
         samples_quality(spec, samples)

@@ -1,0 +1,90 @@
+"""Sphere-to-mesh kernel settings, tried on the targets of an existing mesh store.
+
+    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...]
+
+Runs the DDK of SPEC's [ddk] section (with each --set override, e.g. tangential_smoothing=0.1)
+on the named shapes of SPEC's trajectory store (its template and target samples, so run
+`ddm-pipeline precompute SPEC` first) and prints one quality row per shape: the columns of
+`ddm-pipeline quality` (flipped and inverted faces in %, self-intersecting faces next to the
+target's own, chamfer next to its sampling floor) and the seconds of DDK. Nothing is written to
+the store: it is for comparing kernel settings on the same targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+import tomllib
+
+import numpy as np
+import torch
+import zarr
+
+from data_specs import Spec, TrajectoryStore, load_spec
+from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+from pipeline.geometry.topology import topology_from_faces
+from pipeline.quality import mesh_quality, target_reference
+
+
+def _override(text: str) -> tuple[str, object]:
+    name, _, value = text.partition("=")
+    if not name or not value:
+        raise argparse.ArgumentTypeError(f"--set needs FIELD=VALUE, got {text!r}")
+    return name, tomllib.loads(f"v = {value}")["v"]
+
+
+def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict) -> list[dict]:
+    """Quality rows (dicts) of the DDK final frames of `shapes` with `overrides` on the spec's [ddk]
+    (a path or a loaded Spec)."""
+    spec = spec if isinstance(spec, Spec) else load_spec(spec)
+    ddk = dataclasses.replace(spec.ddk, **overrides)
+    ddk.check("[ddk]")
+    store = TrajectoryStore(spec.trajectory_store)
+    norm = zarr.open_group(str(spec.normalized_store), mode="r")
+    template = torch.tensor(store.template_vertices)
+    faces = store.template_faces
+    kernel = DeformationKernel(DDKConfig.from_section(ddk), template, topology_from_faces(faces, len(template)))
+    ids = list(store.shape_ids)
+    rows = []
+    for name in shapes:
+        if name not in ids:
+            raise SystemExit(f"{spec.trajectory_store}: no shape {name!r}; it holds {', '.join(ids)}")
+        s = ids.index(name)
+        points, normals = store.target_points(s), store.target_normals(s)
+        t0 = time.perf_counter()
+        result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[s])
+        seconds = time.perf_counter() - t0
+        v = result.frames[0, 0].double().numpy()
+        q = mesh_quality(v, faces, template.double().numpy(), points, normals)
+        mesh = norm["meshes"][str(s)]
+        ref = target_reference(np.asarray(mesh["vertices"][:]), np.asarray(mesh["faces"][:]), points, len(v), seed=s)
+        rows.append({"shape": name, "ddk_s": round(seconds, 1),
+                     "flipped_%": round(100 * q["flipped_fraction"], 2),
+                     "inverted_%": round(100 * q["inverted_fraction"], 2),
+                     "self_intersecting": q["self_intersecting_faces"],
+                     "target_self_intersecting": ref["target_self_intersecting_faces"],
+                     "chamfer_e4": round(1e4 * q["chamfer"], 2), "floor_e4": round(1e4 * ref["chamfer_floor"], 2),
+                     "chamfer_to_floor": round(q["chamfer"] / ref["chamfer_floor"], 2),
+                     "min_angle_p5": round(q["min_angle_p5"], 1),
+                     "valid": bool(q["edge_manifold"] and q["watertight"] and q["euler_unchanged"])})
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("spec", help="a mesh spec whose store exists, e.g. data_specs/specs/mesh_shared.toml")
+    ap.add_argument("shapes", help="comma-separated shape ids of its store, e.g. spot,beast")
+    ap.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
+                    help="FIELD=VALUE override of the [ddk] section (TOML value), repeatable")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    overrides = dict(args.overrides)
+    print(f"[ddk] overrides: {overrides or 'none'}")
+    for row in sweep_rows(args.spec, args.shapes.split(","), overrides):
+        print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
