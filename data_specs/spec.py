@@ -128,8 +128,10 @@ class DDKSection:
     smoothing_passes_end: int = 0
     smoothing_k: int = 8
     # Mesh templates: after each step every vertex moves this fraction of its umbrella vector's
-    # tangential part (evens out the vertex spacing along the surface; 0 = off, the paper's kernel)
+    # tangential part (evens out the vertex spacing along the surface; 0 = off, the paper's kernel),
+    # linear from the first value at the template to the second at the last step
     tangential_smoothing: float = 0.0
+    tangential_smoothing_end: float = 0.0
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -143,9 +145,10 @@ class DDKSection:
         _at_least(where, "smoothing_passes", self.smoothing_passes, 0)
         _at_least(where, "smoothing_passes_end", self.smoothing_passes_end, 0)
         _at_least(where, "smoothing_k", self.smoothing_k, 1)
-        if not 0.0 <= self.tangential_smoothing <= 1.0:
-            raise SpecError(f"{where}.tangential_smoothing: the fraction of the umbrella vector's tangential part a "
-                            f"vertex moves per step must lie in [0, 1] (0 = off), got {self.tangential_smoothing}")
+        for name in ("tangential_smoothing", "tangential_smoothing_end"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise SpecError(f"{where}.{name}: the fraction of the umbrella vector's tangential part a "
+                                f"vertex moves per step must lie in [0, 1] (0 = off), got {getattr(self, name)}")
         _at_least(where, "interval", self.interval, 1)
         if self.steps % self.interval:
             raise SpecError(f"{where}.interval: must divide steps ({self.steps}), got {self.interval}")
@@ -365,7 +368,8 @@ def check_finite(where: str, section: Any) -> None:
 # store records its own precision (StoreInfo.quantum_bits), and a lossless one is within any bound.
 FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
-            "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing"),
+            "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
+            "tangential_smoothing_end"),
 }
 
 SECTIONS: dict[str, type] = {

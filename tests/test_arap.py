@@ -134,6 +134,7 @@ def _face_spec(tmp_path, ddk: str):
     ('point_to_plane = 1.5', "ddk.point_to_plane"),
     ('tangential_smoothing = 1.5', "ddk.tangential_smoothing"),
     ('tangential_smoothing = -0.1', "ddk.tangential_smoothing"),
+    ('tangential_smoothing_end = 2.0', "ddk.tangential_smoothing_end"),
 ])
 def test_bad_arap_fields_are_named(tmp_path, ddk, field):
     section, name = field.split(".")

@@ -100,7 +100,7 @@ def test_tangential_relaxation_keeps_a_sphere_from_crumpling_into_a_rod():
     target, normals = sample(trimesh.creation.capsule(height=1.2, radius=0.2), 5000, seed=0)
     quality = {}
     for mu in (0.0, 0.2):
-        cfg = DDKConfig(steps=400, interval=10, tangential_smoothing=mu, **MESH)
+        cfg = DDKConfig(steps=400, interval=10, tangential_smoothing=mu, tangential_smoothing_end=mu, **MESH)
         result = DeformationKernel(cfg, template, topology_from_faces(f, len(v))).run(target[None], normals[None], seeds=[0])
         quality[mu] = mesh_quality(result.frames[0, 0].double().numpy(), f, v, target.numpy(), normals.numpy())
     assert quality[0.0]["flipped_fraction"] > 0.01 and quality[0.0]["inverted_fraction"] > 0.01  # the failure it mends
@@ -108,6 +108,14 @@ def test_tangential_relaxation_keeps_a_sphere_from_crumpling_into_a_rod():
     assert quality[0.2]["self_intersecting_faces"] == 0 and quality[0.2]["watertight"]
     assert quality[0.2]["chamfer"] <= quality[0.0]["chamfer"]
     assert quality[0.2]["min_angle_p5"] > 2 * quality[0.0]["min_angle_p5"]  # no slivers
+
+
+def test_tangential_schedule_is_linear_from_start_to_end():
+    cfg = DDKConfig(steps=101, interval=1, tangential_smoothing=0.2, tangential_smoothing_end=0.0, **MESH)
+    assert [cfg.tangential(j) for j in (0, 50, 100)] == pytest.approx([0.2, 0.1, 0.0])
+    assert DDKConfig(steps=10, tangential_smoothing_end=0.3, **MESH).tangential(9) == pytest.approx(0.3)
+    assert not DDKConfig(steps=10, lambda_p=0.01).uses_mesh
+    assert DDKConfig(steps=10, lambda_p=0.01, tangential_smoothing_end=0.1).uses_mesh  # needs faces
 
 
 def test_same_seed_gives_bit_identical_trajectories(blob):

@@ -31,14 +31,15 @@ preconditioning whose fixed points are the plain kernel's (a zero gradient stays
 falls linearly from ``smoothing_passes`` at the template to ``smoothing_passes_end``: coherent
 motion first, detail last (coarse to fine).
 
-Tangential relaxation (``tangential_smoothing`` = mu > 0, mesh templates): the chamfer pulls
+Tangential relaxation (``tangential_smoothing`` = mu_j > 0, mesh templates): the chamfer pulls
 the vertices of a shrinking sphere together on the parts of the target nearest to them and
 leaves others stretched; compressed regions crumple into folds and slivers.  After each step
-every vertex moves mu times the tangential part of its umbrella vector (mean of the neighbours
+every vertex moves mu_j times the tangential part of its umbrella vector (mean of the neighbours
 minus itself, its component along the vertex normal removed): the vertex spacing evens out
 along the surface while the shape stays, to first order, where the step put it.  Not a gradient
 of the loss: a redistribution of the vertices over the surface, as shrink-wrapping remeshers
-do, with the topology kept.
+do, with the topology kept.  ``mu_j`` falls linearly from ``tangential_smoothing`` to
+``tangential_smoothing_end``.
 
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
@@ -86,12 +87,17 @@ class DDKConfig(DDKSection):
     @property
     def uses_mesh(self) -> bool:
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
-                or self.tangential_smoothing > 0)
+                or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
         frac = j / max(self.steps - 1, 1)
         return self.arap_weight_start * (self.arap_weight_end / self.arap_weight_start) ** frac
+
+    def tangential(self, j: int) -> float:
+        """Tangential relaxation of step j: linear from tangential_smoothing (j = 0) to tangential_smoothing_end."""
+        frac = j / max(self.steps - 1, 1)
+        return self.tangential_smoothing + frac * (self.tangential_smoothing_end - self.tangential_smoothing)
 
     def noise_std(self, j: int) -> float:
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
@@ -209,8 +215,9 @@ class DeformationKernel:
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
             x = x - self.config.eta * grad
-        if self.config.tangential_smoothing > 0:
-            x = x + self.config.tangential_smoothing * E.tangential_relaxation(x, self.topology)
+        mu = self.config.tangential(j)
+        if mu > 0:
+            x = x + mu * E.tangential_relaxation(x, self.topology)
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)
