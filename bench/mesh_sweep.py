@@ -1,13 +1,14 @@
 """Sphere-to-mesh kernel settings, tried on the targets of an existing mesh store.
 
-    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...]
+    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...] [--save DIR]
 
 Runs the DDK of SPEC's [ddk] section (with each --set override, e.g. tangential_smoothing=0.1)
 on the named shapes of SPEC's trajectory store (its template and target samples, so run
 `ddm-pipeline precompute SPEC` first) and prints one quality row per shape: the columns of
 `ddm-pipeline quality` (flipped and inverted faces in %, self-intersecting faces next to the
 target's own, chamfer next to its sampling floor) and the seconds of DDK. Nothing is written to
-the store: it is for comparing kernel settings on the same targets.
+the store: it is for comparing kernel settings on the same targets. --save writes each final mesh
+as DIR/SHAPE.obj (MeshLab, Blender).
 """
 
 from __future__ import annotations
@@ -18,14 +19,18 @@ import json
 import time
 import tomllib
 
+from pathlib import Path
+
 import numpy as np
 import torch
+import trimesh
 import zarr
 
 from data_specs import Spec, TrajectoryStore, load_spec
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality import mesh_quality, target_reference
+from pipeline.sources import shape_seed
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -35,7 +40,7 @@ def _override(text: str) -> tuple[str, object]:
     return name, tomllib.loads(f"v = {value}")["v"]
 
 
-def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict) -> list[dict]:
+def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path | None = None) -> list[dict]:
     """Quality rows (dicts) of the DDK final frames of `shapes` with `overrides` on the spec's [ddk]
     (a path or a loaded Spec)."""
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
@@ -54,9 +59,14 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict) -> list[dic
         s = ids.index(name)
         points, normals = store.target_points(s), store.target_normals(s)
         t0 = time.perf_counter()
-        result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[s])
+        # the store's own noise seed: the spec's kernel reproduces the stored trajectory
+        result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None],
+                            seeds=[shape_seed(spec.experiment.seed, name)])
         seconds = time.perf_counter() - t0
         v = result.frames[0, 0].double().numpy()
+        if save is not None:
+            save.mkdir(parents=True, exist_ok=True)
+            trimesh.Trimesh(v, faces, process=False).export(save / f"{name}.obj")
         q = mesh_quality(v, faces, template.double().numpy(), points, normals)
         mesh = norm["meshes"][str(s)]
         ref = target_reference(np.asarray(mesh["vertices"][:]), np.asarray(mesh["faces"][:]), points, len(v), seed=s)
@@ -78,11 +88,12 @@ def main() -> None:
     ap.add_argument("shapes", help="comma-separated shape ids of its store, e.g. spot,beast")
     ap.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
                     help="FIELD=VALUE override of the [ddk] section (TOML value), repeatable")
+    ap.add_argument("--save", type=Path, default=None, help="write each final mesh as SAVE/SHAPE.obj")
     args = ap.parse_args()
     torch.set_num_threads(1)
     overrides = dict(args.overrides)
     print(f"[ddk] overrides: {overrides or 'none'}")
-    for row in sweep_rows(args.spec, args.shapes.split(","), overrides):
+    for row in sweep_rows(args.spec, args.shapes.split(","), overrides, args.save):
         print(json.dumps(row))
 
 

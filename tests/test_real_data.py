@@ -59,22 +59,30 @@ def test_shared_meshes_all_stages(tmp_path):
     info = _run_all(spec)
     g = zarr.open_group(str(spec.trajectory_store), mode="r")
     assert sorted(g["shape_id"][:]) == ["spot", "stanford-bunny"]
-    _assert_valid_meshes(g, info, chamfer_below=0.02)
+    # At 600 vertices the bunny's ears turn 8-16 of its 1196 faces against the template's (0.67%
+    # with the paper's kernel, 1.1-1.3% with the shipped relaxation, which inverts fewer: 6.1% vs
+    # 8.0% against the target's normals; measured); the 5k-vertex figures are in data_specs/README.md
+    _assert_valid_meshes(g, info, chamfer_below=0.02, flipped_below=0.02, inverted_below=0.10)
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     radii = np.linalg.norm(np.asarray(norm["points"][:]), axis=-1)
     assert radii.max() <= 1.0 + 1e-5, "unit_sphere convention: targets inside the template sphere"
 
 
-def _assert_valid_meshes(g, info, chamfer_below: float) -> None:
-    """Every final frame: edge-manifold, watertight, Euler unchanged, < 1% flipped faces, close to its target."""
+def _assert_valid_meshes(g, info, chamfer_below: float, flipped_below: float = 0.01,
+                         inverted_below: float | None = None) -> None:
+    """Every final frame: edge-manifold, watertight, Euler unchanged, few flipped (and inverted)
+    faces, close to its target."""
     from pipeline.quality import mesh_quality
 
     faces = np.asarray(g["template_faces"][:])
     template = np.asarray(g["template_vertices"][:])
     for s in range(info.n_shapes):
-        q = mesh_quality(np.asarray(g["frames"][s, 0]), faces, template, np.asarray(g["target_points"][s]))
+        q = mesh_quality(np.asarray(g["frames"][s, 0]), faces, template, np.asarray(g["target_points"][s]),
+                         np.asarray(g["target_normals"][s]))
         assert q["edge_manifold"] and q["watertight"] and q["euler_unchanged"], (s, q)
-        assert q["flipped_fraction"] < 0.01, (s, q["flipped_fraction"])
+        assert q["flipped_fraction"] < flipped_below, (s, q["flipped_fraction"])
+        if inverted_below is not None:
+            assert q["inverted_fraction"] < inverted_below, (s, q["inverted_fraction"])
         assert q["chamfer"] < chamfer_below, (s, q["chamfer"])
 
 
@@ -113,10 +121,14 @@ def test_synthetic_meshes_stay_valid(tmp_path):
     from bench.mesh_sweep import sweep_rows
 
     before = np.asarray(g["frames"][:])
-    swept = sweep_rows(spec, [ids[0]], {"steps": 200, "interval": 20})
+    faces_shape = np.asarray(g["template_faces"][:]).shape
+    swept = sweep_rows(spec, [ids[0]], {"steps": 200, "interval": 20}, save=tmp_path / "swept")
     assert swept[0]["shape"] == ids[0] and swept[0]["valid"]
-    # the same kernel gives the same fit (the store rounds its coordinates to 2^-13)
-    assert swept[0]["chamfer_e4"] == pytest.approx(1e4 * rows[0]["chamfer"], rel=0.05)
+    saved = trimesh.load(tmp_path / "swept" / f"{ids[0]}.obj", process=False)
+    assert saved.faces.shape == faces_shape
+    # the spec's own kernel and seed reproduce the stored final frame (rounded to 2^-13 there)
+    assert np.abs(np.asarray(saved.vertices) - before[0, 0]).max() <= 2.0**-14 + 1e-6
+    assert swept[0]["chamfer_e4"] == pytest.approx(1e4 * rows[0]["chamfer"], rel=0.02)
     assert np.array_equal(np.asarray(g["frames"][:]), before)
     np.save(samples, finals[:, :10])
     with pytest.raises(InputError, match="samples.npy.*does not match the template"):
