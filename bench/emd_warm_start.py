@@ -15,9 +15,7 @@ noise would make the exact EMD that much faster.
 from __future__ import annotations
 
 import argparse
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -25,8 +23,9 @@ from scipy.spatial.distance import cdist
 
 from trainer.metrics import normalize_clouds
 
-POTTERY_TEST = Path(os.environ.get("DDM_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data")) \
-    / "pointclouds" / "pottery" / "test"
+from .bench_mesh import SHARED
+
+POTTERY_TEST = SHARED / "pointclouds" / "pottery" / "test"
 
 
 def pottery_clouds(n: int, points: int) -> np.ndarray | None:

@@ -21,7 +21,6 @@ import tomllib
 
 from pathlib import Path
 
-import numpy as np
 import torch
 import trimesh
 import zarr
@@ -29,7 +28,7 @@ import zarr
 from data_specs import Spec, TrajectoryStore, load_spec
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
-from pipeline.quality import mesh_quality, target_reference
+from pipeline.quality_report import quality_against_target, target_mesh
 from pipeline.sources import shape_seed
 
 
@@ -67,16 +66,17 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         if save is not None:
             save.mkdir(parents=True, exist_ok=True)
             trimesh.Trimesh(v, faces, process=False).export(save / f"{name}.obj")
-        q = mesh_quality(v, faces, template.double().numpy(), points, normals)
-        mesh = norm["meshes"][str(s)]
-        ref = target_reference(np.asarray(mesh["vertices"][:]), np.asarray(mesh["faces"][:]), points, len(v), seed=s)
+        mesh = target_mesh(norm, s)
+        if mesh is None:
+            raise SystemExit(f"{spec.normalized_store}: no normalised mesh of {name!r} (rerun `ddm-pipeline normalize`)")
+        q = quality_against_target(v, faces, template.double().numpy(), points, normals, mesh, seed=s)
         rows.append({"shape": name, "ddk_s": round(seconds, 1),
                      "flipped_%": round(100 * q["flipped_fraction"], 2),
                      "inverted_%": round(100 * q["inverted_fraction"], 2),
                      "self_intersecting": q["self_intersecting_faces"],
-                     "target_self_intersecting": ref["target_self_intersecting_faces"],
-                     "chamfer_e4": round(1e4 * q["chamfer"], 2), "floor_e4": round(1e4 * ref["chamfer_floor"], 2),
-                     "chamfer_to_floor": round(q["chamfer"] / ref["chamfer_floor"], 2),
+                     "target_self_intersecting": q["target_self_intersecting_faces"],
+                     "chamfer_e4": round(1e4 * q["chamfer"], 2), "floor_e4": round(1e4 * q["chamfer_floor"], 2),
+                     "chamfer_to_floor": round(q["chamfer_to_floor"], 2),
                      "min_angle_p5": round(q["min_angle_p5"], 1),
                      "valid": bool(q["edge_manifold"] and q["watertight"] and q["euler_unchanged"])})
     return rows

@@ -16,6 +16,14 @@ def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean-reduced chamfer of point sets a (N, 3) and b (M, 3): mean squared distance to the
+    nearest point of the other set, both directions summed (squared length units)."""
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    return float((d_ab**2).mean() + (d_ba**2).mean())
+
+
 def flipped_fraction(v: np.ndarray, f: np.ndarray, v_ref: np.ndarray) -> float:
     """Fraction of faces whose normal points against the same face's normal in v_ref."""
     return float((np.sum(face_normals(v, f) * face_normals(v_ref, f), axis=1) < 0).mean())
@@ -65,9 +73,7 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
         **triangle_quality(v, f),
     }
     if target_points is not None:
-        d_vt, _ = cKDTree(target_points).query(v)
-        d_tv, _ = cKDTree(v).query(target_points)
-        out["chamfer"] = float((d_vt**2).mean() + (d_tv**2).mean())
+        out["chamfer"] = chamfer(v, target_points)
         if target_normals is not None:
             centers = v[f].mean(1)
             _, idx = cKDTree(target_points).query(centers)
@@ -100,10 +106,8 @@ def target_reference(vertices: np.ndarray, faces: np.ndarray, target_points: np.
     from .geometry.surface import sample_surface
 
     fresh, _ = sample_surface(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), n_points, seed)
-    d_ft, _ = cKDTree(target_points).query(fresh)
-    d_tf, _ = cKDTree(fresh).query(target_points)
     return {"target_self_intersecting_faces": self_intersecting_faces(vertices, faces),
-            "chamfer_floor": float((d_ft**2).mean() + (d_tf**2).mean())}
+            "chamfer_floor": chamfer(fresh, target_points)}
 
 
 def path_to_displacement(frames: np.ndarray) -> float:

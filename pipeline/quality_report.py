@@ -76,21 +76,33 @@ def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
     for s in store.shapes():
         frames = store.frames(s)
         v = frames[0].astype(np.float64)
-        true, reference = None, {}
-        target_points = store.target_points(s)
-        if norm is not None and "meshes" in norm and str(s) in norm["meshes"]:
-            tv = np.asarray(norm["meshes"][str(s)]["vertices"][:], np.float64)
-            tf = np.asarray(norm["meshes"][str(s)]["faces"][:], np.int64)
-            if spec.experiment.task == "face":
-                true = tv if tv.shape == v.shape else None
-            if tf.size:
-                reference = target_reference(tv, tf, target_points, v.shape[0], seed=s)
-        q = mesh_quality(v, faces, template, target_points, store.target_normals(s),
-                         true_vertices=true, regions=regions)
-        if reference:
-            reference["chamfer_to_floor"] = q["chamfer"] / max(reference["chamfer_floor"], 1e-300)
-        rows.append({"shape_id": ids[s], **q, **reference, "path_to_displacement": path_to_displacement(frames)})
+        mesh = target_mesh(norm, s)
+        true = mesh[0] if spec.experiment.task == "face" and mesh is not None and mesh[0].shape == v.shape else None
+        q = quality_against_target(v, faces, template, store.target_points(s), store.target_normals(s), mesh,
+                                   seed=s, true_vertices=true, regions=regions)
+        rows.append({"shape_id": ids[s], **q, "path_to_displacement": path_to_displacement(frames)})
     return rows
+
+
+def target_mesh(norm: zarr.Group | None, s: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The normalised source mesh of store row s from the normalized store `norm`: (vertices (V, 3)
+    float64, faces (F, 3) int64), or None when it keeps none."""
+    if norm is None or "meshes" not in norm or str(s) not in norm["meshes"]:
+        return None
+    m = norm["meshes"][str(s)]
+    return np.asarray(m["vertices"][:], np.float64), np.asarray(m["faces"][:], np.int64)
+
+
+def quality_against_target(v: np.ndarray, faces: np.ndarray, template: np.ndarray, target_points: np.ndarray,
+                           target_normals: np.ndarray | None, mesh: tuple[np.ndarray, np.ndarray] | None, seed: int,
+                           true_vertices: np.ndarray | None = None, regions: dict | None = None) -> dict:
+    """`mesh_quality` of the output v, plus, when the target's mesh (vertices, faces) is known,
+    `target_reference` (seeded with `seed`) and `chamfer_to_floor`."""
+    q = mesh_quality(v, faces, template, target_points, target_normals, true_vertices=true_vertices, regions=regions)
+    if mesh is not None and mesh[1].size:
+        reference = target_reference(mesh[0], mesh[1], target_points, v.shape[0], seed=seed)
+        q.update(reference, chamfer_to_floor=q["chamfer"] / max(reference["chamfer_floor"], 1e-300))
+    return q
 
 
 def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:

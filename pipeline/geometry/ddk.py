@@ -79,10 +79,13 @@ class DDKConfig(DDKSection):
         """From a `data_specs.DDKSection`: every field, and the run's threads."""
         return cls(**{f.name: getattr(ddk, f.name) for f in dataclasses.fields(ddk)}, workers=workers)
 
+    def _linear(self, start: float, end: float, j: int) -> float:
+        """start at step 0, end at the last step (steps - 1), linear in between."""
+        return start + j / max(self.steps - 1, 1) * (end - start)
+
     def smoothing(self, j: int) -> int:
         """Gradient-smoothing passes of step j: linear from smoothing_passes (j = 0) to smoothing_passes_end."""
-        frac = j / max(self.steps - 1, 1)
-        return int(round(self.smoothing_passes + frac * (self.smoothing_passes_end - self.smoothing_passes)))
+        return int(round(self._linear(self.smoothing_passes, self.smoothing_passes_end, j)))
 
     @property
     def uses_mesh(self) -> bool:
@@ -96,13 +99,11 @@ class DDKConfig(DDKSection):
 
     def tangential(self, j: int) -> float:
         """Tangential relaxation of step j: linear from tangential_smoothing (j = 0) to tangential_smoothing_end."""
-        frac = j / max(self.steps - 1, 1)
-        return self.tangential_smoothing + frac * (self.tangential_smoothing_end - self.tangential_smoothing)
+        return self._linear(self.tangential_smoothing, self.tangential_smoothing_end, j)
 
     def noise_std(self, j: int) -> float:
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
-        frac = j / max(self.steps - 1, 1)
-        return self.noise_std_start + frac * (self.noise_std_end - self.noise_std_start)
+        return self._linear(self.noise_std_start, self.noise_std_end, j)
 
 
 @dataclass

@@ -163,8 +163,7 @@ def tangential_relaxation(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     """The tangential part of the umbrella vector (mean of the neighbours minus p) at every vertex of
     x (B, V, 3): the move that evens out the vertex spacing along the surface without changing its
     shape to first order (the normal part, which would shrink the mesh, is removed). (B, V, 3)."""
-    p, k = topo.pairs[:, 0], topo.pairs[:, 1]
-    umbrella = add_rows(x[:, k], p, x.shape[1]) / topo.degree.to(x.dtype).view(1, -1, 1) - x
+    umbrella = -laplacian_coordinates(x, topo)
     n = vertex_normals(x, topo)
     return umbrella - (umbrella * n).sum(-1, keepdim=True) * n
 
