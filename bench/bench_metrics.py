@@ -4,10 +4,11 @@
    (KD-trees, the symmetric (S+R)^2 matrix) timed in full; the baseline is a naive per-pair
    torch Chamfer (cdist 2048 x 2048 + min, one pair at a time, as PointFlow/DPM3D's CPU path),
    timed on 20 pairs and extrapolated to the S*R + S*S + R*R = 30,000 pairs their code evaluates.
-2. EMD metric set with the certified approximation: timed on a subsample (10 x 10 shapes, all
-   190 pairs of the union) and extrapolated to 100 x 100 (19,900 pairs); the baseline is the
-   exact assignment (PointFlow's CPU EMD is linear_sum_assignment) per pair, extrapolated to
-   30,000 pairs. The note gives the measured relative error against exact on a few pairs.
+2. EMD metric set with the certified approximation, 100 x 100 shapes of 2048 points (19,900
+   pairs), measured in full with the compiled CPU auction on 2 threads (issue 15's goal: under
+   15 minutes); the baseline is the exact assignment (PointFlow's CPU EMD is
+   linear_sum_assignment) per pair on a few pairs of the set, extrapolated to the same 19,900
+   pairs. The note gives the certified bound and the measured error against exact.
 3. EMD metric set at a point subsample (``--emd-points N``, N = 256, 512, 1024): the same 10 x 10
    shapes with N of their 2048 points drawn per cloud, the approximation timed over all 190
    pairs and the exact assignment on 8 (the row reports the faster, the note both), extrapolated
@@ -15,7 +16,8 @@
    the subsample costs against all 2048 points on those 190 pairs: per-pair relative error of
    EMD, the change of MMD/COV/1-NNA-EMD of the 10 x 10 set, and how many nearest neighbours
    stay the same, so that a user can pick the N that fits a time budget (30 min in issue 5).
-4. One EMD pair at 2048 points: emd_exact vs emd_approx (per pair, pooled), random clouds.
+4. One EMD pair at 2048 points: emd_exact vs the compiled auction (one thread), random clouds;
+   the note adds the torch auction (per pair, pooled).
 
 DDM_BENCH_QUICK=1 shrinks every size (a smoke run of a minute or so).
 """
@@ -132,15 +134,24 @@ def _emd_subgrid() -> tuple[np.ndarray, np.ndarray, float, float]:
     return both, D, bound, time.perf_counter() - t0
 
 
+EMD_THREADS = 2  # the machine of the README has 2 cores
+
+
 def bench_emd_set() -> dict:
-    s_sub, N, S_full = S_SUB, N_EMD, S_FULL
-    both, D, bound, t_sub = _emd_subgrid()
+    """The EMD metric set of S_FULL x S_FULL shapes at N_EMD points, measured in full (the
+    compiled auction on EMD_THREADS threads); baselines per pair on a few pairs of the set."""
+    S_full, N = S_FULL, N_EMD
+    samples, refs = _mixed(S_full, N, seed=2), _mixed(S_full, N, seed=12)
+    both = np.concatenate([M.normalize_clouds(samples), M.normalize_clouds(refs)])
+    t0 = time.perf_counter()
+    D, bound = E.pairwise_emd(both, return_bound=True, threads=EMD_THREADS)
+    vals = _set_metrics(D, S_full)
+    ours = time.perf_counter() - t0
     n_pairs = len(both) * (len(both) - 1) // 2
-    full_pairs = 2 * S_full * (2 * S_full - 1) // 2
-    ours = t_sub / n_pairs * full_pairs
-    # Exact per pair on a few pairs of the same matrix: the baseline rate and the error check.
+    # Exact per pair on a few pairs of the same set: the baseline rate and the error check; the
+    # torch auction (the GPU path) on a few pairs, for the CPU speed-up of the compiled one.
     iu = np.triu_indices(len(both), k=1)
-    pick = np.linspace(0, n_pairs - 1, 3 if QUICK else 4).astype(int)
+    pick = np.linspace(0, n_pairs - 1, 3 if QUICK else 6).astype(int)
     errs, t_ex = [], 0.0
     for p in pick:
         i, j = iu[0][p], iu[1][p]
@@ -149,17 +160,22 @@ def bench_emd_set() -> dict:
         t_ex += time.perf_counter() - t1
         errs.append((D[i, j] - e) / e)
     rate = t_ex / len(pick)
-    peer_pairs = 3 * S_full * S_full
-    baseline = rate * peer_pairs
+    a = torch.as_tensor(both[iu[0][pick]], dtype=torch.float32)
+    b = torch.as_tensor(both[iu[1][pick]], dtype=torch.float32)
+    t1 = time.perf_counter()
+    E.emd_approx(a, b)
+    torch_rate = (time.perf_counter() - t1) / len(pick)
+    baseline = rate * n_pairs
     return {
-        "name": f"EMD metric set (MMD/COV/1-NNA), {S_full}x{S_full} shapes, {N} points",
+        "name": f"EMD metric set (MMD/COV/1-NNA), {S_full}x{S_full} shapes, {N} points, {EMD_THREADS} threads",
         "baseline": "exact assignment (linear_sum_assignment) per pair",
         "baseline_s": baseline, "ours_s": ours, "ratio": baseline / ours,
-        "note": (f"BOTH EXTRAPOLATED: ours = emd_approx on {s_sub}x{s_sub} shapes ({n_pairs} pairs, "
-                 f"{t_sub:.0f} s, {t_sub / n_pairs * 1e3:.0f} ms/pair) x {full_pairs} pairs (symmetric "
-                 f"(S+R)^2/2); baseline = exact assignment {rate:.2f} s/pair (on {len(pick)} pairs) x "
-                 f"{peer_pairs} pairs (S*R + S*S + R*R); measured rel. error vs exact on those pairs: "
-                 f"max {max(errs):.1e}, certified bound over all {n_pairs} pairs <= {bound:.1e}"),
+        "note": (f"ours MEASURED IN FULL: {n_pairs} pairs ((S+R)(S+R-1)/2) with the compiled auction on "
+                 f"{EMD_THREADS} threads, {ours / 60:.1f} min ({ours / n_pairs * 1e3:.0f} ms/pair wall); certified "
+                 f"relative error <= {bound:.2e} on every pair; measured vs exact on {len(pick)} pairs: max "
+                 f"{max(errs):.1e}. Baseline EXTRAPOLATED: exact assignment {rate:.2f} s/pair (on those pairs, "
+                 f"one core) x {n_pairs} pairs; the torch auction (the GPU path) on a CPU: {torch_rate:.2f} s/pair "
+                 f"pooled. MMD-EMD={vals[0]:.4f}, COV={vals[1]:.2f}, 1-NNA={vals[2]:.2f}"),
     }
 
 
@@ -205,25 +221,34 @@ def bench_emd_subsample(n: int) -> dict:
 
 
 def bench_emd_pair() -> dict:
+    from trainer.emd_cpu import emd_auction_cpu
+
     N = 512 if QUICK else 2048
-    P = 8 if QUICK else 16
+    P = 4 if QUICK else 8
     n_exact = 2 if QUICK else 3
     g = torch.Generator().manual_seed(5)
     a, b = torch.rand(P, N, 3, generator=g), torch.rand(P, N, 3, generator=g)
+    an, bn = a.double().numpy(), b.double().numpy()
+    emd_auction_cpu(an[0, :16], bn[0, :16])  # compile (or load numba's cache) outside the timing
     t0 = time.perf_counter()
-    res = E.emd_approx(a, b)
+    res = [emd_auction_cpu(an[p], bn[p]) for p in range(P)]
     ours = (time.perf_counter() - t0) / P
     t0 = time.perf_counter()
-    exact = [E.emd_exact(a[p], b[p]) for p in range(n_exact)]
+    torch_res = E.emd_approx(a, b)
+    torch_rate = (time.perf_counter() - t0) / P
+    t0 = time.perf_counter()
+    exact = [E.emd_exact(an[p], bn[p]) for p in range(n_exact)]
     base = (time.perf_counter() - t0) / n_exact
-    err = max((res.emd[p].item() - e) / e for p, e in enumerate(exact))
+    err = max((res[p].emd - e) / e for p, e in enumerate(exact))
     return {
         "name": f"EMD of one pair, {N} random points (uniform cube)",
         "baseline": "exact assignment (linear_sum_assignment)",
         "baseline_s": base, "ours_s": ours, "ratio": base / ours,
-        "note": (f"baseline emd_exact (linear_sum_assignment) on {n_exact} pairs; ours emd_approx "
-                 f"per pair when {P} pairs are solved together (one thread); rel. error vs exact max "
-                 f"{err:.1e}, certified <= {res.rel_error_bound.max().item():.1e}"),
+        "note": (f"baseline emd_exact (linear_sum_assignment) on {n_exact} pairs; ours the compiled auction, "
+                 f"one pair at a time, one thread; rel. error vs exact max {err:.1e}, certified <= "
+                 f"{max(r.rel_error_bound for r in res):.1e}; the torch auction (GPU path) on this CPU: "
+                 f"{torch_rate:.2f} s/pair with {P} pairs pooled ({torch_rate / ours:.0f}x ours), certified <= "
+                 f"{torch_res.rel_error_bound.max().item():.1e}"),
     }
 
 

@@ -195,12 +195,12 @@ def evaluate(
     reference: Annotated[Path, typer.Argument(help="Reference shapes: .npy, a folder, or a trajectory store (its target points).", show_default=False)],
     split: Annotated[str, typer.Option("--split", help="With a store as REFERENCE: train, val, test or all.")] = "test",
     normalization: Annotated[Literal[METRIC_NORMALIZATIONS], typer.Option("--normalization", help=_NORMALIZATION_HELP)] = "shape_bbox",
-    emd: Annotated[Literal[EMD_MODES], typer.Option("--emd", help="approx (certified batched auction, error bound recorded), exact (assignment) or none.")] = "approx",
+    emd: Annotated[Literal[EMD_MODES], typer.Option("--emd", help="approx (certified auction, relative error <= 1%, the bound recorded), exact (assignment, 30-90x slower at 2048 points) or none.")] = "approx",
     jsd_mode: Annotated[Literal[JSD_MODES], typer.Option("--jsd-mode", help=_JSD_HELP)] = "dpm3d",
     emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points; CD and JSD always use all). `python -m bench metrics` gives the error and time per N.")] = 0,
     emd_seed: Annotated[int, typer.Option("--emd-seed", help="Seed of the --emd-points subsample.")] = 0,
     output: Annotated[Optional[Path], typer.Option("--output", help="Write the JSON result here.")] = None,
-    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for the Chamfer KD-tree queries and the torch EMD.")] = 1,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for the Chamfer KD-tree queries, the JSD and the EMD auction (one pair per thread); 2 on a 2-core machine.")] = 1,
 ):
     """PointFlow-protocol metrics: MMD, COV, 1-NNA (CD and EMD) and JSD."""
     import torch
@@ -234,11 +234,11 @@ def report(
     sample_steps: Annotated[Optional[int], typer.Option("--sample-steps", min=0, help="DDK reverse steps (default \\[sample].steps; 0 = every trained frame).")] = None,
     sample_seed: Annotated[Optional[int], typer.Option("--sample-seed", help="Seed of the sampling noise and latent draws (default \\[sample].seed).")] = None,
     normalization: Annotated[Literal[METRIC_NORMALIZATIONS], typer.Option("--normalization", help="Before the metrics. " + _NORMALIZATION_HELP)] = "shape_bbox",
-    emd: Annotated[Literal[EMD_MODES], typer.Option("--emd", help="approx (certified batched auction), exact (assignment) or none.")] = "approx",
+    emd: Annotated[Literal[EMD_MODES], typer.Option("--emd", help="approx (certified auction, relative error <= 1%), exact (assignment, 30-90x slower at 2048 points) or none.")] = "approx",
     emd_points: Annotated[int, typer.Option("--emd-points", min=0, help="EMD on a seeded random subsample of N points per cloud (0 = all points).")] = 0,
     jsd_mode: Annotated[Literal[JSD_MODES], typer.Option("--jsd-mode", help=_JSD_HELP)] = "dpm3d",
     device: Annotated[Literal[DEVICES], typer.Option("--device", help="auto, cpu or cuda (training and sampling; metrics run on the CPU).")] = "auto",
-    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch and the metrics' KD-tree queries.")] = 1,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="CPU threads for torch, the metrics' KD-tree queries and the EMD auction (one pair per thread).")] = 1,
     jobs: Annotated[int, typer.Option("--jobs", min=1, max=2, help="2: train the DDK and GDK models at once, one process each (two cores), then sample and compare as usual.")] = 1,
     train_only: Annotated[Optional[Literal[KERNELS]], typer.Option("--train-only", help="Train only this kernel (ddk or gdk) and stop; what --jobs 2 runs in each process.")] = None,
 ):

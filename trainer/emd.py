@@ -9,13 +9,16 @@ Shapes and units
   clouds -- Euclidean (not squared) ground distance, averaged over the points (PointFlow's
   ``match_cost / N``). Units: length.
 
-Two paths
----------
+Three paths
+-----------
 * :func:`emd_exact`: the optimal assignment (``scipy.optimize.linear_sum_assignment``) on the
   (N, N) matrix of Euclidean distances, one pair at a time, on the CPU in float64.
 * :func:`emd_approx`: a batched torch epsilon-scaled auction (``_Auction``) on any device, in
-  float32, that returns, for every pair, a certified bound on its own error.
-  :func:`pairwise_emd` builds the (S, R) matrix of a set from either path.
+  float32, that returns, for every pair, a certified bound on its own error. The GPU path.
+* :func:`trainer.emd_cpu.emd_auction_cpu`: the same certified auction compiled for the CPU
+  (numba), one pair per thread: about 20x faster than the torch auction on a CPU.
+  :func:`pairwise_emd` builds the (S, R) matrix of a set from any of them (the compiled one for
+  the approximation on a CPU, the torch one on other devices).
 
 What "certified" means
 ----------------------
@@ -27,6 +30,7 @@ most ``tol`` (default :data:`EMD_APPROX_TOL`, 1%); measured errors are 10-100x s
 """
 from __future__ import annotations
 
+import threading
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -391,25 +395,30 @@ def emd_approx(a: Any, b: Any, tol: float = EMD_APPROX_TOL, *, candidates: int =
 def pairwise_emd(A: Any, B: Any | None = None, exact: bool = False, batch: int = 2048,
                  tol: float = EMD_APPROX_TOL, progress: Progress = None,
                  device: str | torch.device | None = None, return_bound: bool = False,
-                 **approx_kwargs):
+                 threads: int = 1, **approx_kwargs):
     """EMD between every cloud of A (S, N, 3) and every cloud of B (R, N, 3).
 
     Returns an (S, R) float64 numpy matrix. ``B=None``: A against itself, each unordered pair
     computed once (the matrix is symmetric with a zero diagonal).
-    exact=False: :func:`emd_approx` (keyword arguments pass through) over chunks of ``batch``
-        pairs -- memory: the chunk's points (48 KiB per 2048-point pair) plus the solver's
-        pool (``memory_mb``); ``device`` picks where it runs (default: A's device for a tensor,
-        else the CPU).
+    exact=False, on the CPU (``device`` None or "cpu", numpy or CPU-tensor input): the compiled
+        auction :func:`trainer.emd_cpu.pairwise_emd_cpu` on ``threads`` threads (-1 = every core;
+        16 MiB of cost matrix per thread at N = 2048), same certificate as :func:`emd_approx`.
+    exact=False on another device (a CUDA tensor, or ``device="cuda"``): :func:`emd_approx`, the
+        batched torch auction (keyword arguments pass through), over chunks of ``batch`` pairs --
+        memory: the chunk's points (48 KiB per 2048-point pair) plus its pool (``memory_mb``).
     exact=True: :func:`emd_exact` pair by pair, on the CPU in float64.
     ``return_bound=True`` also returns the largest certified relative error over all pairs
     (0.0 for exact).
     """
     sym = B is None
-    if exact:
+    dev = None
+    if not exact:
+        dev = torch.device(device if device is not None else (A.device if isinstance(A, torch.Tensor) else "cpu"))
+    on_cpu = exact or dev.type == "cpu"
+    if on_cpu:
         Ax = _np_clouds(A, "A")
         Bx = Ax if sym else _np_clouds(B, "B")
     else:
-        dev = device if device is not None else (A.device if isinstance(A, torch.Tensor) else "cpu")
         Ax = torch.as_tensor(A).to(device=dev, dtype=torch.float32)
         Bx = Ax if sym else torch.as_tensor(B).to(device=dev, dtype=torch.float32)
     if Ax.ndim != 3 or Ax.shape[-1] != 3 or Ax.shape[1:] != Bx.shape[1:]:
@@ -427,6 +436,21 @@ def pairwise_emd(A: Any, B: Any | None = None, exact: bool = False, batch: int =
         for i, j in zip(ii, jj):
             D[i, j] = emd_exact(Ax[i], Bx[j])
             tick(1)
+    elif on_cpu:
+        from .emd_cpu import pairwise_emd_cpu
+
+        lock = threading.Lock()
+
+        def locked_tick(n: int) -> None:
+            with lock:
+                tick(n)
+
+        emd, lower = pairwise_emd_cpu(Ax, Bx, ii, jj, tol, threads=threads, tick=locked_tick,
+                                      **{k: v for k, v in approx_kwargs.items() if k in ("eps_decay", "max_phases")})
+        D[ii, jj] = emd
+        gap = emd - lower
+        if len(gap):
+            worst = float(np.where(gap > 0, gap / np.maximum(lower, 1e-300), 0.0).max())
     else:
         for s in range(0, len(ii), batch):
             bi = torch.as_tensor(ii[s:s + batch], device=Ax.device)

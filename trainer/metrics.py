@@ -25,9 +25,10 @@ Speed on a CPU
 The CD matrix uses one ``scipy.spatial.cKDTree`` per cloud, built once and queried with the
 points of every other cloud: exact nearest neighbours at about a millisecond per direction of
 a 2048 x 2048 pair. EMD (:mod:`trainer.emd`) has an exact path
-(``scipy.optimize.linear_sum_assignment``) and a batched torch approximation
-(:func:`trainer.emd.emd_approx`, an epsilon-scaled auction) that returns, for every pair, a
-certified bound on its own error.
+(``scipy.optimize.linear_sum_assignment``) and a certified epsilon-scaled auction that returns,
+for every pair, a proven bound on its own error: compiled for the CPU
+(:mod:`trainer.emd_cpu`, one pair per thread) and batched in torch for GPUs
+(:func:`trainer.emd.emd_approx`).
 """
 from __future__ import annotations
 
@@ -319,16 +320,18 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
     """All PointFlow-protocol metrics of generated ``samples`` (S, N, 3) against ``refs`` (R, N, 3).
 
     normalization: see :func:`normalize_clouds` (``global`` uses both sets jointly).
-    emd: "approx" (certified :func:`trainer.emd.emd_approx`, relative error <= emd_tol), "exact"
-        (assignment per pair: ~0.5-2 s per 2048-point pair on a CPU, but faster than "approx"
-        below ~1000 points there) or "none" (EMD metrics NaN). The EMD matrix has
-        (S + R)(S + R - 1) / 2 pairs: about 20,000 for 100 x 100 shapes, hours on a CPU.
+    emd: "approx" (certified auction, relative error <= emd_tol: compiled on the CPU,
+        :func:`trainer.emd_cpu.emd_auction_cpu`, about 60 ms per 2048-point pair and core; the
+        batched torch :func:`trainer.emd.emd_approx` on ``emd_device="cuda"``), "exact"
+        (assignment per pair: 1.6-5.7 s per 2048-point pair on a CPU) or "none" (EMD metrics
+        NaN). The EMD matrix has (S + R)(S + R - 1) / 2 pairs: 19,900 for 100 x 100 shapes.
     emd_points: compute EMD on a seeded random subsample of this many points per cloud (drawn
         independently for every cloud, after normalisation, with ``emd_seed``); 0 or at least N
         means all points. CD and JSD always use all points. ``bench/bench_metrics.py`` measures
         the error this costs against all 2048 points and the time it saves.
     jsd_mode: see :func:`jsd_between_point_cloud_sets` (default: the published grid).
-    workers: threads of the KD-tree queries of the Chamfer matrix and the JSD (-1 = every core).
+    workers: threads of the KD-tree queries of the Chamfer matrix and the JSD, and of the CPU
+        EMD auction (-1 = every core).
     Returns raw values: ``MMD-CD`` (squared length), ``COV-CD``, ``1-NNA-CD`` (fractions),
     ``MMD-EMD`` (length), ``COV-EMD``, ``1-NNA-EMD``, ``JSD`` (bits), plus ``protocol``, a dict
     recording how they were computed. :func:`trainer.tables.format_table` prints them in the papers' scales.
@@ -359,7 +362,7 @@ def compute_all_metrics(samples: Any, refs: Any, normalization: str = "shape_bbo
         out["MMD-EMD"] = out["COV-EMD"] = out["1-NNA-EMD"] = float("nan")
     else:
         D, bound = pairwise_emd(subsample_points(both, emd_points, emd_seed), exact=emd == "exact", tol=emd_tol,
-                                progress=progress, device=emd_device, return_bound=True)
+                                progress=progress, device=emd_device, return_bound=True, threads=workers)
         ss, rr, sr = split(D)
         out["MMD-EMD"], out["COV-EMD"], out["1-NNA-EMD"] = mmd(sr), coverage(sr), one_nn_accuracy(ss, rr, sr)
     out["JSD"] = jsd_between_point_cloud_sets(Xn, Yn, resolution=jsd_resolution, mode=jsd_mode, workers=workers)
