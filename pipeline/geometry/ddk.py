@@ -41,6 +41,13 @@ of the loss: a redistribution of the vertices over the surface, as shrink-wrappi
 do, with the topology kept.  ``mu_j`` falls linearly from ``tangential_smoothing`` to
 ``tangential_smoothing_end``.
 
+CPU path: on a CPU `run` answers the neighbour queries from Verlet lists carried from step to
+step (:mod:`.verlet`: exact, most steps move a vertex far less than the lists' margin) and sums
+the terms in one compiled pass (:mod:`.fused_cpu`), 2-2.7x faster than the torch terms, which
+stay the GPU path. The two agree per step to float rounding (about 2e-6 of the gradient); over
+thousands of steps a rounding can flip a nearest-neighbour tie, so trajectories agree in their
+statistics and final chamfer, not bit for bit. Each path is deterministic on its own.
+
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
 
@@ -55,14 +62,25 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from data_specs import DDKSection
 
 from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
+from .fused_cpu import FusedTerms
 from .neighbors import PointIndex, drop_self
+from .grid_nn import UniformGrid, median_spacing
+from .verlet import ForwardLists, MovingLists
 from .topology import MeshTopology
+
+
+# The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
+# answers; these were the fastest measured on spot (python -m bench ddk, mesh rows).
+GRID_CELL = 3.0  # cell side of the grids, in median point spacings
+GRID_LEVELS = 3  # grids over the targets, cells growing 4x (far vertices search coarse cells)
+MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
 
 
 @dataclass(frozen=True)
@@ -124,7 +142,11 @@ class KernelResult:
 class DeformationKernel:
     """Deforms a template toward batches of targets. Pure tensors in and out; no I/O."""
 
-    def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None):
+    def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None,
+                 compiled: bool | None = None):
+        """compiled: the gradient solver's CPU path (`_gradient_compiled`: Verlet lists and one
+        compiled pass per shape); None = whenever the template is on the CPU, False = the torch
+        terms (the GPU path) everywhere. Both compute the same step to float rounding."""
         if config.uses_mesh and topology is None:
             raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap' and "
                              "tangential_smoothing need a mesh template (faces); for point clouds set them to 0 "
@@ -147,6 +169,9 @@ class DeformationKernel:
             k = min(config.smoothing_k, template.shape[0] - 1)
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
+        use_compiled = template.device.type == "cpu" if compiled is None else compiled
+        self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
+        self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
         points = points.to(self.template.device, self.template.dtype)
@@ -154,9 +179,15 @@ class DeformationKernel:
             normals = normals.to(self.template.device, self.template.dtype)
         return Targets(points, normals, PointIndex(points, self.config.workers))
 
-    def gradient(self, x: torch.Tensor, targets: Targets, chamfer: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def gradient(self, x: torch.Tensor, targets: Targets, chamfer: bool = True,
+                 state: dict | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Gradient of the normalised DDK loss at x (B, V, 3), and the mean-reduced chamfer (B,)
-        (None with ``chamfer=False``: a step needs only the assignments, not their distances)."""
+        (None with ``chamfer=False``: a step needs only the assignments, not their distances).
+
+        state: a dict kept across the steps of one run; with it, a compiled kernel (CPU) keeps its
+        neighbour lists from step to step (`run` passes one)."""
+        if self._fused is not None and state is not None:
+            return self._gradient_compiled(x, targets, chamfer, state)
         c = self.config
         d2_xy, idx_xy = targets.index.query(x, 1, distances=chamfer)
         idx_xy = idx_xy[..., 0].to(x.device)
@@ -182,6 +213,44 @@ class DeformationKernel:
                 grad += c.lambda_n * E.normal_consistency_grad(x, topo, E.gather_points(targets.normals, idx_xy))
         # The queries already returned the squared distances of the assignments.
         return grad / c.tau, (E.chamfer_mean(d2_xy[..., 0], d2_yx[..., 0]) if chamfer else None)
+
+    def _gradient_compiled(self, x: torch.Tensor, targets: Targets, chamfer: bool,
+                           state: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """`gradient` on the CPU, shape by shape: the same neighbour queries answered exactly from
+        :mod:`.verlet`'s lists (kept in `state`), the same terms summed by :mod:`.fused_cpu`."""
+        c = self.config
+        xs = x.detach().double().numpy()
+        if "lists" not in state:
+            ys = targets.points.double().numpy()
+            state["targets_np"] = ys
+            state["normals_np"] = targets.normals.double().numpy() if targets.normals is not None else None
+            lists = []
+            for y in ys:
+                spacing = median_spacing(y)
+                levels = [UniformGrid(y, GRID_CELL * spacing * 4**level) for level in range(GRID_LEVELS)]
+                lists.append((ForwardLists(levels, MIN_SKIN * spacing, MAX_SKIN * spacing),
+                              MovingLists(y, c.potential_k if c.lambda_p > 0 else 0, GRID_CELL * self._template_spacing,
+                                          MIN_SKIN * self._template_spacing, MAX_SKIN / 4 * self._template_spacing)))
+            state["lists"] = lists
+            state["previous_x"] = xs.copy()
+        if c.lambda_n > 0 and state["normals_np"] is None:
+            raise ValueError("DDK: lambda_n > 0 needs target normals")
+        grads, cds = [], []
+        for b, (forward, moving) in enumerate(state["lists"]):
+            ys = state["targets_np"][b]
+            speed = np.sqrt(((xs[b] - state["previous_x"][b]) ** 2).sum(-1))
+            idx_xy, d2_xy = forward.query(xs[b], speed)
+            moving.refresh(xs[b], speed)
+            idx_yx, d2_yx = moving.reverse(xs[b])
+            knn = moving.knn(xs[b])[0] if c.lambda_p > 0 else None
+            normals_at = state["normals_np"][b][idx_xy] if c.lambda_n > 0 else None
+            grads.append(self._fused.gradient(xs[b], ys, idx_xy, idx_yx, knn, normals_at,
+                                              c.lambda_c, c.lambda_p, c.lambda_e, c.lambda_l, c.lambda_n,
+                                              c.laplacian_reference == "template"))
+            cds.append(d2_xy.mean() + d2_yx.mean())
+        state["previous_x"] = xs
+        grad = torch.from_numpy(np.stack(grads) / c.tau).to(x.dtype)
+        return grad, (torch.tensor(cds, dtype=x.dtype) if chamfer else None)
 
     def arap_target(self, x: torch.Tensor, targets: Targets, j: int, warm: torch.Tensor | None = None) -> torch.Tensor:
         """Minimiser (B, V, 3) of the chamfer anchors plus the ARAP term of step j (solver 'arap').
@@ -211,14 +280,18 @@ class DeformationKernel:
             state["x_star"] = self.arap_target(x, targets, j, state.get("x_star"))
             x = x + self.config.eta * (state["x_star"] - x)
         else:
-            grad, _ = self.gradient(x, targets, chamfer=False)
+            grad, _ = self.gradient(x, targets, chamfer=False, state=state)
             passes = self.config.smoothing(j) if self._smoothing_graph is not None else 0
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
             x = x - self.config.eta * grad
         mu = self.config.tangential(j)
         if mu > 0:
-            x = x + mu * E.tangential_relaxation(x, self.topology)
+            if self._fused is not None:
+                moves = np.stack([self._fused.tangential(xb) for xb in x.detach().double().numpy()])
+                x = x + mu * torch.from_numpy(moves).to(x.dtype)
+            else:
+                x = x + mu * E.tangential_relaxation(x, self.topology)
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)
@@ -253,7 +326,7 @@ class DeformationKernel:
                 kept.append(x)
             if progress is not None:
                 progress(j + 1)
-        _, final_cd = self.gradient(x, targets)
+        _, final_cd = self.gradient(x, targets, state=state)
         frames = torch.stack(kept[::-1], dim=1)  # (B, K, V, 3), t = 0 first
         return KernelResult(frames=frames, final_chamfer=final_cd)
 

@@ -1,0 +1,240 @@
+"""Exact k nearest neighbours on a uniform grid, compiled (numba), for points near a surface.
+
+A DDK step asks three neighbour questions about shapes that, after the first steps, lie close
+to each other: the nearest target point of every vertex, the nearest vertex of every target
+point, and the k nearest other vertices of every vertex (the potential). scipy's cKDTree spends
+1.5-3 us per query on them (plus a tree over x every step); a grid of cells about twice the
+point spacing answers most of them from the 27 cells around the query.
+
+A query visits rings of cells around its own cell (ring r: the cells at Chebyshev distance r).
+Any point not yet seen after ring r lies at least ``r * cell`` away, so the search stops as soon
+as its k-th best distance is within that radius; the answer is exact. A query that still has no
+certain answer after ``max_ring`` rings (far from every point: the first steps of a sphere
+shrinking onto its target) is reported unresolved, and the caller answers it with a KD-tree.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+_MAX_CELLS = 1 << 21  # a grid of at most ~2M cells (16 MiB of offsets); coarser cells beyond
+_MARGIN = 1e-9  # relative: keeps a rounding of the ring radius from stopping a search early
+
+
+def median_spacing(points: np.ndarray) -> float:
+    """Median distance (units of points) from a point of points (N, 3) to its nearest other point."""
+    if len(points) < 2:
+        return 1.0
+    dist, _ = cKDTree(points).query(points, k=2)
+    return float(np.median(dist[:, 1])) or 1.0
+
+
+@numba.njit(nogil=True, cache=True)
+def _build(points, origin, cell, dims):
+    n = points.shape[0]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    key = np.empty(n, np.int64)
+    counts = np.zeros(nx * ny * nz + 1, np.int64)
+    for i in range(n):
+        ix = min(max(int(np.floor((points[i, 0] - origin[0]) / cell)), 0), nx - 1)
+        iy = min(max(int(np.floor((points[i, 1] - origin[1]) / cell)), 0), ny - 1)
+        iz = min(max(int(np.floor((points[i, 2] - origin[2]) / cell)), 0), nz - 1)
+        key[i] = (ix * ny + iy) * nz + iz
+        counts[key[i] + 1] += 1
+    for c in range(nx * ny * nz):
+        counts[c + 1] += counts[c]
+    order = np.empty(n, np.int64)
+    fill = counts[:-1].copy()
+    for i in range(n):
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+    return counts, order
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _insert(q, j, d, n, k, out_idx, out_d2):
+    """Offer point j at squared distance d to row q's sorted k best (n filled); returns the new n."""
+    last = k - 1
+    if n == k and (d > out_d2[q, last] or (d == out_d2[q, last] and j >= out_idx[q, last])):
+        return n
+    pos = n if n < k else last
+    while pos > 0 and (out_d2[q, pos - 1] > d or (out_d2[q, pos - 1] == d and out_idx[q, pos - 1] > j)):
+        out_d2[q, pos] = out_d2[q, pos - 1]
+        out_idx[q, pos] = out_idx[q, pos - 1]
+        pos -= 1
+    out_d2[q, pos] = d
+    out_idx[q, pos] = j
+    return n + 1 if n < k else n
+
+
+@numba.njit(nogil=True, cache=True)
+def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_ring, out_idx, out_d2, unresolved):
+    skip_self = self_ids.shape[0] == queries.shape[0]
+    for q in range(queries.shape[0]):
+        p0, p1, p2 = queries[q, 0], queries[q, 1], queries[q, 2]
+        c0 = min(max(int(np.floor((p0 - origin[0]) / cell)), 0), dims[0] - 1)
+        c1 = min(max(int(np.floor((p1 - origin[1]) / cell)), 0), dims[1] - 1)
+        c2 = min(max(int(np.floor((p2 - origin[2]) / cell)), 0), dims[2] - 1)
+        for s in range(k):
+            out_d2[q, s] = np.inf
+            out_idx[q, s] = -1
+        n = 0
+        done = False
+        for r in range(max_ring + 1):
+            for i0 in range(max(c0 - r, 0), min(c0 + r, dims[0] - 1) + 1):
+                e0 = abs(i0 - c0) == r
+                lo = origin[0] + i0 * cell
+                g0 = max(lo - p0, 0.0, p0 - lo - cell)
+                for i1 in range(max(c1 - r, 0), min(c1 + r, dims[1] - 1) + 1):
+                    e1 = e0 or abs(i1 - c1) == r
+                    lo = origin[1] + i1 * cell
+                    g1 = max(lo - p1, 0.0, p1 - lo - cell)
+                    if e1:
+                        z, z_hi, z_step = max(c2 - r, 0), min(c2 + r, dims[2] - 1), 1
+                    else:  # inside the shell only the two z faces are new
+                        z, z_hi, z_step = c2 - r, c2 + r, max(2 * r, 1)
+                    while z <= z_hi:
+                        c = (i0 * dims[1] + i1) * dims[2] + z
+                        if 0 <= z < dims[2] and starts[c] < starts[c + 1]:
+                            lo = origin[2] + z * cell
+                            g2 = max(lo - p2, 0.0, p2 - lo - cell)
+                            # the cell's nearest possible point is farther than the k-th best: skip it
+                            if not (n == k and g0 * g0 + g1 * g1 + g2 * g2 > out_d2[q, k - 1]):
+                                for t in range(starts[c], starts[c + 1]):
+                                    j = order[t]
+                                    if skip_self and j == self_ids[q]:
+                                        continue
+                                    d = (p0 - points[t, 0]) ** 2 + (p1 - points[t, 1]) ** 2 + (p2 - points[t, 2]) ** 2
+                                    n = _insert(q, j, d, n, k, out_idx, out_d2)
+                        z += z_step
+            # Every unseen point lies outside the visited block of cells; sides that reach the
+            # grid's edge have nothing beyond them.
+            reach = np.inf
+            if c0 - r > 0:
+                reach = min(reach, p0 - (origin[0] + (c0 - r) * cell))
+            if c0 + r + 1 < dims[0]:
+                reach = min(reach, origin[0] + (c0 + r + 1) * cell - p0)
+            if c1 - r > 0:
+                reach = min(reach, p1 - (origin[1] + (c1 - r) * cell))
+            if c1 + r + 1 < dims[1]:
+                reach = min(reach, origin[1] + (c1 + r + 1) * cell - p1)
+            if c2 - r > 0:
+                reach = min(reach, p2 - (origin[2] + (c2 - r) * cell))
+            if c2 + r + 1 < dims[2]:
+                reach = min(reach, origin[2] + (c2 + r + 1) * cell - p2)
+            if reach == np.inf or (n == k and out_d2[q, k - 1] <= (reach * (1.0 - _MARGIN)) ** 2):
+                done = n == k
+                break
+        unresolved[q] = not done
+
+
+@numba.njit(nogil=True, cache=True)
+def _within(points, starts, order, origin, cell, dims, queries, radii, offsets, cand):
+    """Count (cand empty: into offsets[i + 1]) or write (at offsets[i]) the points within radii[i]."""
+    fill = cand.shape[0] > 0
+    for q in range(queries.shape[0]):
+        R = radii[q]
+        R2 = R * R
+        p0, p1, p2 = queries[q, 0], queries[q, 1], queries[q, 2]
+        lo0 = max(int(np.floor((p0 - R - origin[0]) / cell)), 0)
+        hi0 = min(int(np.floor((p0 + R - origin[0]) / cell)), dims[0] - 1)
+        lo1 = max(int(np.floor((p1 - R - origin[1]) / cell)), 0)
+        hi1 = min(int(np.floor((p1 + R - origin[1]) / cell)), dims[1] - 1)
+        lo2 = max(int(np.floor((p2 - R - origin[2]) / cell)), 0)
+        hi2 = min(int(np.floor((p2 + R - origin[2]) / cell)), dims[2] - 1)
+        n = 0
+        at = offsets[q] if fill else 0
+        for i0 in range(lo0, hi0 + 1):
+            lo = origin[0] + i0 * cell
+            g0 = max(lo - p0, 0.0, p0 - lo - cell)
+            for i1 in range(lo1, hi1 + 1):
+                lo = origin[1] + i1 * cell
+                g1 = max(lo - p1, 0.0, p1 - lo - cell)
+                base = (i0 * dims[1] + i1) * dims[2]
+                for i2 in range(lo2, hi2 + 1):
+                    c = base + i2
+                    if starts[c] == starts[c + 1]:
+                        continue
+                    lo = origin[2] + i2 * cell
+                    g2 = max(lo - p2, 0.0, p2 - lo - cell)
+                    if g0 * g0 + g1 * g1 + g2 * g2 > R2:
+                        continue
+                    for t in range(starts[c], starts[c + 1]):
+                        d = (p0 - points[t, 0]) ** 2 + (p1 - points[t, 1]) ** 2 + (p2 - points[t, 2]) ** 2
+                        if d <= R2:
+                            if fill:
+                                cand[at + n] = order[t]
+                            n += 1
+        if not fill:
+            offsets[q + 1] = n
+
+
+class UniformGrid:
+    """A uniform grid over points (N, 3) float64 with cubic cells of side `cell` (units of points)."""
+
+    def __init__(self, points: np.ndarray, cell: float):
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        lo, hi = self.points.min(0), self.points.max(0)
+        extent = np.maximum(hi - lo, 1e-12)
+        cell = max(float(cell), float((np.prod(extent) / _MAX_CELLS) ** (1 / 3)), 1e-12)
+        self.cell = cell
+        self.origin = lo
+        self.dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
+        self.starts, self.order = _build(self.points, self.origin, cell, self.dims)
+        self.sorted_points = np.ascontiguousarray(self.points[self.order])  # cell by cell: scans read memory in order
+        self._tree = None
+
+    def query(self, queries: np.ndarray, k: int = 1, skip_self: bool = False,
+              max_ring: int = 2, self_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """The k nearest grid points of every query (Q, 3), nearest first.
+
+        skip_self: the queries are the grid's own points, query i never returns point i (or
+            point self_ids[i], when the queries are the points self_ids of the grid).
+        Returns idx (Q, k) int64, d2 (Q, k) float64 squared distances, and how many queries a
+        KD-tree had to answer (those farther than about max_ring cells from every point).
+        """
+        queries = np.ascontiguousarray(queries, dtype=np.float64)
+        Q = queries.shape[0]
+        need = k + (1 if skip_self else 0)
+        if need > len(self.points):
+            raise ValueError(f"UniformGrid.query: k={k} but the grid holds {len(self.points)} points")
+        idx = np.empty((Q, k), np.int64)
+        d2 = np.empty((Q, k), np.float64)
+        unresolved = np.empty(Q, np.bool_)
+        if skip_self:
+            self_ids = np.arange(Q, dtype=np.int64) if self_ids is None else np.ascontiguousarray(self_ids, dtype=np.int64)
+        else:
+            self_ids = np.zeros(0, np.int64)
+        _query(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, k, self_ids,
+               max_ring, idx, d2, unresolved)
+        rows = np.flatnonzero(unresolved)
+        if len(rows):
+            if self._tree is None:
+                self._tree = cKDTree(self.points, leafsize=64)
+            dist, i = self._tree.query(queries[rows], k=need)
+            dist, i = dist.reshape(len(rows), need), i.reshape(len(rows), need)
+            if skip_self:
+                keep = i != self_ids[rows][:, None]
+                # drop the row's own index (or, with duplicates missing it, the farthest hit)
+                drop_last = keep.all(1)
+                keep[drop_last, -1] = False
+                i = i[keep].reshape(len(rows), k)
+                dist = dist[keep].reshape(len(rows), k)
+            idx[rows] = i
+            diff = queries[rows, None, :] - self.points[i]
+            d2[rows] = (diff * diff).sum(-1)
+        return idx, d2, len(rows)
+
+    def within(self, queries: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The grid points within radii[i] of every query (Q, 3), as CSR (offsets (Q+1,), indices)."""
+        queries = np.ascontiguousarray(queries, dtype=np.float64)
+        radii = np.ascontiguousarray(radii, dtype=np.float64)
+        counts = np.zeros(len(queries) + 1, np.int64)
+        empty = np.zeros(0, np.int64)
+        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, counts, empty)
+        offsets = np.cumsum(counts)  # counts[0] = 0: offsets[i] = start of row i
+        cand = np.empty(offsets[-1], np.int64)
+        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, offsets, cand)
+        return offsets, cand
