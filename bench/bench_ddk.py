@@ -99,18 +99,23 @@ def run_case(method: str, kind: str, threads: int) -> dict:
     torch.set_num_threads(threads)
     kernel, points, normals, topo = _setup(kind)
     kernel.config = type(kernel.config)(**{**kernel.config.__dict__, "workers": threads})
+    if method in ("torch", "bound"):  # the torch terms (the GPU path) on the CPU
+        kernel = type(kernel)(kernel.config, kernel.template, topo, compiled=False)
     targets = kernel.prepare(points, normals)
+    state: dict = {}
     x = kernel.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
-    n = {"naive": 2 if QUICK else 4, "ours": 5 if QUICK else 20, "bound": 5 if QUICK else 20}[method]
+    n = {"naive": 2 if QUICK else 4, "ours": 5 if QUICK else 20, "torch": 5 if QUICK else 20, "bound": 5 if QUICK else 20}[method]
     gens = [torch.Generator().manual_seed(i) for i in range(points.shape[0])]
+    if method == "ours":  # untimed: loads (or, on a fresh clone, compiles) the numba kernels
+        kernel.step(x.clone(), targets, 0, [torch.Generator().manual_seed(0) for _ in gens], {})
     t0 = time.perf_counter()
     dt_bound = 0.0
     for j in range(n):
         if method == "bound":  # time only the queries a step needs, on the states the steps visit
             dt_bound += _bound_queries(kernel, x, targets, threads)
             x = kernel.step(x, targets, j, gens)
-        elif method == "ours":
-            x = kernel.step(x, targets, j, gens)
+        elif method in ("ours", "torch"):
+            x = kernel.step(x, targets, j, gens, state)
         else:
             x = _naive_step(kernel, x, points, normals, topo)
     dt = dt_bound if method == "bound" else time.perf_counter() - t0
@@ -143,12 +148,20 @@ def run() -> list[dict]:
             })
         bound = _subprocess("bound", kind, 1)
         ours = _subprocess("ours", kind, 1)
+        plain = _subprocess("torch", kind, 1)
+        rows.append({
+            "name": f"DDK step, compiled CPU path vs torch terms, {'B=16 x 2048 pts' if kind == 'pointcloud' else '5k sphere vs 10k pts'}, 1 thread",
+            "baseline": "the same step with the torch terms and per-step KD-trees (the GPU path, run on the CPU)",
+            "baseline_s": 1.0 / plain["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
+            "ratio": ours["steps_per_s"] / plain["steps_per_s"],
+            "note": f"the first {20} steps from the template (the slowest for both); the whole mesh run: `python -m bench mesh`",
+        })
         rows.append({
             "name": f"DDK step vs its KD-tree bound, {'B=16 x 2048 pts' if kind == 'pointcloud' else '5k sphere vs 10k pts'}, 1 thread",
             "baseline": "the step's nearest-neighbour queries alone (cKDTree, same states)",
             "baseline_s": 1.0 / bound["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
             "ratio": ours["steps_per_s"] / bound["steps_per_s"],
-            "note": f"target: within 1.5x of the bound (ratio >= 0.67); the first {20} steps from the template",
+            "note": f"target: within 1.5x of the bound (ratio >= 0.67); the first {20} steps from the template; ours is the compiled path, whose Verlet lists skip most of the bound's queries",
         })
     return rows
 

@@ -1,6 +1,7 @@
 """Meshes and faces: DDK seconds per shape for the paper's mesh and face configurations on 1 and
 2 threads, and sampling seconds per mesh for a tiny model on a 5k-vertex sphere template.
 
+* mesh paths: the whole 2,000-step run on spot, the compiled CPU path against the torch terms.
 * mesh: mesh_shared.toml (5k-vertex sphere template, paper weights) on one shared mesh (spot),
   or on one synthetic blob when ../shared/data is absent.  The paper runs 2,000 steps; a
   measured prefix is extrapolated (the first steps, far from the target, are the slowest).
@@ -50,8 +51,9 @@ def _prepare(spec) -> None:
 
 
 def _ddk_row(name: str, spec, full_steps: int, measured: int, source: str) -> dict:
+    # the full run's tau, so the measured prefix moves as the first steps of the full run do
     spec = spec.replace("ddk", steps=measured, interval=spec.ddk.interval if measured % spec.ddk.interval == 0 else 1,
-                        batch_size=1)
+                        batch_size=1, relaxation_steps=spec.ddk.tau)
     _prepare(spec)
     _ddk_seconds(spec, 1)  # untimed: creates the store, so both timed runs only recompute the shape
     per_shape = {n: _ddk_seconds(spec, n) * full_steps / measured for n in THREADS}
@@ -73,6 +75,48 @@ def _mesh_row(tmp: Path) -> dict:
         spec = spec.replace("source", path="synthetic:blobs", count=1, split_fractions=(1.0, 0.0, 0.0))
         source = f"synthetic blob ({spot} absent)"
     return _ddk_row("mesh DDK, 5k-vertex sphere, mesh_shared.toml", spec, 2000, 50 if QUICK else 400, source)
+
+
+def _mesh_path_row(tmp: Path) -> dict:
+    """Issue #15's target: mesh DDK <= 30 s per shape for the paper's 2000 steps on one core.
+    The whole run (no prefix: the far early steps cost more than the late ones), the compiled CPU
+    path (what `ddm-pipeline ddk` runs on a CPU) against the torch terms (the GPU path) on the CPU."""
+    import torch
+    from data_specs import SPECS_DIR, load_spec
+    from rich.console import Console
+
+    from pipeline.geometry.ddk import DeformationKernel
+    from pipeline.stages.deform import _kernel, _rows, open_or_create_store
+
+    spec = load_spec(SPECS_DIR / "mesh_shared.toml").replace("experiment", output=str(tmp / "mesh_paths"))
+    spot = SHARED / "meshes" / "spot.obj"
+    if spot.exists():
+        spec, source = spec.replace("source", path=str(spot), split_fractions=(1.0, 0.0, 0.0)), "shared spot.obj"
+    else:
+        spec = spec.replace("source", path="synthetic:blobs", count=1, split_fractions=(1.0, 0.0, 0.0))
+        source = f"synthetic blob ({spot} absent)"
+    steps = 200 if QUICK else spec.ddk.steps
+    # the full run's schedule (tau) even when QUICK measures a prefix
+    spec = spec.replace("ddk", steps=steps, relaxation_steps=spec.ddk.tau, batch_size=1,
+                        interval=spec.ddk.interval if steps % spec.ddk.interval == 0 else 1)
+    _prepare(spec)
+    group = open_or_create_store(spec, False, Console(quiet=True))
+    compiled = _kernel(group, spec, torch.device("cpu"), 1)
+    plain = DeformationKernel(compiled.config, compiled.template, compiled.topology, compiled=False)
+    points, normals = _rows(group["target_points"], [0]), _rows(group["target_normals"], [0])
+    seconds, chamfer = {}, {}
+    for name, kernel in (("compiled", compiled), ("torch", plain)):
+        t0 = time.perf_counter()
+        result = kernel.run(points, normals, [0])
+        seconds[name], chamfer[name] = time.perf_counter() - t0, float(result.final_chamfer[0])
+    full = spec.ddk.steps if not QUICK else 2000
+    per_shape = {k: v * full / steps for k, v in seconds.items()}
+    return {"name": "mesh DDK, 5k sphere, mesh_shared.toml, s/shape, compiled CPU path vs torch terms, 1 thread",
+            "baseline": "the torch terms (the GPU path) on the CPU, same run", "baseline_s": per_shape["torch"],
+            "ours_s": per_shape["compiled"], "ratio": per_shape["torch"] / per_shape["compiled"],
+            "note": (f"{source}; {steps} steps measured{'' if steps == full else f', x{full / steps:g} extrapolated'}; "
+                     f"target <= 30 s per shape ({per_shape['compiled']:.1f} s); final chamfer "
+                     f"{chamfer['compiled']:.3e} vs {chamfer['torch']:.3e}")}
 
 
 def _face_row(tmp: Path) -> dict:
@@ -130,6 +174,7 @@ def run() -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        rows.append(_mesh_path_row(tmp))
         rows.append(_mesh_row(tmp))
         rows.append(_face_row(tmp))
     rows.append(_sampling_row())

@@ -79,7 +79,7 @@ from .topology import MeshTopology
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
 # answers; these were the fastest measured on spot (python -m bench ddk, mesh rows).
 GRID_CELL = 3.0  # cell side of the grids, in median point spacings
-GRID_LEVELS = 3  # grids over the targets, cells growing 4x (far vertices search coarse cells)
+GRID_LEVELS = 4  # grids over the targets, cells growing 4x (far vertices search coarse cells)
 MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
 
 

@@ -109,18 +109,18 @@ def _sq_moved(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", d, d)
 
 
-def _pick_grid(levels: list[UniformGrid], radius: float) -> UniformGrid:
-    """The finest grid whose cells are at least half the radius (few cells per ball query)."""
-    for g in levels:
-        if 2 * g.cell >= radius:
-            return g
-    return levels[-1]
+def _level_for(levels: list[UniformGrid], radii: np.ndarray, cells_per_radius: float) -> np.ndarray:
+    """Per row, the finest grid whose cells are at least radius / cells_per_radius (the coarsest
+    when none is)."""
+    sides = np.array([g.cell for g in levels])
+    return np.minimum(np.searchsorted(sides * cells_per_radius, radii), len(levels) - 1)
 
 
 def _within(levels: list[UniformGrid], queries: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """CSR lists of the points within radii of queries, each row on the grid that suits its radius."""
-    reach = np.array([2 * g.cell for g in levels])
-    choice = np.minimum(np.searchsorted(reach, radii), len(levels) - 1)
+    """CSR lists of the points within radii of queries, each row on the grid that suits its radius:
+    a ball a few cells wide (fine enough that few points outside it are scanned, coarse enough
+    that few cells are visited)."""
+    choice = _level_for(levels, radii, 4.0)
     offsets, cand = np.zeros(len(queries) + 1, np.int64), np.zeros(0, np.int64)
     for lv in np.unique(choice):
         rows = np.flatnonzero(choice == lv)
@@ -143,12 +143,20 @@ class ForwardLists:
         self.targets = levels[0].points
         self.min_skin, self.max_skin = float(min_skin), float(max_skin)
         self.x0 = None
+        self.last_d2 = None
         self.rows_built = 0
 
     def _build(self, x: np.ndarray, rows: np.ndarray, speed: np.ndarray) -> None:
         q = x[rows]
-        _, d2, _ = self.levels[0].query(q, 1)  # exact: a KD-tree settles what the grid cannot
-        r = np.sqrt(d2[:, 0])
+        # Searched on the grid that suits the distance the row last had (settled within 2 rings of
+        # cells; a KD-tree answers what the grid cannot).
+        level = _level_for(self.levels, np.sqrt(self.last_d2[rows]) * 1.25, 2.0) if self.last_d2 is not None \
+            else np.zeros(len(rows), np.int64)
+        d2 = np.empty(len(rows))
+        for lv in np.unique(level):
+            sub = np.flatnonzero(level == lv)
+            d2[sub] = self.levels[lv].query(q[sub], 1)[1][:, 0]
+        r = np.sqrt(d2)
         # wide enough to last some steps at the vertex's speed, narrow enough to keep lists short
         skin = np.clip(SKIN_STEPS * speed[rows], self.min_skin, self.max_skin)
         off, cand = _within(self.levels, q, (r + 2 * skin) * (1 + _SLACK))
@@ -165,7 +173,7 @@ class ForwardLists:
         speed: (V,) how far each point moved in the last step (sizes the skins of rebuilt lists)."""
         speed = np.zeros(len(x)) if speed is None else speed
         if self.x0 is None or self.x0.shape != x.shape:
-            self.x0 = None
+            self.x0, self.last_d2 = None, None
             self._build(x, np.arange(len(x)), speed)
         else:
             stale = np.flatnonzero(_sq_moved(x, self.x0) > self.skin2)
@@ -176,6 +184,7 @@ class ForwardLists:
         ok = np.empty(len(x), np.bool_)
         _scan(x, self.targets, self.offsets, self.cand, np.zeros(0, np.int64), 1, np.zeros(0, np.int64),
               np.full(len(x), np.inf), idx, d2, ok)
+        self.last_d2 = d2[:, 0]
         return idx[:, 0], d2[:, 0]
 
 

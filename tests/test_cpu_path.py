@@ -1,0 +1,195 @@
+"""The DDK's compiled CPU path: exact grid and Verlet-list neighbours, the fused terms, and the
+kernel that uses them against the torch terms (the GPU path)."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from pipeline.geometry import energies as E
+from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+from pipeline.geometry.fused_cpu import FusedTerms, csr_neighbours
+from pipeline.geometry.grid_nn import UniformGrid, median_spacing
+from pipeline.geometry.template import sphere_mesh
+from pipeline.geometry.topology import topology_from_faces
+from pipeline.geometry.verlet import ForwardLists, MovingLists
+
+MESH = dict(lambda_c=1.0, lambda_e=0.8, lambda_n=0.01, lambda_l=0.15, lambda_p=0.01, laplacian_reference="template")
+
+
+def kd_knn(ref, queries, k, skip_self=False):
+    d, i = cKDTree(ref).query(queries, k=k + skip_self)
+    d, i = d.reshape(len(queries), -1), i.reshape(len(queries), -1)
+    return (d[:, 1:] ** 2, i[:, 1:]) if skip_self else (d**2, i)
+
+
+@pytest.fixture
+def clouds():
+    rng = np.random.default_rng(0)
+    surface = rng.normal(size=(3000, 3))
+    surface /= np.linalg.norm(surface, axis=1, keepdims=True)
+    near = surface[:800] * 1.02 + rng.normal(0, 0.01, (800, 3))
+    far = rng.normal(size=(200, 3)) * 3.0  # many of them far outside every grid ring
+    return surface, np.concatenate([near, far])
+
+
+def test_grid_hand_values():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3.0]])
+    grid = UniformGrid(pts, 0.5)
+    idx, d2, _ = grid.query(np.array([[0.9, 0.1, 0.0], [0.0, 0.0, 10.0]]), 2)
+    assert idx.tolist() == [[1, 0], [3, 0]]
+    np.testing.assert_allclose(d2, [[0.02, 0.82], [49.0, 100.0]])
+    own, own_d2, _ = grid.query(pts, 1, skip_self=True)
+    assert own[:, 0].tolist() == [1, 0, 0, 0] and own_d2[:, 0].tolist() == [1.0, 1.0, 4.0, 9.0]
+    off, cand = grid.within(np.array([[0, 0, 0.0]]), np.array([2.0]))
+    assert sorted(cand[off[0]:off[1]].tolist()) == [0, 1, 2]
+
+
+@pytest.mark.parametrize("cell_factor", [0.5, 2.0, 8.0])
+def test_grid_answers_are_the_kdtree_answers(clouds, cell_factor):
+    surface, queries = clouds
+    grid = UniformGrid(surface, cell_factor * median_spacing(surface))
+    for k in (1, 9):
+        idx, d2, kd_rows = grid.query(queries, k)
+        ref_d2, ref_idx = kd_knn(surface, queries, k)
+        np.testing.assert_allclose(d2, ref_d2, rtol=1e-12, atol=1e-15)
+        assert (idx == ref_idx).mean() > 0.999  # exact ties aside
+    assert kd_rows > 0  # the far queries went to the KD-tree fallback
+    idx, d2, _ = grid.query(surface, 9, skip_self=True)
+    ref_d2, ref_idx = kd_knn(surface, surface, 9, skip_self=True)
+    np.testing.assert_allclose(d2, ref_d2, rtol=1e-12, atol=1e-15)
+    sub = np.array([5, 17, 2999])
+    idx_sub, _, _ = grid.query(surface[sub], 9, skip_self=True, self_ids=sub)
+    np.testing.assert_array_equal(idx_sub, idx[sub])
+
+
+def test_grid_ball_query_is_complete(clouds):
+    surface, queries = clouds
+    grid = UniformGrid(surface, 2 * median_spacing(surface))
+    radii = np.random.default_rng(1).uniform(0.0, 0.3, len(queries))
+    off, cand = grid.within(queries, radii)
+    tree = cKDTree(surface)
+    for q in range(0, len(queries), 37):
+        assert sorted(cand[off[q]:off[q + 1]].tolist()) == sorted(tree.query_ball_point(queries[q], radii[q]))
+
+
+def test_verlet_lists_stay_exact_along_a_random_motion(clouds):
+    """Forward, reverse and self answers equal a fresh KD-tree search at every step while the
+    cloud drifts, jitters and a few points jump (outliers), through list rebuilds and resets."""
+    surface, _ = clouds
+    rng = np.random.default_rng(2)
+    x = surface[:1500] * 1.3
+    targets = surface[1500:]
+    spacing = median_spacing(targets)
+    levels = [UniformGrid(targets, 3 * spacing * 4**lv) for lv in range(3)]
+    forward = ForwardLists(levels, 0.05 * spacing, 2 * spacing)
+    moving = MovingLists(targets, 9, 3 * median_spacing(x), 0.05 * spacing, 0.5 * spacing)
+    previous = x.copy()
+    for step in range(60):
+        x = x + (x / np.linalg.norm(x, axis=1, keepdims=True)) * -0.005 + rng.normal(0, 1e-3, x.shape)
+        if step % 7 == 3:
+            jump = rng.choice(len(x), 5, replace=False)
+            x[jump] += rng.normal(0, 0.05, (5, 3))
+        speed = np.linalg.norm(x - previous, axis=1)
+        previous = x.copy()
+        idx, d2 = forward.query(x, speed)
+        ref_d2, ref_idx = kd_knn(targets, x, 1)
+        np.testing.assert_allclose(d2, ref_d2[:, 0], rtol=1e-12, atol=1e-15)
+        moving.refresh(x, speed)
+        r_idx, r_d2 = moving.reverse(x)
+        ref_d2, _ = kd_knn(x, targets, 1)
+        np.testing.assert_allclose(r_d2, ref_d2[:, 0], rtol=1e-12, atol=1e-15)
+        k_idx, k_d2 = moving.knn(x)
+        ref_d2, ref_idx = kd_knn(x, x, 9, skip_self=True)
+        np.testing.assert_allclose(k_d2, ref_d2, rtol=1e-12, atol=1e-15)
+        assert (k_idx != np.arange(len(x))[:, None]).all()
+    # the lists were reused, not rebuilt every step
+    assert forward.rows_built < 0.5 * 61 * len(x)
+    assert moving.resets < 60
+
+
+@pytest.fixture
+def mesh_case():
+    v, f = sphere_mesh(600)
+    topo = topology_from_faces(f, len(v))
+    rng = np.random.default_rng(3)
+    x = torch.tensor(v * 0.8 + rng.normal(0, 0.02, v.shape), dtype=torch.float32)[None]
+    box = trimesh.creation.box(extents=(1.0, 0.7, 0.5))
+    pts, face = trimesh.sample.sample_surface(box, 1500, seed=0)
+    y = torch.tensor(pts, dtype=torch.float32)[None]
+    normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]
+    return torch.tensor(v, dtype=torch.float32), topo, x, y, normals
+
+
+def test_csr_neighbours_are_the_one_rings(mesh_case):
+    _, topo, *_ = mesh_case
+    off, nbr, deg = csr_neighbours(topo)
+    pairs = topo.pairs.numpy()
+    for p in (0, 7, 599):
+        assert sorted(nbr[off[p]:off[p + 1]].tolist()) == sorted(pairs[pairs[:, 0] == p, 1].tolist())
+    np.testing.assert_array_equal(deg, topo.degree.numpy())
+
+
+def test_fused_gradient_equals_the_torch_terms(mesh_case):
+    template, topo, x, y, normals = mesh_case
+    _, idx_xy = cKDTree(y[0].numpy()).query(x[0].numpy())
+    _, idx_yx = cKDTree(x[0].numpy()).query(y[0].numpy())
+    _, knn = cKDTree(x[0].numpy()).query(x[0].numpy(), k=9)
+    knn = knn[:, 1:]
+    delta = E.laplacian_coordinates(template[None], topo)
+    at = normals[0, idx_xy]
+    torch_terms = {
+        "chamfer": E.chamfer_grad(x, y, torch.from_numpy(idx_xy)[None], torch.from_numpy(idx_yx)[None]),
+        "potential": E.potential_grad(x, torch.from_numpy(knn)[None]),
+        "edge": E.edge_length_grad(x, topo),
+        "laplacian": E.laplacian_grad(x, topo, delta),
+        "normal": E.normal_consistency_grad(x, topo, at[None]),
+    }
+    fused = FusedTerms(topo, delta)
+    xs, ys = x[0].double().numpy(), y[0].double().numpy()
+    weights = dict(chamfer=(1, 0, 0, 0, 0), potential=(0, 1, 0, 0, 0), edge=(0, 0, 1, 0, 0), laplacian=(0, 0, 0, 1, 0),
+                   normal=(0, 0, 0, 0, 1))
+    for name, (lc, lp, le, ll, ln) in weights.items():
+        g = fused.gradient(xs, ys, idx_xy, idx_yx, knn, at.double().numpy(), lc, lp, le, ll, ln, True)
+        expected = torch_terms[name][0].double().numpy()
+        assert np.abs(expected).max() > 0
+        np.testing.assert_allclose(g, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max(), err_msg=name)
+    np.testing.assert_allclose(fused.tangential(xs), E.tangential_relaxation(x, topo)[0].double().numpy(), atol=1e-6)
+
+
+def test_compiled_kernel_steps_like_the_torch_kernel(mesh_case):
+    """Along one run of the compiled kernel, its gradient equals the torch kernel's at every state
+    (same assignments), and both runs end at the same chamfer."""
+    template, topo, _, y, normals = mesh_case
+    cfg = DDKConfig(steps=120, interval=20, relaxation_steps=50.0, noise_std_start=1e-4, tangential_smoothing=0.2, **MESH)
+    compiled, plain = DeformationKernel(cfg, template, topo), DeformationKernel(cfg, template, topo, compiled=False)
+    assert compiled._fused is not None and plain._fused is None
+    targets = compiled.prepare(y, normals)
+    x, state, gens = template[None].clone(), {}, [torch.Generator().manual_seed(0)]
+    for j in range(cfg.steps):
+        g_fast, cd_fast = compiled.gradient(x, targets, True, state)
+        g_ref, cd_ref = plain.gradient(x, targets, True)
+        assert float((g_fast - g_ref).abs().max()) <= 1e-4 * float(g_ref.abs().max())
+        torch.testing.assert_close(cd_fast, cd_ref, rtol=1e-5, atol=0)
+        x = compiled.step(x, targets, j, gens, state)
+    fast, ref = compiled.run(y, normals, [0]), plain.run(y, normals, [0])
+    assert fast.frames.shape == ref.frames.shape
+    assert abs(float(fast.final_chamfer[0] - ref.final_chamfer[0])) <= 0.05 * float(ref.final_chamfer[0])
+    again = compiled.run(y, normals, [0])
+    assert torch.equal(again.frames, fast.frames)  # deterministic
+
+
+def test_compiled_kernel_on_point_clouds_matches_torch():
+    rng = np.random.default_rng(4)
+    template = torch.tensor(rng.normal(0, 0.2, (400, 3)), dtype=torch.float32)
+    targets = torch.tensor(rng.normal(0, 0.3, (2, 500, 3)), dtype=torch.float32)
+    cfg = DDKConfig(steps=60, interval=20, lambda_c=1.0, lambda_p=0.01, noise_std_start=1e-3)
+    compiled, plain = DeformationKernel(cfg, template), DeformationKernel(cfg, template, compiled=False)
+    prepared = compiled.prepare(targets)
+    x, state, gens = template[None].expand(2, -1, -1).clone(), {}, [torch.Generator().manual_seed(s) for s in (0, 1)]
+    for j in range(cfg.steps):
+        g_fast, _ = compiled.gradient(x, prepared, False, state)
+        g_ref, _ = plain.gradient(x, prepared, False)
+        assert float((g_fast - g_ref).abs().max()) <= 1e-4 * float(g_ref.abs().max())
+        x = compiled.step(x, prepared, j, gens, state)
