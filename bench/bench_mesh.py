@@ -64,16 +64,21 @@ def _ddk_row(name: str, spec, full_steps: int, measured: int, source: str) -> di
                      f"{60 / one:.2f} shapes/min on 1 thread, {60 / two:.2f} on 2")}
 
 
-def _mesh_row(tmp: Path) -> dict:
+def _spot_spec(output: Path):
+    """mesh_shared.toml on the shared spot.obj alone (a synthetic blob when it is absent), writing
+    under output; and a phrase naming the source."""
     from data_specs import SPECS_DIR, load_spec
 
-    spec = load_spec(SPECS_DIR / "mesh_shared.toml").replace("experiment", output=str(tmp / "mesh"))
+    spec = load_spec(SPECS_DIR / "mesh_shared.toml").replace("experiment", output=str(output))
     spot = SHARED / "meshes" / "spot.obj"
     if spot.exists():
-        spec, source = spec.replace("source", path=str(spot), split_fractions=(1.0, 0.0, 0.0)), "shared spot.obj"
-    else:
-        spec = spec.replace("source", path="synthetic:blobs", count=1, split_fractions=(1.0, 0.0, 0.0))
-        source = f"synthetic blob ({spot} absent)"
+        return spec.replace("source", path=str(spot), split_fractions=(1.0, 0.0, 0.0)), "shared spot.obj"
+    spec = spec.replace("source", path="synthetic:blobs", count=1, split_fractions=(1.0, 0.0, 0.0))
+    return spec, f"synthetic blob ({spot} absent)"
+
+
+def _mesh_row(tmp: Path) -> dict:
+    spec, source = _spot_spec(tmp / "mesh")
     return _ddk_row("mesh DDK, 5k-vertex sphere, mesh_shared.toml", spec, 2000, 50 if QUICK else 400, source)
 
 
@@ -82,19 +87,12 @@ def _mesh_path_row(tmp: Path) -> dict:
     The whole run (no prefix: the far early steps cost more than the late ones), the compiled CPU
     path (what `ddm-pipeline ddk` runs on a CPU) against the torch terms (the GPU path) on the CPU."""
     import torch
-    from data_specs import SPECS_DIR, load_spec
     from rich.console import Console
 
     from pipeline.geometry.ddk import DeformationKernel
     from pipeline.stages.deform import _kernel, _rows, open_or_create_store
 
-    spec = load_spec(SPECS_DIR / "mesh_shared.toml").replace("experiment", output=str(tmp / "mesh_paths"))
-    spot = SHARED / "meshes" / "spot.obj"
-    if spot.exists():
-        spec, source = spec.replace("source", path=str(spot), split_fractions=(1.0, 0.0, 0.0)), "shared spot.obj"
-    else:
-        spec = spec.replace("source", path="synthetic:blobs", count=1, split_fractions=(1.0, 0.0, 0.0))
-        source = f"synthetic blob ({spot} absent)"
+    spec, source = _spot_spec(tmp / "mesh_paths")
     steps = 200 if QUICK else spec.ddk.steps
     # the full run's schedule (tau) even when QUICK measures a prefix
     spec = spec.replace("ddk", steps=steps, relaxation_steps=spec.ddk.tau, batch_size=1,

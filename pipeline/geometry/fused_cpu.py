@@ -59,20 +59,27 @@ def _chamfer_potential(x, y, idx_xy, idx_yx, knn, lam_c, lam_p, g):
                 g[n, 2] -= f * d2
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _ring_sum(x, nbr_off, nbr, p):
+    """Sum of x over the one-ring of vertex p: (sx, sy, sz)."""
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    for c in range(nbr_off[p], nbr_off[p + 1]):
+        k = nbr[c]
+        sx += x[k, 0]
+        sy += x[k, 1]
+        sz += x[k, 2]
+    return sx, sy, sz
+
+
 @numba.njit(nogil=True, cache=True)
 def _mesh_terms(x, nbr_off, nbr, deg, delta_ref, normals_at, lam_e, lam_l, lam_n, use_template_lap, g):
     """g += lam_e * d edge / dx + lam_l * d laplacian / dx (template reference) + lam_n * d normal / dx."""
     V = x.shape[0]
     r = np.zeros((V, 3))
     for p in range(V):
-        sx = 0.0
-        sy = 0.0
-        sz = 0.0
-        for c in range(nbr_off[p], nbr_off[p + 1]):
-            k = nbr[c]
-            sx += x[k, 0]
-            sy += x[k, 1]
-            sz += x[k, 2]
+        sx, sy, sz = _ring_sum(x, nbr_off, nbr, p)
         n = nbr_off[p + 1] - nbr_off[p]
         # edge: sum over the one-ring of 2 (p - k) = 2 (n p - sum k)
         g[p, 0] += lam_e * 2.0 * (n * x[p, 0] - sx)
@@ -126,14 +133,7 @@ def _tangential(x, faces, nbr_off, nbr, out):
             nrm[v, 2] += cz
     for p in range(V):
         n = nbr_off[p + 1] - nbr_off[p]
-        ux = 0.0
-        uy = 0.0
-        uz = 0.0
-        for c in range(nbr_off[p], nbr_off[p + 1]):
-            k = nbr[c]
-            ux += x[k, 0]
-            uy += x[k, 1]
-            uz += x[k, 2]
+        ux, uy, uz = _ring_sum(x, nbr_off, nbr, p)
         d = max(n, 1)
         ux = ux / d - x[p, 0]
         uy = uy / d - x[p, 1]

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .grid_nn import UniformGrid
+from .grid_nn import UniformGrid, _insert
 
 # A skin lasts about this many steps of the motion measured when it is chosen.
 SKIN_STEPS = 12.0
@@ -59,9 +59,6 @@ def _scan(queries, points, offsets, cand, extra, k, self_ids, bound2, out_idx, o
             if j == me:
                 continue
             d = (p0 - points[j, 0]) ** 2 + (p1 - points[j, 1]) ** 2 + (p2 - points[j, 2]) ** 2
-            last = k - 1
-            if n == k and (d > out_d2[q, last] or (d == out_d2[q, last] and j >= out_idx[q, last])):
-                continue
             if not from_list:  # an outlier may be in the list too
                 seen = False
                 for s in range(n):
@@ -69,15 +66,7 @@ def _scan(queries, points, offsets, cand, extra, k, self_ids, bound2, out_idx, o
                         seen = True
                 if seen:
                     continue
-            pos = n if n < k else last
-            while pos > 0 and (out_d2[q, pos - 1] > d or (out_d2[q, pos - 1] == d and out_idx[q, pos - 1] > j)):
-                out_d2[q, pos] = out_d2[q, pos - 1]
-                out_idx[q, pos] = out_idx[q, pos - 1]
-                pos -= 1
-            out_d2[q, pos] = d
-            out_idx[q, pos] = j
-            if n < k:
-                n += 1
+            n = _insert(q, j, d, n, k, out_idx, out_d2)
         ok[q] = n == k and out_d2[q, k - 1] <= bound2[q]
 
 
