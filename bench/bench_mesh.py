@@ -103,6 +103,10 @@ def _mesh_path_row(tmp: Path) -> dict:
     plain = DeformationKernel(compiled.config, compiled.template, compiled.topology, compiled=False)
     points, normals = _rows(group["target_points"], [0]), _rows(group["target_normals"], [0])
     seconds, chamfer = {}, {}
+    # untimed: loads (on a fresh clone, compiles) the numba kernels
+    warm, state, prepared = compiled.template[None].clone(), {}, compiled.prepare(points, normals)
+    for j in range(3):
+        warm = compiled.step(warm, prepared, j, [torch.Generator().manual_seed(0)], state)
     for name, kernel in (("compiled", compiled), ("torch", plain)):
         t0 = time.perf_counter()
         result = kernel.run(points, normals, [0])
