@@ -28,7 +28,7 @@ console = Console() if sys.stdout.isatty() else Console(width=200)
 SpecArg = Annotated[Path, typer.Argument(help="Experiment spec (TOML), e.g. data_specs/specs/demo.toml.", show_default=False)]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Rebuild even if the output is up to date / discard an output written by another spec.")]
 DeviceOpt = Annotated[Literal[DEVICES], typer.Option("--device", help="auto (CUDA if visible, else CPU), cpu or cuda.")]
-WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="CPU threads for torch and KD-tree queries (1 is usually fastest here).")]
+WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="CPU threads for torch and KD-tree queries (1 is usually fastest here). The DDK's compiled CPU path (gradient solver) runs one thread per process whatever this says: use --jobs (precompute) or shards for more cores.")]
 
 
 def _load(spec_path: Path):
