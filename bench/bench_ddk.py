@@ -131,38 +131,36 @@ def _subprocess(method: str, kind: str, threads: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _vs_row(name: str, baseline: str, base: dict, ours: dict, note: str) -> dict:
+    """A table row: seconds per step of `ours` against `base` (two run_case results)."""
+    return {"name": name, "baseline": baseline, "baseline_s": 1.0 / base["steps_per_s"],
+            "ours_s": 1.0 / ours["steps_per_s"], "ratio": ours["steps_per_s"] / base["steps_per_s"], "note": note}
+
+
 def run() -> list[dict]:
     rows = []
     for kind, target in (("pointcloud", 10.0), ("mesh", 15.0)):
+        ours_by_threads = {}
         for threads in (1, 2):
             base = _subprocess("naive", kind, threads)
-            ours = _subprocess("ours", kind, threads)
+            ours = ours_by_threads[threads] = _subprocess("ours", kind, threads)
             label = f"B={ours['batch']} x 2048 pts" if kind == "pointcloud" else "5k-vertex sphere vs 10k pts"
-            rows.append({
-                "name": f"DDK step, {label}, {threads} thread(s)",
-                "baseline": f"naive DDK step (dense distances, plain autograd), {threads} thread(s)",
-                "baseline_s": 1.0 / base["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
-                "ratio": ours["steps_per_s"] / base["steps_per_s"],
-                "note": (f"target >= {target:g}x; steps/s {ours['steps_per_s']:.2f} vs {base['steps_per_s']:.2f}; "
-                         f"peak RSS {ours['peak_mib']:.0f} MiB vs {base['peak_mib']:.0f} MiB"),
-            })
-        bound = _subprocess("bound", kind, 1)
-        ours = _subprocess("ours", kind, 1)
-        plain = _subprocess("torch", kind, 1)
-        rows.append({
-            "name": f"DDK step, compiled CPU path vs torch terms, {'B=16 x 2048 pts' if kind == 'pointcloud' else '5k sphere vs 10k pts'}, 1 thread",
-            "baseline": "the same step with the torch terms and per-step KD-trees (the GPU path, run on the CPU)",
-            "baseline_s": 1.0 / plain["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
-            "ratio": ours["steps_per_s"] / plain["steps_per_s"],
-            "note": f"the first {20} steps from the template (the slowest for both); the whole mesh run: `python -m bench mesh`",
-        })
-        rows.append({
-            "name": f"DDK step vs its KD-tree bound, {'B=16 x 2048 pts' if kind == 'pointcloud' else '5k sphere vs 10k pts'}, 1 thread",
-            "baseline": "the step's nearest-neighbour queries alone (cKDTree, same states)",
-            "baseline_s": 1.0 / bound["steps_per_s"], "ours_s": 1.0 / ours["steps_per_s"],
-            "ratio": ours["steps_per_s"] / bound["steps_per_s"],
-            "note": f"target: within 1.5x of the bound (ratio >= 0.67); the first {20} steps from the template; ours is the compiled path, whose Verlet lists skip most of the bound's queries",
-        })
+            rows.append(_vs_row(
+                f"DDK step, {label}, {threads} thread(s)",
+                f"naive DDK step (dense distances, plain autograd), {threads} thread(s)", base, ours,
+                f"target >= {target:g}x; steps/s {ours['steps_per_s']:.2f} vs {base['steps_per_s']:.2f}; "
+                f"peak RSS {ours['peak_mib']:.0f} MiB vs {base['peak_mib']:.0f} MiB"))
+        ours = ours_by_threads[1]
+        rows.append(_vs_row(
+            f"DDK step, compiled CPU path vs torch terms, {label}, 1 thread",
+            "the same step with the torch terms and per-step KD-trees (the GPU path, run on the CPU)",
+            _subprocess("torch", kind, 1), ours,
+            "the first 20 steps from the template (the slowest for both); the whole mesh run: `python -m bench mesh`"))
+        rows.append(_vs_row(
+            f"DDK step vs its KD-tree bound, {label}, 1 thread",
+            "the step's nearest-neighbour queries alone (cKDTree, same states)", _subprocess("bound", kind, 1), ours,
+            "target: within 1.5x of the bound (ratio >= 0.67); the first 20 steps from the template; ours is "
+            "the compiled path, whose Verlet lists skip most of the bound's queries"))
     return rows
 
 

@@ -251,11 +251,12 @@ def emd_auction_cpu(a: Any, b: Any, tol: float = 1e-2, *, eps_decay: float = 8.0
 
 
 def pairwise_emd_cpu(A: np.ndarray, B: np.ndarray, rows: np.ndarray, cols: np.ndarray, tol: float = 1e-2,
-                     threads: int = 1, tick: Callable[[int], None] | None = None,
-                     **kwargs) -> tuple[np.ndarray, np.ndarray]:
+                     threads: int = 1, tick: Callable[[int], None] | None = None, *, eps_decay: float = 8.0,
+                     max_phases: int = 12) -> tuple[np.ndarray, np.ndarray]:
     """EMD of the pairs (A[rows[p]], B[cols[p]]) for clouds A (S, N, 3) and B (R, N, 3).
 
     threads: worker threads (-1 = every core); each holds one (N, N) float32 cost matrix.
+    tol, eps_decay, max_phases: as in :func:`emd_auction_cpu`.
     tick: called with 1 after each pair (progress). Returns (emd, lower_bound), each (P,) float64.
     """
     A = np.asarray(A, dtype=np.float64)
@@ -274,7 +275,7 @@ def pairwise_emd_cpu(A: np.ndarray, B: np.ndarray, rows: np.ndarray, cols: np.nd
     workers = min(workers, P)
     if n <= 1:
         for p in range(P):
-            res = emd_auction_cpu(A[rows[p]], B[cols[p]], tol, **kwargs)
+            res = emd_auction_cpu(A[rows[p]], B[cols[p]], tol, eps_decay=eps_decay, max_phases=max_phases)
             emd[p], lower[p] = res.emd, res.lower_bound
             if tick:
                 tick(1)
@@ -283,8 +284,7 @@ def pairwise_emd_cpu(A: np.ndarray, B: np.ndarray, rows: np.ndarray, cols: np.nd
     def work(part: np.ndarray) -> None:
         ws = _Workspace(n)
         for p in part:
-            res = _solve(A[rows[p]], B[cols[p]], tol, kwargs.get("eps_decay", 8.0),
-                         kwargs.get("max_phases", 12), ws)
+            res = _solve(A[rows[p]], B[cols[p]], tol, eps_decay, max_phases, ws)
             emd[p], lower[p] = res.emd, res.lower_bound
             if tick:
                 tick(1)
@@ -297,10 +297,3 @@ def pairwise_emd_cpu(A: np.ndarray, B: np.ndarray, rows: np.ndarray, cols: np.nd
             for f in [pool.submit(work, np.arange(w, P, workers)) for w in range(workers)]:
                 f.result()
     return emd, lower
-
-
-def _warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels on a tiny pair."""
-    x = np.random.default_rng(0).random((8, 3))
-    emd_auction_cpu(x, x[::-1] + 0.1)
-

@@ -45,9 +45,9 @@ CPU path: on a CPU `run` answers the neighbour queries from Verlet lists carried
 step (:mod:`.verlet`: exact, most steps move a vertex far less than the lists' margin) and sums
 the terms in one compiled pass (:mod:`.fused_cpu`). It is 3.7x faster than the torch terms
 over a whole mesh run and 1.4x on the first point-cloud steps (`python -m bench mesh`, `ddk`).
-The torch terms stay the GPU path. The two agree per step to float rounding (about 2e-6 of the gradient); over
-thousands of steps a rounding can flip a nearest-neighbour tie, so trajectories agree in their
-statistics and final chamfer, not bit for bit. Each path is deterministic on its own.
+The torch terms stay the GPU path. The two agree per step to float rounding (about 2e-6 of the
+gradient); over thousands of steps a rounding can flip a nearest-neighbour tie, so trajectories
+agree in their statistics and final chamfer, not bit for bit. Each path is deterministic on its own.
 
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
@@ -78,7 +78,7 @@ from .topology import MeshTopology
 
 
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
-# answers; these were the fastest measured on spot (python -m bench ddk, mesh rows).
+# answers; these timed fastest over whole 2,000-step spot runs (nearby values within the noise).
 GRID_CELL = 3.0  # cell side of the grids, in median point spacings
 GRID_LEVELS = 4  # grids over the targets, cells growing 4x (far vertices search coarse cells)
 MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
@@ -226,9 +226,9 @@ class DeformationKernel:
             state["targets_np"] = ys
             state["normals_np"] = targets.normals.double().numpy() if targets.normals is not None else None
             lists = []
-            for y in ys:
-                spacing = median_spacing(y)
-                levels = [UniformGrid(y, GRID_CELL * spacing * 4**level) for level in range(GRID_LEVELS)]
+            for y, tree in zip(ys, targets.index.trees):  # the targets' KD-trees, built by `prepare`
+                spacing = median_spacing(y, tree)
+                levels = [UniformGrid(y, GRID_CELL * spacing * 4**level, tree) for level in range(GRID_LEVELS)]
                 lists.append((ForwardLists(levels, MIN_SKIN * spacing, MAX_SKIN * spacing),
                               MovingLists(y, c.potential_k if c.lambda_p > 0 else 0, GRID_CELL * self._template_spacing,
                                           MIN_SKIN * self._template_spacing, MAX_SKIN / 4 * self._template_spacing)))

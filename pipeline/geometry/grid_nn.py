@@ -3,8 +3,8 @@
 A DDK step asks three neighbour questions about shapes that, after the first steps, lie close
 to each other: the nearest target point of every vertex, the nearest vertex of every target
 point, and the k nearest other vertices of every vertex (the potential). scipy's cKDTree spends
-1.5-3 us per query on them (plus a tree over x every step); a grid of cells about twice the
-point spacing answers most of them from the 27 cells around the query.
+1.5-3 us per query on them (plus a tree over x every step); a grid of cells a few point
+spacings wide (the DDK uses 3) answers most of them from the 27 cells around the query.
 
 A query visits rings of cells around its own cell (ring r: the cells at Chebyshev distance r).
 Any point not yet seen after ring r lies at least ``r * cell`` away, so the search stops as soon
@@ -23,11 +23,12 @@ _MAX_CELLS = 1 << 21  # a grid of at most ~2M cells (16 MiB of offsets); coarser
 _MARGIN = 1e-9  # relative: keeps a rounding of the ring radius from stopping a search early
 
 
-def median_spacing(points: np.ndarray) -> float:
-    """Median distance (units of points) from a point of points (N, 3) to its nearest other point."""
+def median_spacing(points: np.ndarray, tree: cKDTree | None = None) -> float:
+    """Median distance (units of points) from a point of points (N, 3) to its nearest other point;
+    tree: a cKDTree over those points, if one is at hand."""
     if len(points) < 2:
         return 1.0
-    dist, _ = cKDTree(points).query(points, k=2)
+    dist, _ = (tree if tree is not None else cKDTree(points)).query(points, k=2)
     return float(np.median(dist[:, 1])) or 1.0
 
 
@@ -131,9 +132,9 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
 
 
 @numba.njit(nogil=True, cache=True)
-def _within(points, starts, order, origin, cell, dims, queries, radii, offsets, cand):
-    """Count (cand empty: into offsets[i + 1]) or write (at offsets[i]) the points within radii[i]."""
-    fill = cand.shape[0] > 0
+def _within(points, starts, order, origin, cell, dims, queries, radii, fill, offsets, cand):
+    """Count (fill False: into offsets[i + 1]) or write (fill True: into cand from offsets[i]) the
+    points within radii[i] of query i."""
     for q in range(queries.shape[0]):
         R = radii[q]
         R2 = R * R
@@ -172,9 +173,13 @@ def _within(points, starts, order, origin, cell, dims, queries, radii, offsets, 
 
 
 class UniformGrid:
-    """A uniform grid over points (N, 3) float64 with cubic cells of side `cell` (units of points)."""
+    """A uniform grid over points (N, 3) float64 with cubic cells of side `cell` (units of points).
 
-    def __init__(self, points: np.ndarray, cell: float):
+    tree: a cKDTree over the same points for the queries the grid cannot settle (built on first
+    need when not given; several grids over one cloud can share one).
+    """
+
+    def __init__(self, points: np.ndarray, cell: float, tree: cKDTree | None = None):
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         lo, hi = self.points.min(0), self.points.max(0)
         extent = np.maximum(hi - lo, 1e-12)
@@ -184,7 +189,7 @@ class UniformGrid:
         self.dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
         self.starts, self.order = _build(self.points, self.origin, cell, self.dims)
         self.sorted_points = np.ascontiguousarray(self.points[self.order])  # cell by cell: scans read memory in order
-        self._tree = None
+        self._tree = tree
 
     def query(self, queries: np.ndarray, k: int = 1, skip_self: bool = False,
               max_ring: int = 2, self_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
@@ -233,8 +238,10 @@ class UniformGrid:
         radii = np.ascontiguousarray(radii, dtype=np.float64)
         counts = np.zeros(len(queries) + 1, np.int64)
         empty = np.zeros(0, np.int64)
-        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, counts, empty)
+        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, False,
+                counts, empty)
         offsets = np.cumsum(counts)  # counts[0] = 0: offsets[i] = start of row i
         cand = np.empty(offsets[-1], np.int64)
-        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, offsets, cand)
+        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, True,
+                offsets, cand)
         return offsets, cand

@@ -200,7 +200,7 @@ class MovingLists:
         self.x0 = x.copy()
         self.s = min(max(SKIN_STEPS * float(np.quantile(speed, 0.98)) if len(speed) else 0.0, self.min_skin), self.max_skin)
         grid = self._grid(x)
-        i, d2, _ = grid.query(self.y, 1)
+        _, d2, _ = grid.query(self.y, 1)
         self.rev_r = np.sqrt(d2[:, 0])
         self.rev_off, self.rev_cand = grid.within(self.y, (self.rev_r + 4 * self.s) * (1 + _SLACK))
         if self.k:
