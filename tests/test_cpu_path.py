@@ -74,6 +74,74 @@ def test_grid_ball_query_is_complete(clouds):
         assert sorted(cand[off[q]:off[q + 1]].tolist()) == sorted(tree.query_ball_point(queries[q], radii[q]))
 
 
+def test_grid_ball_query_bands_order_each_row(clouds):
+    """With bands, a row lists its points band by band (within bands[i, 0] first, ...) and
+    band_end counts them; the entries are the same set. A small starting capacity makes the
+    one-pass buffers grow."""
+    from pipeline.geometry.grid_nn import _within
+
+    surface, queries = clouds
+    grid = UniformGrid(surface, 2 * median_spacing(surface))
+    rng = np.random.default_rng(3)
+    radii = rng.uniform(0.0, 0.3, len(queries))
+    bands = radii[:, None] * np.array([0.3, 0.6, 0.9])
+    off, cand, band_end = grid.within(queries, radii, bands)
+    plain_off, plain_cand = grid.within(queries, radii)
+    np.testing.assert_array_equal(off, plain_off)
+    small = _within(grid.sorted_points, grid.starts, grid.order, grid.origin, grid.cell, grid.dims, queries, radii,
+                    bands, 1)
+    np.testing.assert_array_equal(small[0], off)
+    np.testing.assert_array_equal(small[1], cand)
+    for q in range(0, len(queries), 23):
+        row = cand[off[q]:off[q + 1]]
+        assert sorted(row.tolist()) == sorted(plain_cand[plain_off[q]:plain_off[q + 1]].tolist())
+        dist = np.linalg.norm(surface[row] - queries[q], axis=1)
+        band_of = np.searchsorted(bands[q], dist, side="left")  # the first band whose radius covers it
+        assert (np.diff(band_of) >= 0).all()
+        np.testing.assert_array_equal(band_end[q], [(dist <= b).sum() for b in bands[q]])
+
+
+def test_moving_lists_exact_when_neighbours_overtake_each_other():
+    """Every vertex drifts its own way at up to the skin over a list's life, so the listed
+    neighbours of a row are overtaken by farther listed ones: the scans' early stops (bands of
+    build distances less the motion since) must still return the exact answers."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-1, 1, (900, 3))
+    y = rng.uniform(-1, 1, (700, 3))
+    spacing = median_spacing(x)
+    skin = 0.5 * spacing
+    moving = MovingLists(y, 9, 3 * spacing, skin, skin)  # a fixed skin: the motion below spans it
+    velocity = rng.normal(size=x.shape)
+    velocity *= skin / 7 / np.linalg.norm(velocity, axis=1, keepdims=True)
+    for step in range(40):
+        moving.refresh(x, np.full(len(x), skin / 7))
+        r_idx, r_d2 = moving.reverse(x)
+        np.testing.assert_allclose(r_d2, kd_knn(x, y, 1)[0][:, 0], rtol=1e-12, atol=1e-15)
+        k_idx, k_d2 = moving.knn(x)
+        np.testing.assert_allclose(k_d2, kd_knn(x, x, 9, skip_self=True)[0], rtol=1e-12, atol=1e-15)
+        x = x + velocity
+    assert moving.resets < 10  # the lists lived several steps each
+
+
+def test_reverse_lists_find_a_vertex_that_leaves_and_comes_back():
+    """A vertex jumps away (an outlier), the reverse row it answered is rebuilt without it, and it
+    jumps back: the row must find it again (an outlier stays one until the next reset)."""
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-1, 1, (400, 3))
+    spacing = median_spacing(x)
+    y = x[:1] + np.array([[0.1 * spacing, 0, 0]])  # a target whose nearest vertex is vertex 0
+    moving = MovingLists(y, 0, 3 * spacing, 0.01 * spacing, 0.01 * spacing)
+    home = x[0].copy()
+    for step, at in enumerate([home, home + 10 * spacing, home]):
+        x[0] = at
+        moving.refresh(x, np.zeros(len(x)))
+        idx, d2 = moving.reverse(x)
+        ref_d2, ref_idx = kd_knn(x, y, 1)
+        assert idx[0] == ref_idx[0, 0], f"step {step}"
+        np.testing.assert_allclose(d2, ref_d2[:, 0], rtol=1e-12)
+    assert moving.resets == 1 and moving.rows_built >= 1  # the row was rebuilt while vertex 0 was away
+
+
 def test_verlet_lists_stay_exact_along_a_random_motion(clouds):
     """Forward, reverse and self answers equal a fresh KD-tree search at every step while the
     cloud drifts, jitters and a few points jump (outliers), through list rebuilds and resets."""

@@ -132,10 +132,23 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
 
 
 @numba.njit(nogil=True, cache=True)
-def _within(points, starts, order, origin, cell, dims, queries, radii, fill, offsets, cand):
-    """Count (fill False: into offsets[i + 1]) or write (fill True: into cand from offsets[i]) the
-    points within radii[i] of query i."""
-    for q in range(queries.shape[0]):
+def _within(points, starts, order, origin, cell, dims, queries, radii, bands, capacity):
+    """The points within radii[i] of every query i, in one pass: CSR offsets (Q+1,) and entries.
+
+    bands: (Q, B) ascending radii below radii[i], or (Q, 0); each row's entries come band by
+    band (within bands[i, 0] first, then up to bands[i, 1], ..., then the rest), and
+    band_end[i, b] (Q, B) counts the row's entries within bands[i, b]. capacity: a guess at
+    the total count (the buffers grow as needed)."""
+    Q = queries.shape[0]
+    B = bands.shape[1]
+    offsets = np.zeros(Q + 1, np.int64)
+    band_end = np.zeros((Q, B), np.int64)
+    cand = np.empty(max(capacity, 16), np.int64)
+    row_j = np.empty(64, np.int64)  # the row's entries and their bands, before the counting sort
+    row_b = np.empty(64, np.int64)
+    counts = np.zeros(B + 1, np.int64)
+    at = 0
+    for q in range(Q):
         R = radii[q]
         R2 = R * R
         p0, p1, p2 = queries[q, 0], queries[q, 1], queries[q, 2]
@@ -146,7 +159,6 @@ def _within(points, starts, order, origin, cell, dims, queries, radii, fill, off
         lo2 = max(int(np.floor((p2 - R - origin[2]) / cell)), 0)
         hi2 = min(int(np.floor((p2 + R - origin[2]) / cell)), dims[2] - 1)
         n = 0
-        at = offsets[q] if fill else 0
         for i0 in range(lo0, hi0 + 1):
             lo = origin[0] + i0 * cell
             g0 = max(lo - p0, 0.0, p0 - lo - cell)
@@ -164,12 +176,42 @@ def _within(points, starts, order, origin, cell, dims, queries, radii, fill, off
                         continue
                     for t in range(starts[c], starts[c + 1]):
                         d = (p0 - points[t, 0]) ** 2 + (p1 - points[t, 1]) ** 2 + (p2 - points[t, 2]) ** 2
-                        if d <= R2:
-                            if fill:
-                                cand[at + n] = order[t]
-                            n += 1
-        if not fill:
-            offsets[q + 1] = n
+                        if d > R2:
+                            continue
+                        if n == row_j.shape[0]:
+                            row_j = _grown(row_j, n)
+                            row_b = _grown(row_b, n)
+                        band = 0
+                        while band < B and d > bands[q, band] * bands[q, band]:
+                            band += 1
+                        row_j[n] = order[t]
+                        row_b[n] = band
+                        n += 1
+        while at + n > cand.shape[0]:
+            cand = _grown(cand, at)
+        if B == 0:
+            cand[at:at + n] = row_j[:n]
+        else:  # a counting sort by band
+            counts[:] = 0
+            for e in range(n):
+                counts[row_b[e] + 1] += 1
+            for b in range(B):
+                counts[b + 1] += counts[b]
+                band_end[q, b] = counts[b + 1]
+            for e in range(n):
+                cand[at + counts[row_b[e]]] = row_j[e]
+                counts[row_b[e]] += 1
+        at += n
+        offsets[q + 1] = at
+    return offsets, cand[:at].copy(), band_end
+
+
+@numba.njit(nogil=True, cache=True)
+def _grown(buffer, used):
+    """buffer twice as long, its first `used` entries kept."""
+    out = np.empty(2 * max(buffer.shape[0], 1), buffer.dtype)
+    out[:used] = buffer[:used]
+    return out
 
 
 class UniformGrid:
@@ -232,16 +274,16 @@ class UniformGrid:
             d2[rows] = (diff * diff).sum(-1)
         return idx, d2, len(rows)
 
-    def within(self, queries: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The grid points within radii[i] of every query (Q, 3), as CSR (offsets (Q+1,), indices)."""
+    def within(self, queries: np.ndarray, radii: np.ndarray,
+               bands: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The grid points within radii[i] of every query (Q, 3), as CSR (offsets (Q+1,), indices).
+
+        bands: (Q, B) ascending radii below radii; with it each row lists its points band by band
+        (nearest band first) and a third array, band_end (Q, B), counts a row's points within
+        each band's radius."""
         queries = np.ascontiguousarray(queries, dtype=np.float64)
         radii = np.ascontiguousarray(radii, dtype=np.float64)
-        counts = np.zeros(len(queries) + 1, np.int64)
-        empty = np.zeros(0, np.int64)
-        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, False,
-                counts, empty)
-        offsets = np.cumsum(counts)  # counts[0] = 0: offsets[i] = start of row i
-        cand = np.empty(offsets[-1], np.int64)
-        _within(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, radii, True,
-                offsets, cand)
-        return offsets, cand
+        split = np.zeros((len(queries), 0)) if bands is None else np.ascontiguousarray(bands, dtype=np.float64)
+        offsets, cand, band_end = _within(self.sorted_points, self.starts, self.order, self.origin, self.cell,
+                                          self.dims, queries, radii, split, 32 * len(queries))
+        return (offsets, cand) if bands is None else (offsets, cand, band_end)

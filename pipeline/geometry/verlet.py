@@ -16,12 +16,19 @@ snapshotted (``x0``, for the reference side):
   while it has moved at most ``s_i`` its nearest target is within ``r_i + s_i`` and in the list.
   ``s_i`` follows the vertex's own speed, so a far, fast vertex gets a wide margin.
 * reverse and self (a moving cloud x): the vertices that have moved more than ``s`` from ``x0``
-  are the *outliers* O, scanned by every row besides its list. Any other vertex moved at most
-  ``2 s`` between a row's build and now, so a vertex in neither list nor O lies beyond
-  ``r + 2 s`` (reverse; list radius ``r + 4 s``) or ``r + 4 s`` (self; radius ``r + 8 s``, the
-  query moves too) of the query. A row whose k-th distance over list and O is within that
-  bound is exact; any other row, and every outlier's own self row, is searched afresh. When
-  O grows past a few percent of the vertices, ``x0`` is retaken and every list rebuilt.
+  since it was taken are the *outliers* O (one stays in O until ``x0`` is retaken), scanned by
+  every row besides its list. Any other vertex is at most ``m_then`` from x0 when a row's list
+  was built and at most ``m_now`` now (the farthest non-outliers then and now, both at most
+  ``s``), so it moved at most ``m_then + m_now`` since. With list radius ``r + a s``
+  (``REVERSE_REACH``, ``SELF_REACH``), a vertex in neither list nor O lies beyond
+  ``r + a s - m_then - m_now`` of the query (less the query's own motion for self rows). A row
+  whose k-th distance over list and O is within that bound is exact; any other row, and every
+  outlier's own self row, is searched afresh. When O grows past 1% of the vertices, ``x0`` is
+  retaken and every list rebuilt.
+
+A list is stored in bands of its build distances (`UniformGrid.within`), so a scan stops at the
+first band whose build radius, less the most any entry can have come nearer since, is beyond
+the k-th best found: most rows read only their first band.
 
 Fresh searches and list builds use :mod:`.grid_nn`; the scans are compiled (numba). Answers are
 those of an exact search (up to the order of exact ties); squared distances are float64 of
@@ -35,16 +42,33 @@ import numpy as np
 
 from .grid_nn import UniformGrid, _insert
 
-# A skin lasts about this many steps of the motion measured when it is chosen.
+# A skin lasts about this many steps of the motion measured when it is chosen (a forward list's
+# skin, and the reverse and self lists' common one).
+FORWARD_SKIN_STEPS = 30.0
 SKIN_STEPS = 12.0
 # Rebuild all reverse and self lists once more than this fraction of the vertices are outliers.
 MAX_OUTLIER_FRACTION = 0.01
+# Reach of the reverse and self lists beyond a row's k-th distance, in skins (more than 2 and 4:
+# a vertex that is not an outlier moves up to 2 s, the self query too).
+REVERSE_REACH, SELF_REACH = 2.5, 5.0
 _SLACK = 1e-9  # relative; keeps a rounding of a radius from dropping a candidate
+# Each list comes in bands of its build distances (row radius r plus these multiples of its
+# skin; the lists reach 2, REVERSE_REACH and SELF_REACH skins), so a scan can stop at the
+# first band out of reach. Any bands give the same answers; these timed well on spot runs.
+_FORWARD_BANDS = np.array([0.5, 1.0, 1.5])
+_REVERSE_BANDS = np.array([1.0, 2.0, 3.0])
+_SELF_BANDS = np.array([1.0, 2.0, 3.0, 4.5, 6.0])
 
 
 @numba.njit(nogil=True, cache=True)
-def _scan(queries, points, offsets, cand, extra, k, self_ids, bound2, out_idx, out_d2, ok):
-    """k best of each query over its list and the `extra` points; ok[q] = k-th <= bound2[q]."""
+def _scan(queries, points, offsets, cand, band_end, band_r, slack, extra, k, self_ids, bound2, out_idx, out_d2, ok):
+    """k best of each query over its list and the `extra` points (all scanned); ok[q] = k-th <= bound2[q].
+
+    Row q's list comes in bands: its first band_end[q, b] entries were within band_r[q, b] of
+    the query when the list was built (`UniformGrid.within`'s bands); slack[q] bounds how much
+    nearer any entry not in `extra` can be now (the motion of query and entry since the build).
+    The entries past band b are skipped once band_r[q, b] - slack[q] exceeds the k-th best."""
+    B = band_end.shape[1]
     skip_self = self_ids.shape[0] == queries.shape[0]
     for q in range(queries.shape[0]):
         p0, p1, p2 = queries[q, 0], queries[q, 1], queries[q, 2]
@@ -53,20 +77,33 @@ def _scan(queries, points, offsets, cand, extra, k, self_ids, bound2, out_idx, o
             out_d2[q, s] = np.inf
             out_idx[q, s] = -1
         n = 0
-        for c in range(offsets[q], offsets[q + 1] + extra.shape[0]):
-            from_list = c < offsets[q + 1]
-            j = cand[c] if from_list else extra[c - offsets[q + 1]]
+        b = 0
+        for c in range(offsets[q], offsets[q + 1]):
+            while b < B and c == offsets[q] + band_end[q, b]:  # band b (and any empty ones) done
+                reach = band_r[q, b] - slack[q]
+                if n == k and reach > 0 and reach * reach * (1.0 - 4 * _SLACK) > out_d2[q, k - 1]:
+                    b = B + 1
+                else:
+                    b += 1
+            if b > B:
+                break  # every farther entry is out of reach
+            j = cand[c]
+            if j != me:
+                d = (p0 - points[j, 0]) ** 2 + (p1 - points[j, 1]) ** 2 + (p2 - points[j, 2]) ** 2
+                n = _insert(q, j, d, n, k, out_idx, out_d2)
+        for e in range(extra.shape[0]):
+            j = extra[e]
             if j == me:
                 continue
             d = (p0 - points[j, 0]) ** 2 + (p1 - points[j, 1]) ** 2 + (p2 - points[j, 2]) ** 2
-            if not from_list:  # an outlier may be in the list too
-                seen = False
-                for s in range(n):
-                    if out_idx[q, s] == j:
-                        seen = True
-                if seen:
-                    continue
-            n = _insert(q, j, d, n, k, out_idx, out_d2)
+            if n == k and d > out_d2[q, k - 1]:
+                continue  # not among the k best (the common case: tested before the duplicate test)
+            seen = False  # an outlier may be in the list too
+            for s in range(n):
+                if out_idx[q, s] == j:
+                    seen = True
+            if not seen:
+                n = _insert(q, j, d, n, k, out_idx, out_d2)
         ok[q] = n == k and out_d2[q, k - 1] <= bound2[q]
 
 
@@ -105,19 +142,23 @@ def _level_for(levels: list[UniformGrid], radii: np.ndarray, cells_per_radius: f
     return np.minimum(np.searchsorted(sides * cells_per_radius, radii), len(levels) - 1)
 
 
-def _within(levels: list[UniformGrid], queries: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """CSR lists of the points within radii of queries, each row on the grid that suits its radius:
+def _within(levels: list[UniformGrid], queries: np.ndarray, radii: np.ndarray,
+            bands: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR lists of the points within radii of queries, band by band (offsets, entries,
+    band_end: `UniformGrid.within`), each row on the grid that suits its radius:
     a ball a few cells wide (fine enough that few points outside it are scanned, coarse enough
     that few cells are visited)."""
     choice = _level_for(levels, radii, 4.0)
     offsets, cand = np.zeros(len(queries) + 1, np.int64), np.zeros(0, np.int64)
+    band_end = np.zeros(bands.shape, np.int64)
     for lv in np.unique(choice):
         rows = np.flatnonzero(choice == lv)
-        off, c = levels[lv].within(queries[rows], radii[rows])
+        off, c, ends = levels[lv].within(queries[rows], radii[rows], bands[rows])
         if len(rows) == len(queries):
-            return off, c
+            return off, c, ends
         offsets, cand = _merge_rows(offsets, cand, rows, off, c)
-    return offsets, cand
+        band_end[rows] = ends
+    return offsets, cand, band_end
 
 
 class ForwardLists:
@@ -147,12 +188,14 @@ class ForwardLists:
             d2[sub] = self.levels[lv].query(q[sub], 1)[1][:, 0]
         r = np.sqrt(d2)
         # wide enough to last some steps at the vertex's speed, narrow enough to keep lists short
-        skin = np.clip(SKIN_STEPS * speed[rows], self.min_skin, self.max_skin)
-        off, cand = _within(self.levels, q, (r + 2 * skin) * (1 + _SLACK))
+        skin = np.clip(FORWARD_SKIN_STEPS * speed[rows], self.min_skin, self.max_skin)
+        bands = r[:, None] + skin[:, None] * _FORWARD_BANDS
+        off, cand, band_end = _within(self.levels, q, (r + 2 * skin) * (1 + _SLACK), bands)
         if self.x0 is None:
             self.x0, self.skin2, self.offsets, self.cand = x.copy(), skin**2, off, cand
+            self.band_end, self.band_r = band_end, bands
         else:
-            self.x0[rows], self.skin2[rows] = q, skin**2
+            self.x0[rows], self.skin2[rows], self.band_end[rows], self.band_r[rows] = q, skin**2, band_end, bands
             self.offsets, self.cand = _merge_rows(self.offsets, self.cand, rows, off, cand)
         self.rows_built += len(rows)
 
@@ -164,15 +207,19 @@ class ForwardLists:
         if self.x0 is None or self.x0.shape != x.shape:
             self.x0, self.last_d2 = None, None
             self._build(x, np.arange(len(x)), speed)
+            moved2 = np.zeros(len(x))
         else:
-            stale = np.flatnonzero(_sq_moved(x, self.x0) > self.skin2)
+            moved2 = _sq_moved(x, self.x0)
+            stale = np.flatnonzero(moved2 > self.skin2)
             if len(stale):
                 self._build(x, stale, speed)
+                moved2[stale] = 0.0  # rebuilt where they are
         idx = np.empty((len(x), 1), np.int64)
         d2 = np.empty((len(x), 1))
         ok = np.empty(len(x), np.bool_)
-        _scan(x, self.targets, self.offsets, self.cand, np.zeros(0, np.int64), 1, np.zeros(0, np.int64),
-              np.full(len(x), np.inf), idx, d2, ok)
+        moved = np.sqrt(moved2)  # the targets are fixed: an entry is at most this much nearer than when listed
+        _scan(x, self.targets, self.offsets, self.cand, self.band_end, self.band_r, moved, np.zeros(0, np.int64), 1,
+              np.zeros(0, np.int64), np.full(len(x), np.inf), idx, d2, ok)
         self.last_d2 = d2[:, 0]
         return idx[:, 0], d2[:, 0]
 
@@ -202,11 +249,21 @@ class MovingLists:
         grid = self._grid(x)
         _, d2, _ = grid.query(self.y, 1)
         self.rev_r = np.sqrt(d2[:, 0])
-        self.rev_off, self.rev_cand = grid.within(self.y, (self.rev_r + 4 * self.s) * (1 + _SLACK))
+        self.rev_band_r = self.rev_r[:, None] + self.s * _REVERSE_BANDS
+        self.rev_off, self.rev_cand, self.rev_band_end = grid.within(
+            self.y, (self.rev_r + REVERSE_REACH * self.s) * (1 + _SLACK), self.rev_band_r)
         if self.k:
             _, d2k, _ = grid.query(x, self.k, skip_self=True)
             self.self_r = np.sqrt(d2k[:, -1])
-            self.self_off, self.self_cand = grid.within(x, (self.self_r + 8 * self.s) * (1 + _SLACK))
+            self.self_at = x.copy()  # where each self row's list was built
+            self.self_band_r = self.self_r[:, None] + self.s * _SELF_BANDS
+            self.self_off, self.self_cand, self.self_band_end = grid.within(
+                x, (self.self_r + SELF_REACH * self.s) * (1 + _SLACK), self.self_band_r)
+        self.rev_moved_then = np.zeros(len(self.y))  # the farthest non-outlier from x0 when a row was built
+        self.self_moved_then = np.zeros(len(x))
+        self.ever_out = np.zeros(len(x), np.bool_)
+        self.outliers = np.zeros(0, np.int64)
+        self.moved_max = 0.0  # now: the farthest any vertex that is not an outlier is from x0
         self.resets += 1
 
     def refresh(self, x: np.ndarray, speed: np.ndarray | None = None) -> None:
@@ -215,12 +272,16 @@ class MovingLists:
         speed = np.zeros(len(x)) if speed is None else speed
         if self.x0 is None or self.x0.shape != x.shape:
             self._reset(x, speed)
-            self.outliers = np.zeros(0, np.int64)
             return
-        self.outliers = np.flatnonzero(_sq_moved(x, self.x0) > self.s**2)
+        # An outlier stays one until the next reset: a list built while a vertex was away from x0
+        # may miss it, so only a vertex that never left its skin is bounded by the lists.
+        moved2 = _sq_moved(x, self.x0)
+        self.ever_out |= moved2 > self.s**2
+        self.outliers = np.flatnonzero(self.ever_out)
         if len(self.outliers) > max(8, MAX_OUTLIER_FRACTION * len(x)):
             self._reset(x, speed)
-            self.outliers = np.zeros(0, np.int64)
+        else:
+            self.moved_max = float(np.sqrt(np.max(moved2, where=~self.ever_out, initial=0.0)))
 
     def _rebuild(self, x: np.ndarray, rows: np.ndarray, queries: np.ndarray,
                  reverse: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -229,14 +290,18 @@ class MovingLists:
         if reverse:
             i, d2, _ = grid.query(queries, 1)
             r = np.sqrt(d2[:, 0])
-            off, cand = grid.within(queries, (r + 4 * self.s) * (1 + _SLACK))
-            self.rev_r[rows] = r
+            bands = r[:, None] + self.s * _REVERSE_BANDS
+            off, cand, band_end = grid.within(queries, (r + REVERSE_REACH * self.s) * (1 + _SLACK), bands)
+            self.rev_r[rows], self.rev_band_r[rows], self.rev_band_end[rows] = r, bands, band_end
+            self.rev_moved_then[rows] = self.moved_max
             self.rev_off, self.rev_cand = _merge_rows(self.rev_off, self.rev_cand, rows, off, cand)
         else:
             i, d2, _ = grid.query(queries, self.k, skip_self=True, self_ids=rows)
             r = np.sqrt(d2[:, -1])
-            off, cand = grid.within(queries, (r + 8 * self.s) * (1 + _SLACK))
-            self.self_r[rows] = r
+            bands = r[:, None] + self.s * _SELF_BANDS
+            off, cand, band_end = grid.within(queries, (r + SELF_REACH * self.s) * (1 + _SLACK), bands)
+            self.self_r[rows], self.self_band_r[rows], self.self_band_end[rows] = r, bands, band_end
+            self.self_at[rows], self.self_moved_then[rows] = queries, self.moved_max
             self.self_off, self.self_cand = _merge_rows(self.self_off, self.self_cand, rows, off, cand)
         self.rows_built += len(rows)
         return i, d2
@@ -247,8 +312,12 @@ class MovingLists:
         idx = np.empty((M, 1), np.int64)
         d2 = np.empty((M, 1))
         ok = np.empty(M, np.bool_)
-        bound2 = ((self.rev_r + 2 * self.s) * (1 - _SLACK)) ** 2
-        _scan(self.y, x, self.rev_off, self.rev_cand, self.outliers, 1, np.zeros(0, np.int64), bound2, idx, d2, ok)
+        # A vertex that is not an outlier moved at most slack since a row's list was built (its
+        # distance from x0 then plus now), so one not in the list is beyond r + 4 s - slack.
+        slack = self.rev_moved_then + self.moved_max
+        bound2 = ((self.rev_r + REVERSE_REACH * self.s - slack) * (1 - _SLACK)) ** 2
+        _scan(self.y, x, self.rev_off, self.rev_cand, self.rev_band_end, self.rev_band_r, slack,
+              self.outliers, 1, np.zeros(0, np.int64), bound2, idx, d2, ok)
         bad = np.flatnonzero(~ok)
         if len(bad):
             idx[bad], d2[bad] = self._rebuild(x, bad, self.y[bad], reverse=True)
@@ -260,8 +329,11 @@ class MovingLists:
         idx = np.empty((V, k), np.int64)
         d2 = np.empty((V, k))
         ok = np.empty(V, np.bool_)
-        bound2 = ((self.self_r + 4 * self.s) * (1 - _SLACK)) ** 2
-        _scan(x, x, self.self_off, self.self_cand, self.outliers, k, np.arange(V, dtype=np.int64), bound2, idx, d2, ok)
+        # as in `reverse`, plus the query's own motion since its list was built (at most 2 s)
+        slack = np.sqrt(_sq_moved(x, self.self_at)) + self.self_moved_then + self.moved_max
+        bound2 = ((self.self_r + SELF_REACH * self.s - slack) * (1 - _SLACK)) ** 2
+        _scan(x, x, self.self_off, self.self_cand, self.self_band_end, self.self_band_r, slack, self.outliers, k,
+              np.arange(V, dtype=np.int64), bound2, idx, d2, ok)
         ok[self.outliers] = False  # an outlier's own list was built where it no longer is
         bad = np.flatnonzero(~ok)
         if len(bad):
