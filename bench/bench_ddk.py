@@ -156,11 +156,14 @@ def run() -> list[dict]:
             "the same step with the torch terms and per-step KD-trees (the GPU path, run on the CPU)",
             _subprocess("torch", kind, 1), ours,
             "the first 20 steps from the template (the slowest for both); the whole mesh run: `python -m bench mesh`"))
+        goal = ("target: within 1.5x of the bound (ratio >= 0.67)" if kind == "pointcloud" else
+                "for reference: the mesh target is the whole run, <= 30 s per shape (`python -m bench mesh`); "
+                "the first of these steps builds every list")
         rows.append(_vs_row(
             f"DDK step vs its KD-tree bound, {label}, 1 thread",
             "the step's nearest-neighbour queries alone (cKDTree, same states)", _subprocess("bound", kind, 1), ours,
-            "target: within 1.5x of the bound (ratio >= 0.67); the first 20 steps from the template; ours is "
-            "the compiled path, whose Verlet lists skip most of the bound's queries"))
+            f"{goal}; the first 20 steps from the template; ours is the compiled path, whose Verlet lists skip "
+            "most of the bound's queries"))
     return rows
 
 

@@ -239,7 +239,8 @@ class DeformationKernel:
         grads, cds = [], []
         for b, (forward, moving) in enumerate(state["lists"]):
             ys = state["targets_np"][b]
-            speed = np.sqrt(((xs[b] - state["previous_x"][b]) ** 2).sum(-1))
+            step_b = xs[b] - state["previous_x"][b]
+            speed = np.sqrt(np.einsum("ij,ij->i", step_b, step_b))
             idx_xy, d2_xy = forward.query(xs[b], speed)
             moving.refresh(xs[b], speed)
             idx_yx, d2_yx = moving.reverse(xs[b])
@@ -248,7 +249,8 @@ class DeformationKernel:
             grads.append(self._fused.gradient(xs[b], ys, idx_xy, idx_yx, knn, normals_at,
                                               c.lambda_c, c.lambda_p, c.lambda_e, c.lambda_l, c.lambda_n,
                                               c.laplacian_reference == "template"))
-            cds.append(d2_xy.mean() + d2_yx.mean())
+            if chamfer:
+                cds.append(d2_xy.mean() + d2_yx.mean())
         state["previous_x"] = xs
         grad = torch.from_numpy(np.stack(grads) / c.tau).to(x.dtype)
         return grad, (torch.tensor(cds, dtype=x.dtype) if chamfer else None)
