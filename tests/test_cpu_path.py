@@ -101,6 +101,35 @@ def test_grid_ball_query_bands_order_each_row(clouds):
         np.testing.assert_array_equal(band_end[q], [(dist <= b).sum() for b in bands[q]])
 
 
+@pytest.mark.parametrize("k, skip_self", [(1, False), (9, True)])
+def test_grid_query_lists_is_query_plus_ball_query(clouds, k, skip_self):
+    """query_lists answers as query does and lists, in the same search, the points within the
+    k-th distance plus add, banded as within bands them (self left out with skip_self); far
+    queries (a KD-tree's) and near ones alike."""
+    surface, queries = clouds
+    if skip_self:
+        queries = surface
+    grid = UniformGrid(surface, 3 * median_spacing(surface))
+    rng = np.random.default_rng(6)
+    add = rng.uniform(0.0, 0.05, len(queries))
+    mult, unit = np.array([0.5, 1.0, 2.0]), add / 2
+    idx, d2, off, cand, band_end = grid.query_lists(queries, k, add, mult, unit, skip_self=skip_self)
+    ref_idx, ref_d2, _ = grid.query(queries, k, skip_self=skip_self)
+    np.testing.assert_array_equal(idx, ref_idx)
+    np.testing.assert_allclose(d2, ref_d2, rtol=1e-12)
+    r = np.sqrt(d2[:, -1])
+    tree = cKDTree(surface)
+    for q in range(0, len(queries), 17):
+        want = set(tree.query_ball_point(queries[q], r[q] + add[q])) - ({q} if skip_self else set())
+        row = cand[off[q]:off[q + 1]]
+        assert set(row.tolist()) - ({q} if skip_self else set()) == want, q
+        dist = np.linalg.norm(surface[row] - queries[q], axis=1)
+        bands = r[q] + mult * unit[q]
+        for b, radius in enumerate(bands):  # band b's entries come first and number band_end[q, b]
+            assert (dist[:band_end[q, b]] <= radius * (1 + 1e-9)).all()
+            assert (dist[band_end[q, b]:] > radius * (1 - 1e-9)).all()
+
+
 def test_moving_lists_exact_when_neighbours_overtake_each_other():
     """Every vertex drifts its own way at up to the skin over a list's life, so the listed
     neighbours of a row are overtaken by farther listed ones: the scans' early stops (bands of

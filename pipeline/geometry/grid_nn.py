@@ -70,6 +70,26 @@ def _insert(q, j, d, n, k, out_idx, out_d2):
     return n + 1 if n < k else n
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _reach(p0, p1, p2, c0, c1, c2, r, origin, cell, dims):
+    """How far a query lies from the outside of the block of cells within ring r of its cell c:
+    every unseen point is at least that far (sides at the grid's edge have nothing beyond)."""
+    reach = np.inf
+    if c0 - r > 0:
+        reach = min(reach, p0 - (origin[0] + (c0 - r) * cell))
+    if c0 + r + 1 < dims[0]:
+        reach = min(reach, origin[0] + (c0 + r + 1) * cell - p0)
+    if c1 - r > 0:
+        reach = min(reach, p1 - (origin[1] + (c1 - r) * cell))
+    if c1 + r + 1 < dims[1]:
+        reach = min(reach, origin[1] + (c1 + r + 1) * cell - p1)
+    if c2 - r > 0:
+        reach = min(reach, p2 - (origin[2] + (c2 - r) * cell))
+    if c2 + r + 1 < dims[2]:
+        reach = min(reach, origin[2] + (c2 + r + 1) * cell - p2)
+    return reach
+
+
 @numba.njit(nogil=True, cache=True)
 def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_ring, out_idx, out_d2, unresolved):
     skip_self = self_ids.shape[0] == queries.shape[0]
@@ -110,25 +130,109 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
                                     d = (p0 - points[t, 0]) ** 2 + (p1 - points[t, 1]) ** 2 + (p2 - points[t, 2]) ** 2
                                     n = _insert(q, j, d, n, k, out_idx, out_d2)
                         z += z_step
-            # Every unseen point lies outside the visited block of cells; sides that reach the
-            # grid's edge have nothing beyond them.
-            reach = np.inf
-            if c0 - r > 0:
-                reach = min(reach, p0 - (origin[0] + (c0 - r) * cell))
-            if c0 + r + 1 < dims[0]:
-                reach = min(reach, origin[0] + (c0 + r + 1) * cell - p0)
-            if c1 - r > 0:
-                reach = min(reach, p1 - (origin[1] + (c1 - r) * cell))
-            if c1 + r + 1 < dims[1]:
-                reach = min(reach, origin[1] + (c1 + r + 1) * cell - p1)
-            if c2 - r > 0:
-                reach = min(reach, p2 - (origin[2] + (c2 - r) * cell))
-            if c2 + r + 1 < dims[2]:
-                reach = min(reach, origin[2] + (c2 + r + 1) * cell - p2)
+            reach = _reach(p0, p1, p2, c0, c1, c2, r, origin, cell, dims)
             if reach == np.inf or (n == k and out_d2[q, k - 1] <= (reach * (1.0 - _MARGIN)) ** 2):
                 done = n == k
                 break
         unresolved[q] = not done
+
+
+@numba.njit(nogil=True, cache=True)
+def _query_lists(points, starts, order, origin, cell, dims, queries, k, self_ids, max_ring, add, band_mult, unit,
+                 out_idx, out_d2, unresolved):
+    """`_query`, and in the same search each query's list: its points within r_q + add[q] (r_q
+    its k-th distance), in bands of radius r_q + band_mult[b] * unit[q] as `_within` orders
+    them. A query the rings cannot settle (or that meets more than 4,096 points) is marked
+    unresolved and its row left empty. Kept apart from `_query`: one kernel for both ran the
+    plain queries 3-4x slower."""
+    Q = queries.shape[0]
+    skip_self = self_ids.shape[0] == Q
+    B = band_mult.shape[0]
+    offsets = np.zeros(Q + 1, np.int64)
+    band_end = np.zeros((Q, B), np.int64)
+    cand = np.empty(16 * Q, np.int64)
+    seen_j = np.empty(4096, np.int64)
+    seen_d = np.empty(4096, np.float64)
+    row_b = np.empty(4096, np.int64)
+    counts = np.zeros(B + 1, np.int64)
+    at = 0
+    for q in range(Q):
+        p0, p1, p2 = queries[q, 0], queries[q, 1], queries[q, 2]
+        extra = add[q]
+        c0 = min(max(int(np.floor((p0 - origin[0]) / cell)), 0), dims[0] - 1)
+        c1 = min(max(int(np.floor((p1 - origin[1]) / cell)), 0), dims[1] - 1)
+        c2 = min(max(int(np.floor((p2 - origin[2]) / cell)), 0), dims[2] - 1)
+        for s in range(k):
+            out_d2[q, s] = np.inf
+            out_idx[q, s] = -1
+        n = 0
+        n_seen = 0
+        limit2 = np.inf
+        done = False
+        for r in range(max_ring + 1):
+            for i0 in range(max(c0 - r, 0), min(c0 + r, dims[0] - 1) + 1):
+                e0 = abs(i0 - c0) == r
+                lo = origin[0] + i0 * cell
+                g0 = max(lo - p0, 0.0, p0 - lo - cell)
+                for i1 in range(max(c1 - r, 0), min(c1 + r, dims[1] - 1) + 1):
+                    e1 = e0 or abs(i1 - c1) == r
+                    lo = origin[1] + i1 * cell
+                    g1 = max(lo - p1, 0.0, p1 - lo - cell)
+                    if e1:
+                        z, z_hi, z_step = max(c2 - r, 0), min(c2 + r, dims[2] - 1), 1
+                    else:  # inside the shell only the two z faces are new
+                        z, z_hi, z_step = c2 - r, c2 + r, max(2 * r, 1)
+                    while z <= z_hi:
+                        c = (i0 * dims[1] + i1) * dims[2] + z
+                        if 0 <= z < dims[2] and starts[c] < starts[c + 1]:
+                            lo = origin[2] + z * cell
+                            g2 = max(lo - p2, 0.0, p2 - lo - cell)
+                            # cells and points beyond the k-th best plus the list's reach are skipped
+                            if g0 * g0 + g1 * g1 + g2 * g2 <= limit2:
+                                for t in range(starts[c], starts[c + 1]):
+                                    j = order[t]
+                                    if skip_self and j == self_ids[q]:
+                                        continue
+                                    d = (p0 - points[t, 0]) ** 2 + (p1 - points[t, 1]) ** 2 + (p2 - points[t, 2]) ** 2
+                                    if d <= limit2:
+                                        n = _insert(q, j, d, n, k, out_idx, out_d2)
+                                        if n_seen < seen_j.shape[0]:
+                                            seen_j[n_seen] = j
+                                            seen_d[n_seen] = d
+                                        n_seen += 1
+                                        if n == k:
+                                            limit2 = ((np.sqrt(out_d2[q, k - 1]) + extra) * (1.0 + _MARGIN)) ** 2
+                        z += z_step
+            reach = _reach(p0, p1, p2, c0, c1, c2, r, origin, cell, dims)
+            if reach == np.inf or (n == k and limit2 <= (reach * (1.0 - _MARGIN)) ** 2):
+                done = n == k
+                break
+        unresolved[q] = not done or n_seen > seen_j.shape[0]
+        nb = 0
+        if not unresolved[q]:  # every point within r_q + add was examined: keep those, banded
+            kth = np.sqrt(out_d2[q, k - 1])
+            for e in range(n_seen):
+                if seen_d[e] <= limit2:
+                    band = 0
+                    while band < B and seen_d[e] > (kth + band_mult[band] * unit[q]) ** 2:
+                        band += 1
+                    seen_j[nb] = seen_j[e]
+                    row_b[nb] = band
+                    nb += 1
+        while at + nb > cand.shape[0]:
+            cand = _grown(cand, at)
+        counts[:] = 0
+        for e in range(nb):
+            counts[row_b[e] + 1] += 1
+        for b in range(B):
+            counts[b + 1] += counts[b]
+            band_end[q, b] = counts[b + 1]
+        for e in range(nb):
+            cand[at + counts[row_b[e]]] = seen_j[e]
+            counts[row_b[e]] += 1
+        at += nb
+        offsets[q + 1] = at
+    return offsets, cand[:at].copy(), band_end
 
 
 @numba.njit(nogil=True, cache=True)
@@ -214,6 +318,29 @@ def _grown(buffer, used):
     return out
 
 
+@numba.njit(nogil=True, cache=True)
+def merge_rows(offsets, cand, rows, new_offsets, new_cand):
+    """CSR lists with row rows[r]'s list replaced by new_cand[new_offsets[r]:new_offsets[r+1]]."""
+    n = offsets.shape[0] - 1
+    repl = np.full(n, -1, np.int64)
+    for r in range(rows.shape[0]):
+        repl[rows[r]] = r
+    out_off = np.empty(n + 1, np.int64)
+    out_off[0] = 0
+    for i in range(n):
+        r = repl[i]
+        size = offsets[i + 1] - offsets[i] if r < 0 else new_offsets[r + 1] - new_offsets[r]
+        out_off[i + 1] = out_off[i] + size
+    out = np.empty(out_off[n], np.int64)
+    for i in range(n):
+        r = repl[i]
+        if r < 0:
+            out[out_off[i]:out_off[i + 1]] = cand[offsets[i]:offsets[i + 1]]
+        else:
+            out[out_off[i]:out_off[i + 1]] = new_cand[new_offsets[r]:new_offsets[r + 1]]
+    return out_off, out
+
+
 class UniformGrid:
     """A uniform grid over points (N, 3) float64 with cubic cells of side `cell` (units of points).
 
@@ -273,6 +400,36 @@ class UniformGrid:
             diff = queries[rows, None, :] - self.points[i]
             d2[rows] = (diff * diff).sum(-1)
         return idx, d2, len(rows)
+
+    def query_lists(self, queries: np.ndarray, k: int, add: np.ndarray, band_mult: np.ndarray, unit: np.ndarray,
+                    skip_self: bool = False,
+                    self_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`query` and, in the same search, each query's list: the grid points within r_q + add[q]
+        of it (r_q its k-th distance; with skip_self its own point left out), in bands of radius
+        r_q + band_mult[b] * unit[q] as `within` gives them.
+
+        Returns idx (Q, k), d2 (Q, k) as `query`, offsets (Q+1,), entries, band_end (Q, B)."""
+        queries = np.ascontiguousarray(queries, dtype=np.float64)
+        add = np.ascontiguousarray(add, dtype=np.float64)
+        band_mult = np.ascontiguousarray(band_mult, dtype=np.float64)
+        unit = np.ascontiguousarray(unit, dtype=np.float64)
+        Q = len(queries)
+        if k + (1 if skip_self else 0) > len(self.points):
+            raise ValueError(f"UniformGrid.query_lists: k={k} but the grid holds {len(self.points)} points")
+        idx, d2, unresolved = np.empty((Q, k), np.int64), np.empty((Q, k)), np.empty(Q, np.bool_)
+        ids = (np.arange(Q, dtype=np.int64) if self_ids is None else np.ascontiguousarray(self_ids, dtype=np.int64)) \
+            if skip_self else np.zeros(0, np.int64)
+        offsets, cand, band_end = _query_lists(self.sorted_points, self.starts, self.order, self.origin, self.cell,
+                                               self.dims, queries, k, ids, 2, add, band_mult, unit, idx, d2, unresolved)
+        rows = np.flatnonzero(unresolved)
+        if len(rows):  # far queries: a KD-tree answers them, a ball query lists them
+            idx[rows], d2[rows], _ = self.query(queries[rows], k, skip_self, self_ids=ids[rows] if skip_self else None)
+            r_rows = np.sqrt(d2[rows, -1])
+            off, c, ends = self.within(queries[rows], (r_rows + add[rows]) * (1 + _MARGIN),
+                                       r_rows[:, None] + unit[rows, None] * band_mult)
+            offsets, cand = merge_rows(offsets, cand, rows, off, c)
+            band_end[rows] = ends
+        return idx, d2, offsets, cand, band_end
 
     def within(self, queries: np.ndarray, radii: np.ndarray,
                bands: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:

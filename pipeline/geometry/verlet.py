@@ -40,7 +40,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .grid_nn import UniformGrid, _insert
+from .grid_nn import UniformGrid, _insert, merge_rows as _merge_rows
 
 # A skin lasts about this many steps of the motion measured when it is chosen (a forward list's
 # skin, and the reverse and self lists' common one).
@@ -107,29 +107,6 @@ def _scan(queries, points, offsets, cand, band_end, band_r, slack, extra, k, sel
         ok[q] = n == k and out_d2[q, k - 1] <= bound2[q]
 
 
-@numba.njit(nogil=True, cache=True)
-def _merge_rows(offsets, cand, rows, new_offsets, new_cand):
-    """CSR lists with row rows[r]'s list replaced by new_cand[new_offsets[r]:new_offsets[r+1]]."""
-    n = offsets.shape[0] - 1
-    repl = np.full(n, -1, np.int64)
-    for r in range(rows.shape[0]):
-        repl[rows[r]] = r
-    out_off = np.empty(n + 1, np.int64)
-    out_off[0] = 0
-    for i in range(n):
-        r = repl[i]
-        size = offsets[i + 1] - offsets[i] if r < 0 else new_offsets[r + 1] - new_offsets[r]
-        out_off[i + 1] = out_off[i] + size
-    out = np.empty(out_off[n], np.int64)
-    for i in range(n):
-        r = repl[i]
-        if r < 0:
-            out[out_off[i]:out_off[i + 1]] = cand[offsets[i]:offsets[i + 1]]
-        else:
-            out[out_off[i]:out_off[i + 1]] = new_cand[new_offsets[r]:new_offsets[r + 1]]
-    return out_off, out
-
-
 def _sq_moved(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     d = a - b
     return np.einsum("ij,ij->i", d, d)
@@ -140,25 +117,6 @@ def _level_for(levels: list[UniformGrid], radii: np.ndarray, cells_per_radius: f
     when none is)."""
     sides = np.array([g.cell for g in levels])
     return np.minimum(np.searchsorted(sides * cells_per_radius, radii), len(levels) - 1)
-
-
-def _within(levels: list[UniformGrid], queries: np.ndarray, radii: np.ndarray,
-            bands: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """CSR lists of the points within radii of queries, band by band (offsets, entries,
-    band_end: `UniformGrid.within`), each row on the grid that suits its radius:
-    a ball a few cells wide (fine enough that few points outside it are scanned, coarse enough
-    that few cells are visited)."""
-    choice = _level_for(levels, radii, 4.0)
-    offsets, cand = np.zeros(len(queries) + 1, np.int64), np.zeros(0, np.int64)
-    band_end = np.zeros(bands.shape, np.int64)
-    for lv in np.unique(choice):
-        rows = np.flatnonzero(choice == lv)
-        off, c, ends = levels[lv].within(queries[rows], radii[rows], bands[rows])
-        if len(rows) == len(queries):
-            return off, c, ends
-        offsets, cand = _merge_rows(offsets, cand, rows, off, c)
-        band_end[rows] = ends
-    return offsets, cand, band_end
 
 
 class ForwardLists:
@@ -182,15 +140,22 @@ class ForwardLists:
         # cells; a KD-tree answers what the grid cannot).
         level = _level_for(self.levels, np.sqrt(self.last_d2[rows]) * 1.25, 2.0) if self.last_d2 is not None \
             else np.zeros(len(rows), np.int64)
-        d2 = np.empty(len(rows))
-        for lv in np.unique(level):
-            sub = np.flatnonzero(level == lv)
-            d2[sub] = self.levels[lv].query(q[sub], 1)[1][:, 0]
-        r = np.sqrt(d2)
         # wide enough to last some steps at the vertex's speed, narrow enough to keep lists short
         skin = np.clip(FORWARD_SKIN_STEPS * speed[rows], self.min_skin, self.max_skin)
+        r = np.empty(len(rows))
+        off, cand = np.zeros(len(rows) + 1, np.int64), np.zeros(0, np.int64)
+        band_end = np.zeros((len(rows), len(_FORWARD_BANDS)), np.int64)
+        for lv in np.unique(level):
+            sub = np.flatnonzero(level == lv)
+            _, d2, o, c, ends = self.levels[lv].query_lists(q[sub], 1, 2 * skin[sub] * (1 + _SLACK), _FORWARD_BANDS,
+                                                            skin[sub])
+            r[sub] = np.sqrt(d2[:, 0])
+            if len(sub) == len(rows):
+                off, cand = o, c
+            else:
+                off, cand = _merge_rows(off, cand, sub, o, c)
+            band_end[sub] = ends
         bands = r[:, None] + skin[:, None] * _FORWARD_BANDS
-        off, cand, band_end = _within(self.levels, q, (r + 2 * skin) * (1 + _SLACK), bands)
         if self.x0 is None:
             self.x0, self.skin2, self.offsets, self.cand = x.copy(), skin**2, off, cand
             self.band_end, self.band_r = band_end, bands
@@ -246,19 +211,14 @@ class MovingLists:
     def _reset(self, x: np.ndarray, speed: np.ndarray) -> None:
         self.x0 = x.copy()
         self.s = min(max(SKIN_STEPS * float(np.quantile(speed, 0.98)) if len(speed) else 0.0, self.min_skin), self.max_skin)
-        grid = self._grid(x)
-        _, d2, _ = grid.query(self.y, 1)
-        self.rev_r = np.sqrt(d2[:, 0])
+        _, d2, self.rev_off, self.rev_cand, self.rev_band_end = self._search(x, self.y, None)
+        self.rev_r = np.sqrt(d2[:, -1])
         self.rev_band_r = self.rev_r[:, None] + self.s * _REVERSE_BANDS
-        self.rev_off, self.rev_cand, self.rev_band_end = grid.within(
-            self.y, (self.rev_r + REVERSE_REACH * self.s) * (1 + _SLACK), self.rev_band_r)
         if self.k:
-            _, d2k, _ = grid.query(x, self.k, skip_self=True)
-            self.self_r = np.sqrt(d2k[:, -1])
+            _, d2, self.self_off, self.self_cand, self.self_band_end = self._search(x, x, np.arange(len(x)))
+            self.self_r = np.sqrt(d2[:, -1])
             self.self_at = x.copy()  # where each self row's list was built
             self.self_band_r = self.self_r[:, None] + self.s * _SELF_BANDS
-            self.self_off, self.self_cand, self.self_band_end = grid.within(
-                x, (self.self_r + SELF_REACH * self.s) * (1 + _SLACK), self.self_band_r)
         self.rev_moved_then = np.zeros(len(self.y))  # the farthest non-outlier from x0 when a row was built
         self.self_moved_then = np.zeros(len(x))
         self.ever_out = np.zeros(len(x), np.bool_)
@@ -283,23 +243,30 @@ class MovingLists:
         else:
             self.moved_max = float(np.sqrt(np.max(moved2, where=~self.ever_out, initial=0.0)))
 
+    def _search(self, x: np.ndarray, queries: np.ndarray, self_ids: np.ndarray | None):
+        """Fresh answers and lists (`UniformGrid.query_lists`: idx, d2, offsets, entries, band_end)
+        of reverse rows (self_ids None) or of the self rows of vertices self_ids (queries = x[self_ids])."""
+        n = len(queries)
+        if self_ids is None:
+            return self._grid(x).query_lists(queries, 1, np.full(n, REVERSE_REACH * self.s * (1 + _SLACK)),
+                                             _REVERSE_BANDS, np.full(n, self.s))
+        return self._grid(x).query_lists(queries, self.k, np.full(n, SELF_REACH * self.s * (1 + _SLACK)), _SELF_BANDS,
+                                         np.full(n, self.s), skip_self=True, self_ids=self_ids)
+
     def _rebuild(self, x: np.ndarray, rows: np.ndarray, queries: np.ndarray,
                  reverse: bool) -> tuple[np.ndarray, np.ndarray]:
         """Fresh answers (idx, d2) of `rows` and new lists for them."""
-        grid = self._grid(x)
         if reverse:
-            i, d2, _ = grid.query(queries, 1)
-            r = np.sqrt(d2[:, 0])
+            i, d2, off, cand, band_end = self._search(x, queries, None)
+            r = np.sqrt(d2[:, -1])
             bands = r[:, None] + self.s * _REVERSE_BANDS
-            off, cand, band_end = grid.within(queries, (r + REVERSE_REACH * self.s) * (1 + _SLACK), bands)
             self.rev_r[rows], self.rev_band_r[rows], self.rev_band_end[rows] = r, bands, band_end
             self.rev_moved_then[rows] = self.moved_max
             self.rev_off, self.rev_cand = _merge_rows(self.rev_off, self.rev_cand, rows, off, cand)
         else:
-            i, d2, _ = grid.query(queries, self.k, skip_self=True, self_ids=rows)
+            i, d2, off, cand, band_end = self._search(x, queries, rows)
             r = np.sqrt(d2[:, -1])
             bands = r[:, None] + self.s * _SELF_BANDS
-            off, cand, band_end = grid.within(queries, (r + SELF_REACH * self.s) * (1 + _SLACK), bands)
             self.self_r[rows], self.self_band_r[rows], self.self_band_end[rows] = r, bands, band_end
             self.self_at[rows], self.self_moved_then[rows] = queries, self.moved_max
             self.self_off, self.self_cand = _merge_rows(self.self_off, self.self_cand, rows, off, cand)
