@@ -43,8 +43,8 @@ do, with the topology kept.  ``mu_j`` falls linearly from ``tangential_smoothing
 
 CPU path: on a CPU `run` answers the neighbour queries from Verlet lists carried from step to
 step (:mod:`.verlet`: exact, most steps move a vertex far less than the lists' margin) and sums
-the terms in one compiled pass (:mod:`.fused_cpu`). It is 3.7x faster than the torch terms
-over a whole mesh run and 1.4x on the first point-cloud steps (`python -m bench mesh`, `ddk`).
+the terms in one compiled pass (:mod:`.fused_cpu`). It is 4.3x faster than the torch terms
+over a whole mesh run and 1.6x on the first point-cloud steps (`python -m bench mesh`, `ddk`).
 The torch terms stay the GPU path. The two agree per step to float rounding (about 2e-6 of the
 gradient); over thousands of steps a rounding can flip a nearest-neighbour tie, so trajectories
 agree in their statistics and final chamfer, not bit for bit. Each path is deterministic on its own.

@@ -11,6 +11,10 @@ Any point not yet seen after ring r lies at least ``r * cell`` away, so the sear
 as its k-th best distance is within that radius; the answer is exact. A query that still has no
 certain answer after ``max_ring`` rings (far from every point: the first steps of a sphere
 shrinking onto its target) is reported unresolved, and the caller answers it with a KD-tree.
+
+`UniformGrid.query_lists` also lists, in the same search, every point within the k-th distance
+plus a reach (the search goes on until no unseen point can be that near): the Verlet lists of
+:mod:`.verlet` cost one search per row instead of a search and a ball query.
 """
 
 from __future__ import annotations
@@ -91,60 +95,13 @@ def _reach(p0, p1, p2, c0, c1, c2, r, origin, cell, dims):
 
 
 @numba.njit(nogil=True, cache=True)
-def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_ring, out_idx, out_d2, unresolved):
-    skip_self = self_ids.shape[0] == queries.shape[0]
-    for q in range(queries.shape[0]):
-        p0, p1, p2 = queries[q, 0], queries[q, 1], queries[q, 2]
-        c0 = min(max(int(np.floor((p0 - origin[0]) / cell)), 0), dims[0] - 1)
-        c1 = min(max(int(np.floor((p1 - origin[1]) / cell)), 0), dims[1] - 1)
-        c2 = min(max(int(np.floor((p2 - origin[2]) / cell)), 0), dims[2] - 1)
-        for s in range(k):
-            out_d2[q, s] = np.inf
-            out_idx[q, s] = -1
-        n = 0
-        done = False
-        for r in range(max_ring + 1):
-            for i0 in range(max(c0 - r, 0), min(c0 + r, dims[0] - 1) + 1):
-                e0 = abs(i0 - c0) == r
-                lo = origin[0] + i0 * cell
-                g0 = max(lo - p0, 0.0, p0 - lo - cell)
-                for i1 in range(max(c1 - r, 0), min(c1 + r, dims[1] - 1) + 1):
-                    e1 = e0 or abs(i1 - c1) == r
-                    lo = origin[1] + i1 * cell
-                    g1 = max(lo - p1, 0.0, p1 - lo - cell)
-                    if e1:
-                        z, z_hi, z_step = max(c2 - r, 0), min(c2 + r, dims[2] - 1), 1
-                    else:  # inside the shell only the two z faces are new
-                        z, z_hi, z_step = c2 - r, c2 + r, max(2 * r, 1)
-                    while z <= z_hi:
-                        c = (i0 * dims[1] + i1) * dims[2] + z
-                        if 0 <= z < dims[2] and starts[c] < starts[c + 1]:
-                            lo = origin[2] + z * cell
-                            g2 = max(lo - p2, 0.0, p2 - lo - cell)
-                            # the cell's nearest possible point is farther than the k-th best: skip it
-                            if not (n == k and g0 * g0 + g1 * g1 + g2 * g2 > out_d2[q, k - 1]):
-                                for t in range(starts[c], starts[c + 1]):
-                                    j = order[t]
-                                    if skip_self and j == self_ids[q]:
-                                        continue
-                                    d = (p0 - points[t, 0]) ** 2 + (p1 - points[t, 1]) ** 2 + (p2 - points[t, 2]) ** 2
-                                    n = _insert(q, j, d, n, k, out_idx, out_d2)
-                        z += z_step
-            reach = _reach(p0, p1, p2, c0, c1, c2, r, origin, cell, dims)
-            if reach == np.inf or (n == k and out_d2[q, k - 1] <= (reach * (1.0 - _MARGIN)) ** 2):
-                done = n == k
-                break
-        unresolved[q] = not done
-
-
-@numba.njit(nogil=True, cache=True)
-def _query_lists(points, starts, order, origin, cell, dims, queries, k, self_ids, max_ring, add, band_mult, unit,
+def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_ring, add, band_mult, unit,
                  out_idx, out_d2, unresolved):
-    """`_query`, and in the same search each query's list: its points within r_q + add[q] (r_q
-    its k-th distance), in bands of radius r_q + band_mult[b] * unit[q] as `_within` orders
-    them. A query the rings cannot settle (or that meets more than 4,096 points) is marked
-    unresolved and its row left empty. Kept apart from `_query`: one kernel for both ran the
-    plain queries 3-4x slower."""
+    """The k nearest points of every query (into out_idx, out_d2) and, in the same search, its
+    list: its points within r_q + add[q] (r_q its k-th distance), in bands of radius
+    r_q + band_mult[b] * unit[q] as `_within` orders them (add 0: the k nearest and any ties).
+    A query the rings cannot settle (or that meets more than 4,096 points) is marked unresolved
+    and its row left empty."""
     Q = queries.shape[0]
     skip_self = self_ids.shape[0] == Q
     B = band_mult.shape[0]
@@ -369,6 +326,14 @@ class UniformGrid:
         Returns idx (Q, k) int64, d2 (Q, k) float64 squared distances, and how many queries a
         KD-tree had to answer (those farther than about max_ring cells from every point).
         """
+        Q = len(queries)
+        idx, d2, _, _, _, rows = self._search(queries, k, np.zeros(Q), np.zeros(0), np.zeros(Q), skip_self, self_ids,
+                                              max_ring)
+        return idx, d2, len(rows)
+
+    def _search(self, queries, k, add, band_mult, unit, skip_self, self_ids, max_ring):
+        """`_query` on this grid, the queries it cannot settle answered by a KD-tree: idx, d2,
+        offsets, entries, band_end, and those queries' rows (their lists left empty)."""
         queries = np.ascontiguousarray(queries, dtype=np.float64)
         Q = queries.shape[0]
         need = k + (1 if skip_self else 0)
@@ -381,8 +346,10 @@ class UniformGrid:
             self_ids = np.arange(Q, dtype=np.int64) if self_ids is None else np.ascontiguousarray(self_ids, dtype=np.int64)
         else:
             self_ids = np.zeros(0, np.int64)
-        _query(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims, queries, k, self_ids,
-               max_ring, idx, d2, unresolved)
+        offsets, cand, band_end = _query(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims,
+                                         queries, k, self_ids, max_ring, np.ascontiguousarray(add, dtype=np.float64),
+                                         np.ascontiguousarray(band_mult, dtype=np.float64),
+                                         np.ascontiguousarray(unit, dtype=np.float64), idx, d2, unresolved)
         rows = np.flatnonzero(unresolved)
         if len(rows):
             if self._tree is None:
@@ -399,7 +366,7 @@ class UniformGrid:
             idx[rows] = i
             diff = queries[rows, None, :] - self.points[i]
             d2[rows] = (diff * diff).sum(-1)
-        return idx, d2, len(rows)
+        return idx, d2, offsets, cand, band_end, rows
 
     def query_lists(self, queries: np.ndarray, k: int, add: np.ndarray, band_mult: np.ndarray, unit: np.ndarray,
                     skip_self: bool = False,
@@ -409,24 +376,14 @@ class UniformGrid:
         r_q + band_mult[b] * unit[q] as `within` gives them.
 
         Returns idx (Q, k), d2 (Q, k) as `query`, offsets (Q+1,), entries, band_end (Q, B)."""
-        queries = np.ascontiguousarray(queries, dtype=np.float64)
         add = np.ascontiguousarray(add, dtype=np.float64)
         band_mult = np.ascontiguousarray(band_mult, dtype=np.float64)
         unit = np.ascontiguousarray(unit, dtype=np.float64)
-        Q = len(queries)
-        if k + (1 if skip_self else 0) > len(self.points):
-            raise ValueError(f"UniformGrid.query_lists: k={k} but the grid holds {len(self.points)} points")
-        idx, d2, unresolved = np.empty((Q, k), np.int64), np.empty((Q, k)), np.empty(Q, np.bool_)
-        ids = (np.arange(Q, dtype=np.int64) if self_ids is None else np.ascontiguousarray(self_ids, dtype=np.int64)) \
-            if skip_self else np.zeros(0, np.int64)
-        offsets, cand, band_end = _query_lists(self.sorted_points, self.starts, self.order, self.origin, self.cell,
-                                               self.dims, queries, k, ids, 2, add, band_mult, unit, idx, d2, unresolved)
-        rows = np.flatnonzero(unresolved)
-        if len(rows):  # far queries: a KD-tree answers them, a ball query lists them
-            idx[rows], d2[rows], _ = self.query(queries[rows], k, skip_self, self_ids=ids[rows] if skip_self else None)
+        idx, d2, offsets, cand, band_end, rows = self._search(queries, k, add, band_mult, unit, skip_self, self_ids, 2)
+        if len(rows):  # far queries, answered by the KD-tree: their lists from a ball query
+            q = np.ascontiguousarray(queries, dtype=np.float64)[rows]
             r_rows = np.sqrt(d2[rows, -1])
-            off, c, ends = self.within(queries[rows], (r_rows + add[rows]) * (1 + _MARGIN),
-                                       r_rows[:, None] + unit[rows, None] * band_mult)
+            off, c, ends = self.within(q, (r_rows + add[rows]) * (1 + _MARGIN), r_rows[:, None] + unit[rows, None] * band_mult)
             offsets, cand = merge_rows(offsets, cand, rows, off, c)
             band_end[rows] = ends
         return idx, d2, offsets, cand, band_end
