@@ -176,17 +176,7 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
                     seen_j[nb] = seen_j[e]
                     row_b[nb] = band
                     nb += 1
-        while at + nb > cand.shape[0]:
-            cand = _grown(cand, at)
-        counts[:] = 0
-        for e in range(nb):
-            counts[row_b[e] + 1] += 1
-        for b in range(B):
-            counts[b + 1] += counts[b]
-            band_end[q, b] = counts[b + 1]
-        for e in range(nb):
-            cand[at + counts[row_b[e]]] = seen_j[e]
-            counts[row_b[e]] += 1
+        cand = _append_row(cand, at, seen_j, row_b, nb, band_end, q, counts)
         at += nb
         offsets[q + 1] = at
     return offsets, cand[:at].copy(), band_end
@@ -248,23 +238,29 @@ def _within(points, starts, order, origin, cell, dims, queries, radii, bands, ca
                         row_j[n] = order[t]
                         row_b[n] = band
                         n += 1
-        while at + n > cand.shape[0]:
-            cand = _grown(cand, at)
-        if B == 0:
-            cand[at:at + n] = row_j[:n]
-        else:  # a counting sort by band
-            counts[:] = 0
-            for e in range(n):
-                counts[row_b[e] + 1] += 1
-            for b in range(B):
-                counts[b + 1] += counts[b]
-                band_end[q, b] = counts[b + 1]
-            for e in range(n):
-                cand[at + counts[row_b[e]]] = row_j[e]
-                counts[row_b[e]] += 1
+        cand = _append_row(cand, at, row_j, row_b, n, band_end, q, counts)
         at += n
         offsets[q + 1] = at
     return offsets, cand[:at].copy(), band_end
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _append_row(cand, at, entries, band_of, n, band_end, q, counts):
+    """Write row q's n entries into cand from `at`, band by band (a counting sort on band_of),
+    and their cumulative counts into band_end[q]; returns cand, grown if it had no room.
+    counts: scratch of B + 1 ints."""
+    while at + n > cand.shape[0]:
+        cand = _grown(cand, at)
+    counts[:] = 0
+    for e in range(n):
+        counts[band_of[e] + 1] += 1
+    for b in range(band_end.shape[1]):
+        counts[b + 1] += counts[b]
+        band_end[q, b] = counts[b + 1]
+    for e in range(n):
+        cand[at + counts[band_of[e]]] = entries[e]
+        counts[band_of[e]] += 1
+    return cand
 
 
 @numba.njit(nogil=True, cache=True)
