@@ -84,12 +84,13 @@ def test_grid_ball_query_bands_order_each_row(clouds):
     grid = UniformGrid(surface, 2 * median_spacing(surface))
     rng = np.random.default_rng(3)
     radii = rng.uniform(0.0, 0.3, len(queries))
-    bands = radii[:, None] * np.array([0.3, 0.6, 0.9])
-    off, cand, band_end = grid.within(queries, radii, bands)
+    mult = np.array([0.3, 0.6, 0.9])
+    bands = radii[:, None] * mult
+    off, cand, band_end = grid.within(queries, radii, (np.zeros(len(queries)), mult, radii))
     plain_off, plain_cand = grid.within(queries, radii)
     np.testing.assert_array_equal(off, plain_off)
     small = _within(grid.sorted_points, grid.starts, grid.order, grid.origin, grid.cell, grid.dims, queries, radii,
-                    bands, 1)
+                    np.zeros(len(queries)), mult, radii, 1)
     np.testing.assert_array_equal(small[0], off)
     np.testing.assert_array_equal(small[1], cand)
     for q in range(0, len(queries), 23):

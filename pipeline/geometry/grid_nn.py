@@ -99,7 +99,7 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
                  out_idx, out_d2, unresolved):
     """The k nearest points of every query (into out_idx, out_d2) and, in the same search, its
     list: its points within r_q + add[q] (r_q its k-th distance), in bands of radius
-    r_q + band_mult[b] * unit[q] as `_within` orders them (add 0: the k nearest and any ties).
+    r_q + band_mult[b] * unit[q] as `_within` orders its bands (add 0: the k nearest and any ties).
     A query the rings cannot settle (or that meets more than 4,096 points) is marked unresolved
     and its row left empty."""
     Q = queries.shape[0]
@@ -170,11 +170,8 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
             kth = np.sqrt(out_d2[q, k - 1])
             for e in range(n_seen):
                 if seen_d[e] <= limit2:
-                    band = 0
-                    while band < B and seen_d[e] > (kth + band_mult[band] * unit[q]) ** 2:
-                        band += 1
                     seen_j[nb] = seen_j[e]
-                    row_b[nb] = band
+                    row_b[nb] = _band_index(seen_d[e], kth, band_mult, unit[q])
                     nb += 1
         cand = _append_row(cand, at, seen_j, row_b, nb, band_end, q, counts)
         at += nb
@@ -183,15 +180,15 @@ def _query(points, starts, order, origin, cell, dims, queries, k, self_ids, max_
 
 
 @numba.njit(nogil=True, cache=True)
-def _within(points, starts, order, origin, cell, dims, queries, radii, bands, capacity):
+def _within(points, starts, order, origin, cell, dims, queries, radii, band_base, band_mult, band_unit, capacity):
     """The points within radii[i] of every query i, in one pass: CSR offsets (Q+1,) and entries.
 
-    bands: (Q, B) ascending radii below radii[i], or (Q, 0); each row's entries come band by
-    band (within bands[i, 0] first, then up to bands[i, 1], ..., then the rest), and
-    band_end[i, b] (Q, B) counts the row's entries within bands[i, b]. capacity: a guess at
-    the total count (the buffers grow as needed)."""
+    Bands of radius band_base[i] + band_mult[b] * band_unit[i] (band_mult (B,) ascending, or
+    empty): each row's entries come band by band (band 0 first, ..., then the rest), and
+    band_end[i, b] (Q, B) counts the row's entries within band b. capacity: a guess at the
+    total count (the buffers grow as needed)."""
     Q = queries.shape[0]
-    B = bands.shape[1]
+    B = band_mult.shape[0]
     offsets = np.zeros(Q + 1, np.int64)
     band_end = np.zeros((Q, B), np.int64)
     cand = np.empty(max(capacity, 16), np.int64)
@@ -232,16 +229,23 @@ def _within(points, starts, order, origin, cell, dims, queries, radii, bands, ca
                         if n == row_j.shape[0]:
                             row_j = _grown(row_j, n)
                             row_b = _grown(row_b, n)
-                        band = 0
-                        while band < B and d > bands[q, band] * bands[q, band]:
-                            band += 1
                         row_j[n] = order[t]
-                        row_b[n] = band
+                        row_b[n] = _band_index(d, band_base[q], band_mult, band_unit[q])
                         n += 1
         cand = _append_row(cand, at, row_j, row_b, n, band_end, q, counts)
         at += n
         offsets[q + 1] = at
     return offsets, cand[:at].copy(), band_end
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _band_index(d2, base, band_mult, unit):
+    """The first band whose radius base + band_mult[b] * unit covers squared distance d2 (B when
+    none does)."""
+    band = 0
+    while band < band_mult.shape[0] and d2 > (base + band_mult[band] * unit) ** 2:
+        band += 1
+    return band
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -328,8 +332,9 @@ class UniformGrid:
         return idx, d2, len(rows)
 
     def _search(self, queries, k, add, band_mult, unit, skip_self, self_ids, max_ring):
-        """`_query` on this grid, the queries it cannot settle answered by a KD-tree: idx, d2,
-        offsets, entries, band_end, and those queries' rows (their lists left empty)."""
+        """`_query` on this grid (add, band_mult, unit: float64 arrays), the queries it cannot
+        settle answered by a KD-tree: idx, d2, offsets, entries, band_end, and those queries'
+        rows (their lists left empty)."""
         queries = np.ascontiguousarray(queries, dtype=np.float64)
         Q = queries.shape[0]
         need = k + (1 if skip_self else 0)
@@ -343,9 +348,7 @@ class UniformGrid:
         else:
             self_ids = np.zeros(0, np.int64)
         offsets, cand, band_end = _query(self.sorted_points, self.starts, self.order, self.origin, self.cell, self.dims,
-                                         queries, k, self_ids, max_ring, np.ascontiguousarray(add, dtype=np.float64),
-                                         np.ascontiguousarray(band_mult, dtype=np.float64),
-                                         np.ascontiguousarray(unit, dtype=np.float64), idx, d2, unresolved)
+                                         queries, k, self_ids, max_ring, add, band_mult, unit, idx, d2, unresolved)
         rows = np.flatnonzero(unresolved)
         if len(rows):
             if self._tree is None:
@@ -379,21 +382,25 @@ class UniformGrid:
         if len(rows):  # far queries, answered by the KD-tree: their lists from a ball query
             q = np.ascontiguousarray(queries, dtype=np.float64)[rows]
             r_rows = np.sqrt(d2[rows, -1])
-            off, c, ends = self.within(q, (r_rows + add[rows]) * (1 + _MARGIN), r_rows[:, None] + unit[rows, None] * band_mult)
+            off, c, ends = self.within(q, (r_rows + add[rows]) * (1 + _MARGIN), (r_rows, band_mult, unit[rows]))
             offsets, cand = merge_rows(offsets, cand, rows, off, c)
             band_end[rows] = ends
         return idx, d2, offsets, cand, band_end
 
     def within(self, queries: np.ndarray, radii: np.ndarray,
-               bands: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+               bands: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+               ) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The grid points within radii[i] of every query (Q, 3), as CSR (offsets (Q+1,), indices).
 
-        bands: (Q, B) ascending radii below radii; with it each row lists its points band by band
-        (nearest band first) and a third array, band_end (Q, B), counts a row's points within
-        each band's radius."""
+        bands: (base (Q,), mult (B,) ascending, unit (Q,)), band b of row i of radius
+        base[i] + mult[b] * unit[i] (as `query_lists` bands); with it each row lists its points
+        band by band (nearest band first) and a third array, band_end (Q, B), counts a row's
+        points within each band's radius."""
         queries = np.ascontiguousarray(queries, dtype=np.float64)
         radii = np.ascontiguousarray(radii, dtype=np.float64)
-        split = np.zeros((len(queries), 0)) if bands is None else np.ascontiguousarray(bands, dtype=np.float64)
+        base, mult, unit = (np.zeros(len(queries)), np.zeros(0), np.zeros(len(queries))) if bands is None else bands
         offsets, cand, band_end = _within(self.sorted_points, self.starts, self.order, self.origin, self.cell,
-                                          self.dims, queries, radii, split, 32 * len(queries))
+                                          self.dims, queries, radii, np.ascontiguousarray(base, dtype=np.float64),
+                                          np.ascontiguousarray(mult, dtype=np.float64),
+                                          np.ascontiguousarray(unit, dtype=np.float64), 32 * len(queries))
         return (offsets, cand) if bands is None else (offsets, cand, band_end)

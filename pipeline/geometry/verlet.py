@@ -61,13 +61,15 @@ _SELF_BANDS = np.array([1.0, 2.0, 3.0, 4.5, 6.0])
 
 
 @numba.njit(nogil=True, cache=True)
-def _scan(queries, points, offsets, cand, band_end, band_r, slack, extra, k, self_ids, bound2, out_idx, out_d2, ok):
+def _scan(queries, points, offsets, cand, band_end, row_r, band_mult, unit, slack, extra, k, self_ids, bound2,
+          out_idx, out_d2, ok):
     """k best of each query over its list and the `extra` points (all scanned); ok[q] = k-th <= bound2[q].
 
-    Row q's list comes in bands: its first band_end[q, b] entries were within band_r[q, b] of
-    the query when the list was built (`UniformGrid.within`'s bands); slack[q] bounds how much
+    Row q's list comes in bands: its first band_end[q, b] entries were within
+    row_r[q] + band_mult[b] * unit[q] of the query when the list was built (the bands of
+    `UniformGrid.query_lists`, row_r its k-th distance then); slack[q] bounds how much
     nearer any entry not in `extra` can be now (the motion of query and entry since the build).
-    The entries past band b are skipped once band_r[q, b] - slack[q] exceeds the k-th best."""
+    The entries past band b are skipped once that radius less slack[q] exceeds the k-th best."""
     B = band_end.shape[1]
     skip_self = self_ids.shape[0] == queries.shape[0]
     for q in range(queries.shape[0]):
@@ -80,7 +82,7 @@ def _scan(queries, points, offsets, cand, band_end, band_r, slack, extra, k, sel
         b = 0
         for c in range(offsets[q], offsets[q + 1]):
             while b < B and c == offsets[q] + band_end[q, b]:  # band b (and any empty ones) done
-                reach = band_r[q, b] - slack[q]
+                reach = row_r[q] + band_mult[b] * unit[q] - slack[q]
                 if n == k and reach > 0 and reach * reach * (1.0 - 4 * _SLACK) > out_d2[q, k - 1]:
                     b = B + 1
                 else:
@@ -155,12 +157,10 @@ class ForwardLists:
             else:
                 off, cand = _merge_rows(off, cand, sub, o, c)
             band_end[sub] = ends
-        bands = r[:, None] + skin[:, None] * _FORWARD_BANDS
         if self.x0 is None:
-            self.x0, self.skin2, self.offsets, self.cand = x.copy(), skin**2, off, cand
-            self.band_end, self.band_r = band_end, bands
+            self.x0, self.skin, self.r, self.offsets, self.cand, self.band_end = x.copy(), skin, r, off, cand, band_end
         else:
-            self.x0[rows], self.skin2[rows], self.band_end[rows], self.band_r[rows] = q, skin**2, band_end, bands
+            self.x0[rows], self.skin[rows], self.r[rows], self.band_end[rows] = q, skin, r, band_end
             self.offsets, self.cand = _merge_rows(self.offsets, self.cand, rows, off, cand)
         self.rows_built += len(rows)
 
@@ -175,7 +175,7 @@ class ForwardLists:
             moved2 = np.zeros(len(x))
         else:
             moved2 = _sq_moved(x, self.x0)
-            stale = np.flatnonzero(moved2 > self.skin2)
+            stale = np.flatnonzero(moved2 > self.skin**2)
             if len(stale):
                 self._build(x, stale, speed)
                 moved2[stale] = 0.0  # rebuilt where they are
@@ -183,8 +183,8 @@ class ForwardLists:
         d2 = np.empty((len(x), 1))
         ok = np.empty(len(x), np.bool_)
         moved = np.sqrt(moved2)  # the targets are fixed: an entry is at most this much nearer than when listed
-        _scan(x, self.targets, self.offsets, self.cand, self.band_end, self.band_r, moved, np.zeros(0, np.int64), 1,
-              np.zeros(0, np.int64), np.full(len(x), np.inf), idx, d2, ok)
+        _scan(x, self.targets, self.offsets, self.cand, self.band_end, self.r, _FORWARD_BANDS, self.skin, moved,
+              np.zeros(0, np.int64), 1, np.zeros(0, np.int64), np.full(len(x), np.inf), idx, d2, ok)
         self.last_d2 = d2[:, 0]
         return idx[:, 0], d2[:, 0]
 
@@ -213,12 +213,10 @@ class MovingLists:
         self.s = min(max(SKIN_STEPS * float(np.quantile(speed, 0.98)) if len(speed) else 0.0, self.min_skin), self.max_skin)
         _, d2, self.rev_off, self.rev_cand, self.rev_band_end = self._search(x, self.y, None)
         self.rev_r = np.sqrt(d2[:, -1])
-        self.rev_band_r = self.rev_r[:, None] + self.s * _REVERSE_BANDS
         if self.k:
             _, d2, self.self_off, self.self_cand, self.self_band_end = self._search(x, x, np.arange(len(x)))
             self.self_r = np.sqrt(d2[:, -1])
             self.self_at = x.copy()  # where each self row's list was built
-            self.self_band_r = self.self_r[:, None] + self.s * _SELF_BANDS
         self.rev_moved_then = np.zeros(len(self.y))  # the farthest non-outlier from x0 when a row was built
         self.self_moved_then = np.zeros(len(x))
         self.ever_out = np.zeros(len(x), np.bool_)
@@ -258,16 +256,12 @@ class MovingLists:
         """Fresh answers (idx, d2) of `rows` and new lists for them."""
         if reverse:
             i, d2, off, cand, band_end = self._search(x, queries, None)
-            r = np.sqrt(d2[:, -1])
-            bands = r[:, None] + self.s * _REVERSE_BANDS
-            self.rev_r[rows], self.rev_band_r[rows], self.rev_band_end[rows] = r, bands, band_end
+            self.rev_r[rows], self.rev_band_end[rows] = np.sqrt(d2[:, -1]), band_end
             self.rev_moved_then[rows] = self.moved_max
             self.rev_off, self.rev_cand = _merge_rows(self.rev_off, self.rev_cand, rows, off, cand)
         else:
             i, d2, off, cand, band_end = self._search(x, queries, rows)
-            r = np.sqrt(d2[:, -1])
-            bands = r[:, None] + self.s * _SELF_BANDS
-            self.self_r[rows], self.self_band_r[rows], self.self_band_end[rows] = r, bands, band_end
+            self.self_r[rows], self.self_band_end[rows] = np.sqrt(d2[:, -1]), band_end
             self.self_at[rows], self.self_moved_then[rows] = queries, self.moved_max
             self.self_off, self.self_cand = _merge_rows(self.self_off, self.self_cand, rows, off, cand)
         self.rows_built += len(rows)
@@ -280,11 +274,11 @@ class MovingLists:
         d2 = np.empty((M, 1))
         ok = np.empty(M, np.bool_)
         # A vertex that is not an outlier moved at most slack since a row's list was built (its
-        # distance from x0 then plus now), so one not in the list is beyond r + 4 s - slack.
+        # distance from x0 then plus now), so one not in the list is beyond r + REVERSE_REACH s - slack.
         slack = self.rev_moved_then + self.moved_max
         bound2 = ((self.rev_r + REVERSE_REACH * self.s - slack) * (1 - _SLACK)) ** 2
-        _scan(self.y, x, self.rev_off, self.rev_cand, self.rev_band_end, self.rev_band_r, slack,
-              self.outliers, 1, np.zeros(0, np.int64), bound2, idx, d2, ok)
+        _scan(self.y, x, self.rev_off, self.rev_cand, self.rev_band_end, self.rev_r, _REVERSE_BANDS, np.full(M, self.s),
+              slack, self.outliers, 1, np.zeros(0, np.int64), bound2, idx, d2, ok)
         bad = np.flatnonzero(~ok)
         if len(bad):
             idx[bad], d2[bad] = self._rebuild(x, bad, self.y[bad], reverse=True)
@@ -299,8 +293,8 @@ class MovingLists:
         # as in `reverse`, plus the query's own motion since its list was built (at most 2 s)
         slack = np.sqrt(_sq_moved(x, self.self_at)) + self.self_moved_then + self.moved_max
         bound2 = ((self.self_r + SELF_REACH * self.s - slack) * (1 - _SLACK)) ** 2
-        _scan(x, x, self.self_off, self.self_cand, self.self_band_end, self.self_band_r, slack, self.outliers, k,
-              np.arange(V, dtype=np.int64), bound2, idx, d2, ok)
+        _scan(x, x, self.self_off, self.self_cand, self.self_band_end, self.self_r, _SELF_BANDS, np.full(V, self.s),
+              slack, self.outliers, k, np.arange(V, dtype=np.int64), bound2, idx, d2, ok)
         ok[self.outliers] = False  # an outlier's own list was built where it no longer is
         bad = np.flatnonzero(~ok)
         if len(bad):
