@@ -90,7 +90,7 @@ def _mesh_path_row(tmp: Path) -> dict:
     from rich.console import Console
 
     from pipeline.geometry.ddk import DeformationKernel
-    from pipeline.stages.deform import _kernel, _rows, open_or_create_store
+    from pipeline.stages.deform import _kernel, _rows, coarse_to_fine_targets, open_or_create_store
 
     spec, source = _spot_spec(tmp / "mesh_paths")
     steps = 200 if QUICK else spec.ddk.steps
@@ -102,15 +102,19 @@ def _mesh_path_row(tmp: Path) -> dict:
     compiled = _kernel(group, spec, torch.device("cpu"), 1)
     plain = DeformationKernel(compiled.config, compiled.template, compiled.topology, compiled=False)
     points, normals = _rows(group["target_points"], [0]), _rows(group["target_normals"], [0])
+    t0 = time.perf_counter()
+    levels = (coarse_to_fine_targets(spec, None, [0], [0], points.shape[1], torch.device("cpu"))
+              if spec.ddk.coarse_to_fine_levels else None)
+    level_s = time.perf_counter() - t0  # the target's flow levels, part of every shape's cost
     seconds, chamfer = {}, {}
     # untimed: loads (on a fresh clone, compiles) the numba kernels
-    warm, state, prepared = compiled.template[None].clone(), {}, compiled.prepare(points, normals)
+    warm, state, prepared = compiled.template[None].clone(), {}, compiled.prepare(points, normals)  # level-free warm-up
     for j in range(3):
         warm = compiled.step(warm, prepared, j, [torch.Generator().manual_seed(0)], state)
     for name, kernel in (("compiled", compiled), ("torch", plain)):
         t0 = time.perf_counter()
-        result = kernel.run(points, normals, [0])
-        seconds[name], chamfer[name] = time.perf_counter() - t0, float(result.final_chamfer[0])
+        result = kernel.run(points, normals, [0], levels=levels)
+        seconds[name], chamfer[name] = time.perf_counter() - t0 + level_s, float(result.final_chamfer[0])
     full = spec.ddk.steps if not QUICK else 2000
     per_shape = {k: v * full / steps for k, v in seconds.items()}
     return {"name": "mesh DDK, 5k sphere, mesh_shared.toml, s/shape, compiled CPU path vs torch terms, 1 thread",

@@ -30,6 +30,7 @@ from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality_report import quality_against_target, target_mesh
 from pipeline.sources import shape_seed
+from pipeline.stages.deform import coarse_to_fine_targets
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -59,8 +60,10 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         points, normals = store.target_points(s), store.target_normals(s)
         t0 = time.perf_counter()
         # the store's own noise seed: the spec's kernel reproduces the stored trajectory
-        result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None],
-                            seeds=[shape_seed(spec.experiment.seed, name)])
+        seed = shape_seed(spec.experiment.seed, name)
+        levels = (coarse_to_fine_targets(spec.replace("ddk", **overrides), None, [s], [seed], len(points), torch.device("cpu"))
+                  if ddk.coarse_to_fine_levels else None)
+        result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed], levels=levels)
         seconds = time.perf_counter() - t0
         v = result.frames[0, 0].double().numpy()
         if save is not None:

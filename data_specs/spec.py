@@ -132,6 +132,14 @@ class DDKSection:
     # linear from the first value at the template to the second at the last step
     tangential_smoothing: float = 0.0
     tangential_smoothing_end: float = 0.0
+    # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
+    # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
+    # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
+    # the target (0 = off)
+    coarse_to_fine_levels: int = 0
+    coarse_to_fine_dt: float = 0.0025
+    coarse_to_fine_growth: float = 1.0
+    coarse_to_fine_fraction: float = 0.6
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -149,6 +157,16 @@ class DDKSection:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise SpecError(f"{where}.{name}: the fraction of the umbrella vector's tangential part a "
                                 f"vertex moves per step must lie in [0, 1] (0 = off), got {getattr(self, name)}")
+        _at_least(where, "coarse_to_fine_levels", self.coarse_to_fine_levels, 0)
+        _positive(where, "coarse_to_fine_dt", self.coarse_to_fine_dt)
+        _positive(where, "coarse_to_fine_growth", self.coarse_to_fine_growth)
+        if not 0.0 < self.coarse_to_fine_fraction < 1.0:
+            raise SpecError(f"{where}.coarse_to_fine_fraction: the share of the steps spent on the flow's levels "
+                            f"before the target itself must lie in (0, 1), got {self.coarse_to_fine_fraction}")
+        if self.coarse_to_fine_levels and self.steps * self.coarse_to_fine_fraction < self.coarse_to_fine_levels:
+            raise SpecError(f"{where}.coarse_to_fine_levels: {self.coarse_to_fine_levels} levels need at least one step "
+                            f"each, but coarse_to_fine_fraction * steps = {self.steps * self.coarse_to_fine_fraction:g}; "
+                            f"use fewer levels or more steps")
         _at_least(where, "interval", self.interval, 1)
         if self.steps % self.interval:
             raise SpecError(f"{where}.interval: must divide steps ({self.steps}), got {self.interval}")
@@ -369,7 +387,8 @@ def check_finite(where: str, section: Any) -> None:
 FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
-            "tangential_smoothing_end"),
+            "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
+            "coarse_to_fine_fraction"),
 }
 
 SECTIONS: dict[str, type] = {

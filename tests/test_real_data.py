@@ -59,10 +59,12 @@ def test_shared_meshes_all_stages(tmp_path):
     info = _run_all(spec)
     g = zarr.open_group(str(spec.trajectory_store), mode="r")
     assert sorted(g["shape_id"][:]) == ["spot", "stanford-bunny"]
-    # At 600 vertices the bunny's ears turn 8-16 of its 1196 faces against the template's (0.67%
-    # with the paper's kernel, 1.1-1.3% with the shipped relaxation, which inverts fewer: 6.1% vs
-    # 8.0% against the target's normals; measured); the 5k-vertex figures are in data_specs/README.md
-    _assert_valid_meshes(g, info, chamfer_below=0.02, flipped_below=0.02, inverted_below=0.10)
+    # At 600 vertices (measured): the bunny folds 0.25% of its faces against the target's normals
+    # with the shipped coarse-to-fine levels (6.2% deformed straight toward it), with chamfer 2.5e-3
+    # (3.4e-3); spot 0% (0.5%). Against the template sphere's own faces 2.5% of the bunny's turn
+    # over (1.1% straight): its ears' faces turn past 90 degrees without folding. The 5k-vertex
+    # figures are in data_specs/README.md, "Sphere to mesh, coarse to fine"
+    _assert_valid_meshes(g, info, chamfer_below=0.003, flipped_below=0.04, inverted_below=0.01)
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     radii = np.linalg.norm(np.asarray(norm["points"][:]), axis=-1)
     assert radii.max() <= 1.0 + 1e-5, "unit_sphere convention: targets inside the template sphere"

@@ -41,6 +41,15 @@ of the loss: a redistribution of the vertices over the surface, as shrink-wrappi
 do, with the topology kept.  ``mu_j`` falls linearly from ``tangential_smoothing`` to
 ``tangential_smoothing_end``.
 
+Coarse to fine (``coarse_to_fine_levels`` = L > 0, mesh targets): deformed straight toward a
+shape with limbs, the shrinking sphere reaches the limbs' convex hull first and the chamfer's
+nearest-point pull then splits the surface spanning them into membranes and folds.  With levels
+the first ``coarse_to_fine_fraction`` of the steps deform toward L levels of the target's
+conformalized mean-curvature flow instead (:mod:`.scale_space`), the roundest first, each for an
+equal share of those steps; the rest toward the target.  Each level is near the one before, so
+the pull stays local and the limbs grow out of a blob.  The terms and the step are the kernel's
+own; only the chamfer's target changes (and with it the neighbour lists, rebuilt per level).
+
 CPU path: on a CPU `run` answers the neighbour queries from Verlet lists carried from step to
 step (:mod:`.verlet`: exact, most steps move a vertex far less than the lists' margin) and sums
 the terms in one compiled pass (:mod:`.fused_cpu`). It is 4.3x faster than the torch terms
@@ -119,6 +128,16 @@ class DDKConfig(DDKSection):
     def tangential(self, j: int) -> float:
         """Tangential relaxation of step j: linear from tangential_smoothing (j = 0) to tangential_smoothing_end."""
         return self._linear(self.tangential_smoothing, self.tangential_smoothing_end, j)
+
+    def level(self, j: int) -> int | None:
+        """Coarse-to-fine level row of step j (0 = the roundest), or None once the steps deform
+        toward the target itself: the first coarse_to_fine_fraction of the steps are split evenly
+        among the coarse_to_fine_levels levels."""
+        n = self.coarse_to_fine_levels
+        if n == 0:
+            return None
+        row = j // max(int(self.coarse_to_fine_fraction * self.steps) // n, 1)
+        return row if row < n else None
 
     def noise_std(self, j: int) -> float:
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
@@ -306,6 +325,7 @@ class DeformationKernel:
         normals: torch.Tensor | None,
         seeds: Sequence[int],
         progress: Callable[[int], None] | None = None,
+        levels: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> KernelResult:
         """Deform the template toward every target of the batch and keep the equispaced frames.
 
@@ -314,16 +334,29 @@ class DeformationKernel:
             seeds: one integer per shape; the noise of shape b depends only on seeds[b], so a
                 shape's trajectory does not depend on which batch it was computed in.
             progress: called with the number of steps done after every step.
+            levels: with ``coarse_to_fine_levels`` > 0, the coarse-to-fine targets: points and
+                normals (B, L, M', 3), L = coarse_to_fine_levels, roundest first
+                (`pipeline.geometry.scale_space.level_targets`); step j deforms toward row
+                ``config.level(j)``, and toward `points` once that is None.
         """
         c = self.config
         if len(seeds) != points.shape[0]:
             raise ValueError(f"DDK: got {len(seeds)} seeds for {points.shape[0]} shapes")
-        targets = self.prepare(points, normals)
+        if c.coarse_to_fine_levels and (levels is None or levels[0].shape[:2] != (points.shape[0], c.coarse_to_fine_levels)):
+            raise ValueError(f"DDK: coarse_to_fine_levels = {c.coarse_to_fine_levels} needs levels of shape "
+                             f"(B={points.shape[0]}, {c.coarse_to_fine_levels}, M, 3), got "
+                             f"{None if levels is None else tuple(levels[0].shape)}")
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         x = self.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
         kept = [x]
         state: dict = {}
+        row = -1
         for j in range(c.steps):
+            if j == 0 or c.level(j) != row:
+                # a new chamfer target: the neighbour lists of the last one do not hold for it
+                row, state = c.level(j), {}
+                targets = (self.prepare(points, normals) if row is None
+                           else self.prepare(levels[0][:, row], None if normals is None else levels[1][:, row]))
             x = self.step(x, targets, j, generators, state)
             if (j + 1) % c.interval == 0:
                 kept.append(x)

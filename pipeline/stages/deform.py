@@ -33,6 +33,7 @@ from rich.console import Console
 from data_specs import Spec, StoreError, create_store, snap_to_quantum, validate_store, write_shape
 
 from ..geometry.ddk import DDKConfig, DeformationKernel
+from ..geometry.scale_space import level_targets
 from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
 from ..sources import shape_seed
@@ -176,6 +177,14 @@ def open_or_create_store(spec: Spec, force: bool, console: Console) -> zarr.Grou
                                   f"--force rebuilds it at store_quantum_bits = {spec.ddk.store_quantum_bits}",
                                   soft_wrap=True)
                 return zarr.open_group(str(store), mode="r+")
+            missing = [(p, stage) for p, stage in ((spec.normalized_store, "normalize"), (spec.template_store, "template"))
+                       if not p.exists()]
+            if missing:
+                path, stage = missing[0]
+                raise StageError(
+                    f"{store}: its input {path} is missing, so its {info.n_complete} finished shapes cannot be checked "
+                    f"against it. Rebuild it with `ddm-pipeline {stage} {spec.path or 'SPEC'}` (it is deterministic: "
+                    f"the same spec and sources make the same store), then rerun this stage")
             raise StageError(
                 f"{store}: its inputs changed since it was written (the normalized shapes or the template "
                 f"differ); its {info.n_complete} finished shapes are of the old inputs. Rebuild it with "
@@ -261,6 +270,7 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
+    meshes = _target_meshes(spec) if spec.ddk.coarse_to_fine_levels and todo else None
     checked_grid = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
@@ -272,7 +282,8 @@ def run_ddk(
             points = _rows(group["target_points"], members)
             normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 else None
             seeds = [shape_seed(spec.experiment.seed, shape_ids[m]) for m in members]
-            result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds)
+            levels = coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev) if meshes is not None else None
+            result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds, levels=levels)
             frames = result.frames.cpu().numpy()
             chamfer = result.final_chamfer.cpu().numpy()
             if not checked_grid:  # the first batch tells: a spec's trajectories all move alike
@@ -323,6 +334,37 @@ def _rows(array: zarr.Array, members: list[int]) -> torch.Tensor:
     """Rows `members` (sorted) of a per-shape array, read as one contiguous slice."""
     block = np.asarray(array[members[0] : members[-1] + 1])
     return torch.from_numpy(block[np.asarray(members) - members[0]])
+
+
+def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[int], seeds: list[int], n_points: int,
+                           dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The `levels` argument of `DeformationKernel.run` for store rows `members` (their noise
+    seeds seed the level samples): points and normals (B, coarse_to_fine_levels, n_points, 3).
+    meshes: `_target_meshes(spec)`, or None to read it here."""
+    meshes = _target_meshes(spec) if meshes is None else meshes
+    c = spec.ddk
+    drawn = [level_targets(*_mesh_of(meshes, m, spec), c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
+                           c.coarse_to_fine_growth) for m, seed in zip(members, seeds)]
+    return tuple(torch.from_numpy(np.stack(a)).to(dev) for a in zip(*drawn))
+
+
+def _target_meshes(spec: Spec) -> zarr.Group:
+    """The normalised target meshes that coarse_to_fine_levels smooths (normalized.zarr/meshes)."""
+    if not spec.normalized_store.exists():
+        raise StageError(f"ddk: [ddk] coarse_to_fine_levels needs the target meshes of {spec.normalized_store}, "
+                         f"which is missing; run `ddm-pipeline normalize {spec.path or 'SPEC'}` first")
+    norm = read_normalized(spec)
+    if "meshes" not in norm:
+        raise StageError(f"ddk: [ddk] coarse_to_fine_levels smooths the target meshes, but {spec.normalized_store} "
+                         f"holds point clouds only; set coarse_to_fine_levels = 0 for this source")
+    return norm["meshes"]
+
+
+def _mesh_of(meshes: zarr.Group, m: int, spec: Spec) -> tuple[np.ndarray, np.ndarray]:
+    if str(m) not in meshes:
+        raise StageError(f"ddk: {spec.normalized_store} keeps no mesh of shape {m}; rebuild it with "
+                         f"`ddm-pipeline normalize {spec.path or 'SPEC'} --force`")
+    return np.asarray(meshes[str(m)]["vertices"][:], np.float64), np.asarray(meshes[str(m)]["faces"][:], np.int64)
 
 
 def _kernel(group: zarr.Group, spec: Spec, dev: torch.device, workers: int) -> DeformationKernel:
