@@ -140,6 +140,11 @@ class DDKSection:
     coarse_to_fine_dt: float = 0.0025
     coarse_to_fine_growth: float = 1.0
     coarse_to_fine_fraction: float = 0.6
+    # solver "arap": correspondences are nearest in (position, normal_weight * unit normal), the
+    # vertex normals against the target normals; linear from the first value to the second (0 = by
+    # position only)
+    normal_weight: float = 0.0
+    normal_weight_end: float = 0.0
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -167,6 +172,11 @@ class DDKSection:
             raise SpecError(f"{where}.coarse_to_fine_levels: {self.coarse_to_fine_levels} levels need at least one step "
                             f"each, but coarse_to_fine_fraction * steps = {self.steps * self.coarse_to_fine_fraction:g}; "
                             f"use fewer levels or more steps")
+        _at_least(where, "normal_weight", self.normal_weight, 0.0)
+        _at_least(where, "normal_weight_end", self.normal_weight_end, 0.0)
+        if max(self.normal_weight, self.normal_weight_end) > 0 and self.solver != "arap":
+            raise SpecError(f"{where}.normal_weight: normal-weighted correspondences are a part of solver = 'arap'; "
+                            f"set normal_weight and normal_weight_end to 0 or use solver = 'arap'")
         _at_least(where, "interval", self.interval, 1)
         if self.steps % self.interval:
             raise SpecError(f"{where}.interval: must divide steps ({self.steps}), got {self.interval}")
@@ -388,7 +398,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
-            "coarse_to_fine_fraction"),
+            "coarse_to_fine_fraction", "normal_weight", "normal_weight_end"),
 }
 
 SECTIONS: dict[str, type] = {

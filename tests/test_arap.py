@@ -160,3 +160,45 @@ def test_new_ddk_fields_at_their_defaults_keep_the_spec_hash(tmp_path):
     assert spec.precompute_sha256() == old
     changed = dataclasses.replace(spec, ddk=dataclasses.replace(spec.ddk, point_to_plane=0.9))
     assert changed.precompute_sha256() != old
+
+
+def test_normal_weighted_matches_keep_a_thin_slab_s_layers_apart():
+    """A slab 0.04 thick moved up by 0.05: by position alone the top layer's vertices match the
+    moved slab's bottom (nearer, facing the other way) and the fit lags; matched in (position,
+    0.1 * normal) they keep to their own side. Measured mean error 0.0052 by position, 0.0024 with
+    normals (1538 vertices, 100 ARAP steps)."""
+    import trimesh
+
+    from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+    from pipeline.geometry.topology import topology_from_faces
+
+    box = trimesh.creation.box(extents=(1.0, 1.0, 0.04))
+    for _ in range(4):
+        box = box.subdivide()
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    shift = np.array([0.0, 0.0, 0.05])
+    target = trimesh.Trimesh(v + shift, f, process=False)
+    points, face_index = trimesh.sample.sample_surface(target, 6000, seed=0)
+    normals = target.face_normals[face_index]
+    errors = {}
+    for nw in (0.0, 0.1):
+        cfg = DDKConfig(steps=100, interval=100, solver="arap", eta=0.2, lambda_e=0, lambda_n=0, lambda_l=0, lambda_p=0,
+                        arap_weight_start=10.0, arap_weight_end=10.0, point_to_plane=0.8, reverse_weight=0.1,
+                        noise_std_start=0.0, normal_weight=nw, normal_weight_end=nw)
+        kernel = DeformationKernel(cfg, torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v)))
+        out = kernel.run(torch.tensor(points, dtype=torch.float32)[None], torch.tensor(normals, dtype=torch.float32)[None],
+                         [0]).frames[0, 0].numpy()
+        errors[nw] = np.linalg.norm(out - (v + shift), axis=1).mean()
+    assert errors[0.1] < 0.6 * errors[0.0], errors
+    with pytest.raises(ValueError, match="normal_weight > 0 needs target normals"):
+        kernel.run(torch.tensor(points, dtype=torch.float32)[None], None, [0])
+
+
+def test_spec_refuses_normal_weight_without_the_arap_solver():
+    from data_specs.spec import DDKSection
+
+    with pytest.raises(SpecError, match="normal_weight"):
+        DDKSection(normal_weight=0.1).check("[ddk]")
+    with pytest.raises(SpecError, match="normal_weight_end"):
+        DDKSection(solver="arap", lambda_p=0.0, normal_weight_end=-1.0).check("[ddk]")
+    DDKSection(solver="arap", lambda_p=0.0, normal_weight=0.1, normal_weight_end=0.1).check("[ddk]")

@@ -125,6 +125,11 @@ class DDKConfig(DDKSection):
         frac = j / max(self.steps - 1, 1)
         return self.arap_weight_start * (self.arap_weight_end / self.arap_weight_start) ** frac
 
+    def normal_weight_at(self, j: int) -> float:
+        """Weight of the normals in step j's correspondences (solver 'arap'): linear from
+        normal_weight (j = 0) to normal_weight_end."""
+        return self._linear(self.normal_weight, self.normal_weight_end, j)
+
     def tangential(self, j: int) -> float:
         """Tangential relaxation of step j: linear from tangential_smoothing (j = 0) to tangential_smoothing_end."""
         return self._linear(self.tangential_smoothing, self.tangential_smoothing_end, j)
@@ -280,8 +285,19 @@ class DeformationKernel:
         warm: a start for the linear solve (the previous step's minimiser; default x).
         """
         c, topo = self.config, self.topology
-        _, idx_xy = targets.index.query(x, 1, distances=False)
-        _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1, distances=False)
+        nw = c.normal_weight_at(j)
+        if nw > 0:
+            # nearest in (position, nw * normal): across a thin feature (the lips, an eyelid) the
+            # two sides are near in position but not in normal, and a vertex keeps to its own side
+            if targets.normals is None:
+                raise ValueError("DDK: normal_weight > 0 needs target normals")
+            x_aug = torch.cat([x, nw * E.vertex_normals(x, topo)], -1)
+            y_aug = torch.cat([targets.points, nw * targets.normals], -1)
+            _, idx_xy = PointIndex(y_aug, c.workers).query(x_aug, 1, distances=False)
+            _, idx_yx = PointIndex(x_aug, c.workers).query(y_aug, 1, distances=False)
+        else:
+            _, idx_xy = targets.index.query(x, 1, distances=False)
+            _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1, distances=False)
         q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy[..., 0].to(x.device),
                                idx_yx[..., 0].to(x.device), c.point_to_plane, c.reverse_weight)
         w = c.lambda_c * w

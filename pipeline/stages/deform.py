@@ -280,7 +280,8 @@ def run_ddk(
             # With a limit, compute only what is written (trajectories don't depend on the batch).
             members = pending if limit else members
             points = _rows(group["target_points"], members)
-            normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 else None
+            # the normal term, and the ARAP solver's point-to-plane pull and normal-weighted matches
+            normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 or spec.ddk.solver == "arap" else None
             seeds = [shape_seed(spec.experiment.seed, shape_ids[m]) for m in members]
             levels = coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev) if meshes is not None else None
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds, levels=levels)
