@@ -156,6 +156,8 @@ class Targets:
     points: torch.Tensor  # (B, M, 3)
     normals: torch.Tensor | None  # (B, M, 3) unit, or None
     index: PointIndex
+    # {normal weight w: (points, w * normals) (B, M, 6) and its index}, built on first use
+    augmented: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclass
@@ -291,9 +293,13 @@ class DeformationKernel:
             # two sides are near in position but not in normal, and a vertex keeps to its own side
             if targets.normals is None:
                 raise ValueError("DDK: normal_weight > 0 needs target normals")
+            if nw not in targets.augmented:  # a constant weight builds the targets' index once
+                targets.augmented.clear()
+                y_aug = torch.cat([targets.points, nw * targets.normals], -1)
+                targets.augmented[nw] = (y_aug, PointIndex(y_aug, c.workers))
+            y_aug, y_index = targets.augmented[nw]
             x_aug = torch.cat([x, nw * E.vertex_normals(x, topo)], -1)
-            y_aug = torch.cat([targets.points, nw * targets.normals], -1)
-            _, idx_xy = PointIndex(y_aug, c.workers).query(x_aug, 1, distances=False)
+            _, idx_xy = y_index.query(x_aug, 1, distances=False)
             _, idx_yx = PointIndex(x_aug, c.workers).query(y_aug, 1, distances=False)
         else:
             _, idx_xy = targets.index.query(x, 1, distances=False)
