@@ -202,3 +202,32 @@ def test_spec_refuses_normal_weight_without_the_arap_solver():
     with pytest.raises(SpecError, match="normal_weight_end"):
         DDKSection(solver="arap", lambda_p=0.0, normal_weight_end=-1.0).check("[ddk]")
     DDKSection(solver="arap", lambda_p=0.0, normal_weight=0.1, normal_weight_end=0.1).check("[ddk]")
+
+
+def test_ddk_stage_gives_the_arap_solver_the_target_normals(tmp_path, monkeypatch):
+    """The ARAP solver's point-to-plane pull and normal-weighted matches need the target normals;
+    the stage once passed them only with lambda_n > 0, so point_to_plane did nothing in face stores."""
+    from rich.console import Console
+
+    from data_specs import SPECS_DIR
+    from pipeline.stages.deform import run_ddk
+    from pipeline.stages.normalize import run_normalize
+    from pipeline.stages.template import run_template
+
+    quiet = Console(quiet=True)
+    spec = load_spec(SPECS_DIR / "mesh_demo.toml").replace("experiment", output=str(tmp_path / "out"))
+    spec = spec.replace("source", count=1).replace("normalize", n_points=500)
+    spec = spec.replace("ddk", steps=2, interval=1, batch_size=1, solver="arap", eta=0.5, lambda_e=0.0, lambda_n=0.0,
+                        lambda_l=0.0, lambda_p=0.0, tangential_smoothing=0.0, tangential_smoothing_end=0.0)
+    run_normalize(spec, console=quiet)
+    run_template(spec, console=quiet, device="cpu")
+    seen = []
+    original = DeformationKernel.run
+
+    def spy(self, points, normals, seeds, progress=None, levels=None):
+        seen.append(normals)
+        return original(self, points, normals, seeds, progress, levels)
+
+    monkeypatch.setattr(DeformationKernel, "run", spy)
+    run_ddk(spec, device="cpu", console=quiet)
+    assert len(seen) == 1 and seen[0] is not None and seen[0].shape[-1] == 3
