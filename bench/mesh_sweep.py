@@ -14,7 +14,6 @@ as DIR/SHAPE.obj (MeshLab, Blender).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 import tomllib
@@ -30,7 +29,7 @@ from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality_report import quality_against_target, target_mesh
 from pipeline.sources import shape_seed
-from pipeline.stages.deform import coarse_to_fine_targets
+from pipeline.stages.deform import coarse_to_fine_targets, target_meshes
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -44,14 +43,15 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
     """Quality rows (dicts) of the DDK final frames of `shapes` with `overrides` on the spec's [ddk]
     (a path or a loaded Spec)."""
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
-    ddk = dataclasses.replace(spec.ddk, **overrides)
-    ddk.check("[ddk]")
+    spec = spec.replace("ddk", **overrides)  # validated again
+    ddk = spec.ddk
     store = TrajectoryStore(spec.trajectory_store)
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     template = torch.tensor(store.template_vertices)
     faces = store.template_faces
     kernel = DeformationKernel(DDKConfig.from_section(ddk), template, topology_from_faces(faces, len(template)))
     ids = list(store.shape_ids)
+    meshes = target_meshes(spec) if ddk.coarse_to_fine_levels else None  # read once, not per shape
     rows = []
     for name in shapes:
         if name not in ids:
@@ -61,8 +61,8 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         t0 = time.perf_counter()
         # the store's own noise seed: the spec's kernel reproduces the stored trajectory
         seed = shape_seed(spec.experiment.seed, name)
-        levels = (coarse_to_fine_targets(spec.replace("ddk", **overrides), None, [s], [seed], len(points), torch.device("cpu"))
-                  if ddk.coarse_to_fine_levels else None)
+        levels = (coarse_to_fine_targets(spec, meshes, [s], [seed], len(points), torch.device("cpu"))
+                  if meshes is not None else None)
         result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed], levels=levels)
         seconds = time.perf_counter() - t0
         v = result.frames[0, 0].double().numpy()

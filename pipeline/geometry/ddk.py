@@ -372,9 +372,9 @@ class DeformationKernel:
         x = self.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
         kept = [x]
         state: dict = {}
-        row = -1
+        row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
-            if j == 0 or c.level(j) != row:
+            if c.level(j) != row:
                 # a new chamfer target: the neighbour lists of the last one do not hold for it
                 row, state = c.level(j), {}
                 targets = (self.prepare(points, normals) if row is None

@@ -25,6 +25,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .surface import face_areas
+
 
 def cotangent_stiffness(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
     """(V, V) cotangent stiffness L (positive semi-definite: x^T L x = the Dirichlet energy):
@@ -46,16 +48,17 @@ def cotangent_stiffness(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matri
 
 def lumped_mass(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V,) barycentric vertex areas: a third of the area of every incident face."""
-    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    return np.bincount(f.ravel(), weights=np.repeat(area / 3, 3), minlength=len(v))
+    f = np.asarray(faces, np.int64)
+    return np.bincount(f.ravel(), weights=np.repeat(face_areas(vertices, f) / 3, 3), minlength=len(vertices))
 
 
-def _normalized_like(x: np.ndarray, faces: np.ndarray, center: np.ndarray, area: float) -> np.ndarray:
-    """x moved to `center` (area-weighted centroid) and scaled to surface area `area`."""
+def _to_unit_area(x: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """x moved to its area-weighted centroid and scaled to unit surface area, with that centroid
+    (3,) and the scale (x = centroid + scale * unit)."""
     mass = lumped_mass(x, faces)
-    x = x - (mass[:, None] * x).sum(0) / mass.sum()
-    return center + x * np.sqrt(area / mass.sum())
+    center = (mass[:, None] * x).sum(0) / mass.sum()
+    scale = float(np.sqrt(mass.sum()))
+    return (x - center) / scale, center, scale
 
 
 def conformal_flow(vertices: np.ndarray, faces: np.ndarray, steps: int, dt: float, growth: float = 1.0) -> np.ndarray:
@@ -70,21 +73,17 @@ def conformal_flow(vertices: np.ndarray, faces: np.ndarray, steps: int, dt: floa
     f = np.asarray(faces, np.int64)
     if steps < 0 or dt <= 0 or growth <= 0:
         raise ValueError(f"conformal_flow: steps must be >= 0, dt and growth > 0, got {steps}, {dt}, {growth}")
-    mass0 = lumped_mass(v0, f)
-    area = float(mass0.sum())
-    center = (mass0[:, None] * v0).sum(0) / area
+    area = lumped_mass(v0, f).sum()
     if not np.isfinite(area) or area <= 0:
         raise ValueError("conformal_flow: the mesh has no area")
-    unit = (v0 - center) / np.sqrt(area)  # unit area: dt means the same for every input
-    stiffness = cotangent_stiffness(unit, f)
+    x, center, scale = _to_unit_area(v0, f)  # unit area: dt means the same for every input
+    stiffness = cotangent_stiffness(x, f)
     levels = [v0]
-    x = unit
     for k in range(steps):
         mass = lumped_mass(x, f)
         system = (sp.diags(mass) + dt * growth**k * stiffness).tocsc()
-        x = spla.splu(system).solve(mass[:, None] * x)
-        x = _normalized_like(x, f, np.zeros(3), 1.0)
-        levels.append(center + x * np.sqrt(area))
+        x, _, _ = _to_unit_area(spla.splu(system).solve(mass[:, None] * x), f)
+        levels.append(center + scale * x)
     return np.stack(levels)
 
 
@@ -119,5 +118,4 @@ def level_targets(vertices: np.ndarray, faces: np.ndarray, n_levels: int, dt: fl
         u[outside], w[outside] = 1 - u[outside], 1 - w[outside]
         points.append(corners[face, 0] + u[:, None] * e1[face] + w[:, None] * e2[face])
         normals.append(cross[face] / np.maximum(2 * area[face], 1e-300)[:, None])
-    points, normals = np.stack(points), np.stack(normals)
-    return points.astype(np.float32), normals.astype(np.float32)
+    return np.stack(points).astype(np.float32), np.stack(normals).astype(np.float32)

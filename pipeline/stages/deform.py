@@ -270,7 +270,7 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
-    meshes = _target_meshes(spec) if spec.ddk.coarse_to_fine_levels and todo else None
+    meshes = target_meshes(spec) if spec.ddk.coarse_to_fine_levels and todo else None
     checked_grid = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
@@ -341,19 +341,17 @@ def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[
                            dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """The `levels` argument of `DeformationKernel.run` for store rows `members` (their noise
     seeds seed the level samples): points and normals (B, coarse_to_fine_levels, n_points, 3).
-    meshes: `_target_meshes(spec)`, or None to read it here."""
-    meshes = _target_meshes(spec) if meshes is None else meshes
+    meshes: `target_meshes(spec)`, or None to read it here."""
+    meshes = target_meshes(spec) if meshes is None else meshes
     c = spec.ddk
     drawn = [level_targets(*_mesh_of(meshes, m, spec), c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
                            c.coarse_to_fine_growth) for m, seed in zip(members, seeds)]
     return tuple(torch.from_numpy(np.stack(a)).to(dev) for a in zip(*drawn))
 
 
-def _target_meshes(spec: Spec) -> zarr.Group:
-    """The normalised target meshes that coarse_to_fine_levels smooths (normalized.zarr/meshes)."""
-    if not spec.normalized_store.exists():
-        raise StageError(f"ddk: [ddk] coarse_to_fine_levels needs the target meshes of {spec.normalized_store}, "
-                         f"which is missing; run `ddm-pipeline normalize {spec.path or 'SPEC'}` first")
+def target_meshes(spec: Spec) -> zarr.Group:
+    """The normalised target meshes that coarse_to_fine_levels smooths (normalized.zarr/meshes);
+    `read_normalized` names a missing or stale store and the command that rebuilds it."""
     norm = read_normalized(spec)
     if "meshes" not in norm:
         raise StageError(f"ddk: [ddk] coarse_to_fine_levels smooths the target meshes, but {spec.normalized_store} "
