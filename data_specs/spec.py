@@ -145,6 +145,12 @@ class DDKSection:
     # position only)
     normal_weight: float = 0.0
     normal_weight_end: float = 0.0
+    # solver "arap", open templates (a face mask): the template's border vertices are also pulled
+    # onto the target's border, found in its samples (outline, mouth and eye openings), with this
+    # weight (0 = off); each target border point pulls its nearest border vertex with
+    # border_reverse_weight times that
+    border_weight: float = 0.0
+    border_reverse_weight: float = 3.0
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -177,6 +183,11 @@ class DDKSection:
         if max(self.normal_weight, self.normal_weight_end) > 0 and self.solver != "arap":
             raise SpecError(f"{where}.normal_weight: normal-weighted correspondences are a part of solver = 'arap'; "
                             f"set normal_weight and normal_weight_end to 0 or use solver = 'arap'")
+        _at_least(where, "border_weight", self.border_weight, 0.0)
+        _at_least(where, "border_reverse_weight", self.border_reverse_weight, 0.0)
+        if self.border_weight > 0 and self.solver != "arap":
+            raise SpecError(f"{where}.border_weight: border matches are a part of solver = 'arap'; "
+                            f"set border_weight = 0 or use solver = 'arap'")
         _at_least(where, "interval", self.interval, 1)
         if self.steps % self.interval:
             raise SpecError(f"{where}.interval: must divide steps ({self.steps}), got {self.interval}")
@@ -398,7 +409,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
-            "coarse_to_fine_fraction", "normal_weight", "normal_weight_end"),
+            "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
+            "border_reverse_weight"),
 }
 
 SECTIONS: dict[str, type] = {

@@ -66,3 +66,18 @@ def test_face_kernel_follows_the_motion_better_than_the_paper_kernel(faces):
     print("error / true displacement, paper kernel", paper.round(3), "face kernel", ours.round(3))
     assert np.all(ours < 0.93 * paper), (paper, ours)
     assert np.all(ours < 0.95), ours
+
+
+@pytest.mark.slow
+def test_border_matches_open_the_jaw(faces):
+    """jawOpen's chin moves along the skin, which nearest-point matches do not see; the mask's
+    borders (the lower lip's, the chin's outline) move with it, and the border matches see them.
+    Measured at these 100 steps: jawOpen 0.867 -> 0.367, mouthSmile_L 0.763 -> 0.735."""
+    section = load_spec(SPECS_DIR / "face_ict.toml").ddk
+    assert section.border_weight > 0
+    with_borders = _run(section, faces)
+    without = _run(replace(section, border_weight=0.0), faces)
+    print("error / true displacement, without border matches", without.round(3), "with", with_borders.round(3))
+    jaw_open = EXPRESSIONS.index("jawOpen")
+    assert with_borders[jaw_open] < 0.7 * without[jaw_open], (without, with_borders)
+    assert np.all(with_borders < without + 0.02), (without, with_borders)

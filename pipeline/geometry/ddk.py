@@ -20,7 +20,11 @@ target surface (see :mod:`pipeline.geometry.arap`).  There each step moves x a f
 toward the minimiser of the chamfer's quadratic model plus an as-rigid-as-possible term against
 the template, whose weight falls geometrically from ``arap_weight_start`` to ``arap_weight_end``
 (stiff first: the large coherent motions, then the detail).  A preconditioned (Gauss-Newton)
-step on the same kind of loss; the noise is added as in the gradient kernel.
+step on the same kind of loss; the noise is added as in the gradient kernel.  On an open template
+(a face mask, ``border_weight`` > 0) the template's border vertices are also pulled onto the
+borders found in the target's samples (:mod:`pipeline.geometry.borders`): where the jaw opens the
+skin moves along itself, which no nearest-point match sees, but the lower lip's border and the
+chin's outline move with it.
 
 Gradient smoothing (``smoothing_passes`` > 0, point clouds and meshes alike): the chamfer pull
 is a per-point field, so neighbouring points pulled to different nearest targets move apart and
@@ -74,11 +78,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from data_specs import DDKSection
 
 from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
+from .borders import (BORDER_SMOOTHING_PASSES, border_anchors, border_edges, mesh_border_outward,
+                      mesh_border_vertices, sample_borders, smooth_along_border)
 from .fused_cpu import FusedTerms
 from .neighbors import PointIndex, drop_self
 from .grid_nn import UniformGrid, median_spacing
@@ -158,6 +165,9 @@ class Targets:
     index: PointIndex
     # {normal weight w: (points, w * normals) (B, M, 6) and its index}, built on first use
     augmented: dict = dataclasses.field(default_factory=dict)
+    # border_weight > 0: per shape, the border points found in its samples, their outward
+    # directions and a KD-tree over them (`borders.sample_borders`), float64 numpy
+    borders: list | None = None
 
 
 @dataclass
@@ -191,6 +201,18 @@ class DeformationKernel:
         self._delta_template = (
             E.laplacian_coordinates(template.unsqueeze(0), self.topology) if self.topology is not None else None
         )
+        self._border = None
+        if config.border_weight > 0:
+            faces = self.topology.faces.cpu().numpy()
+            border_vertices = np.flatnonzero(mesh_border_vertices(faces, self.topology.n_vertices))
+            if border_vertices.size == 0:
+                raise ValueError("DDK: border_weight > 0 but the template has no border (a closed mesh); "
+                                 "set [ddk] border_weight = 0")
+            edges = border_edges(faces)
+            position = np.full(self.topology.n_vertices, -1)
+            position[border_vertices] = np.arange(border_vertices.size)
+            along = position[edges[0]]  # border-vertex neighbour pairs, both directions
+            self._border = (border_vertices, edges, np.concatenate([along, along[:, ::-1]]))
         self._smoothing_graph = None
         if max(config.smoothing_passes, config.smoothing_passes_end) > 0:
             k = min(config.smoothing_k, template.shape[0] - 1)
@@ -204,7 +226,16 @@ class DeformationKernel:
         points = points.to(self.template.device, self.template.dtype)
         if normals is not None:
             normals = normals.to(self.template.device, self.template.dtype)
-        return Targets(points, normals, PointIndex(points, self.config.workers))
+        borders = None
+        if self._border is not None:
+            if normals is None:
+                raise ValueError("DDK: border_weight > 0 needs target normals (the border test looks in each "
+                                 "sample's tangent plane)")
+            borders = []
+            for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
+                on_border, outward, edge = sample_borders(y, n)
+                borders.append((edge[on_border], outward[on_border], cKDTree(edge[on_border])))
+        return Targets(points, normals, PointIndex(points, self.config.workers), borders=borders)
 
     def gradient(self, x: torch.Tensor, targets: Targets, chamfer: bool = True,
                  state: dict | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -306,11 +337,34 @@ class DeformationKernel:
             _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1, distances=False)
         q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy[..., 0].to(x.device),
                                idx_yx[..., 0].to(x.device), c.point_to_plane, c.reverse_weight)
+        if self._border is not None:
+            q, w = self._with_border_anchors(x, targets, q, w)
         w = c.lambda_c * w
         lam = c.arap_weight(j)
         rotations = one_ring_rotations(x, self.template, topo, self._adjacency)
         rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
         return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
+
+    def _with_border_anchors(self, x: torch.Tensor, targets: Targets, q: torch.Tensor,
+                             w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The chamfer anchors q (B, V, 3), w (B, V) with the border matches (weight border_weight)
+        added at the border vertices: each such vertex's anchors are summed as weighted quadratics."""
+        border_vertices, edges, along = self._border
+        faces = self.topology.faces.cpu().numpy()
+        q, w = q.clone(), w.clone()
+        xs = x.detach().double().cpu().numpy()
+        idx = torch.from_numpy(border_vertices).to(x.device)
+        for b, (edge, edge_outward, tree) in enumerate(targets.borders):
+            outward = mesh_border_outward(xs[b], faces, edges)[border_vertices]
+            qb, wb = border_anchors(xs[b][border_vertices], outward, edge, edge_outward, tree,
+                                    self.config.border_reverse_weight)
+            qb = smooth_along_border(qb, wb, xs[b][border_vertices], along, BORDER_SMOOTHING_PASSES)
+            wb = torch.from_numpy(self.config.border_weight * wb).to(w.dtype).to(x.device)
+            qb = torch.from_numpy(qb).to(q.dtype).to(x.device)
+            w_old = w[b, idx]
+            w[b, idx] = w_old + wb
+            q[b, idx] = (w_old.unsqueeze(-1) * q[b, idx] + wb.unsqueeze(-1) * qb) / w[b, idx].unsqueeze(-1)
+        return q, w
 
     def step(self, x: torch.Tensor, targets: Targets, j: int, generators: Sequence[torch.Generator],
              state: dict | None = None) -> torch.Tensor:
