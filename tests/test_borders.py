@@ -72,6 +72,14 @@ def test_sample_borders_find_the_outline_of_a_sampled_square():
     assert np.allclose(np.linalg.norm(outward, axis=1), 1.0)
 
 
+def test_an_isolated_sample_is_not_taken_for_a_border():
+    y, n = _square_samples(2000, seed=0)
+    y = np.concatenate([y, [[3.0, 3.0, 0.0]]])  # no neighbour within the radius: no direction to face
+    n = np.concatenate([n, [[0.0, 0.0, 1.0]]])
+    on_border, _, _ = sample_borders(y, n)
+    assert not on_border[-1] and on_border[:-1].sum() > 50
+
+
 def test_sample_borders_refuse_too_few_samples():
     y, n = _square_samples(20, seed=0)
     with pytest.raises(ValueError, match="20 samples"):

@@ -72,11 +72,11 @@ def sample_borders(points: np.ndarray, normals: np.ndarray, neighbours: int = 25
     angle = np.arctan2(np.einsum("mkc,mc->mk", rel, e2), np.einsum("mkc,mc->mk", rel, e1))
     angle = np.sort(np.where(inside, angle, np.inf), axis=1)  # the neighbours first, in order
     count = inside.sum(1)
-    with np.errstate(invalid="ignore"):  # inf - inf past the last neighbour
-        steps = np.diff(angle, axis=1)
-    steps[~np.isfinite(steps)] = 0.0  # a step that leaves the neighbours
     last = np.take_along_axis(angle, np.maximum(count - 1, 0)[:, None], axis=1)[:, 0]
-    wrap = angle[:, 0] + 2.0 * np.pi - last
+    with np.errstate(invalid="ignore"):  # inf - inf past the last neighbour (or with none)
+        steps = np.diff(angle, axis=1)
+        wrap = angle[:, 0] + 2.0 * np.pi - last
+    steps[~np.isfinite(steps)] = 0.0  # a step that leaves the neighbours
     widest = steps.argmax(1)
     inner = steps[np.arange(m), widest]
     start = np.where(wrap >= inner, last, angle[np.arange(m), widest])
@@ -85,7 +85,8 @@ def sample_borders(points: np.ndarray, normals: np.ndarray, neighbours: int = 25
     outward = np.cos(middle)[:, None] * e1 + np.sin(middle)[:, None] * e2
     # The border itself lies beyond the samples that see it: by BORDER_DEPTH radii at the median.
     to_edge = BORDER_DEPTH * radius
-    return gap > np.radians(gap_degrees), outward, points + to_edge * outward
+    # a sample with under 3 neighbours has no direction to face: not taken for a border
+    return (gap > np.radians(gap_degrees)) & (count >= 3), outward, points + to_edge * outward
 
 
 def mesh_border_outward(vertices: np.ndarray, faces: np.ndarray, border_faces: tuple[np.ndarray, np.ndarray]) -> np.ndarray:

@@ -212,7 +212,7 @@ class DeformationKernel:
             position = np.full(self.topology.n_vertices, -1)
             position[border_vertices] = np.arange(border_vertices.size)
             along = position[edges[0]]  # border-vertex neighbour pairs, both directions
-            self._border = (border_vertices, edges, np.concatenate([along, along[:, ::-1]]))
+            self._border = (border_vertices, edges, np.concatenate([along, along[:, ::-1]]), faces)
         self._smoothing_graph = None
         if max(config.smoothing_passes, config.smoothing_passes_end) > 0:
             k = min(config.smoothing_k, template.shape[0] - 1)
@@ -349,8 +349,7 @@ class DeformationKernel:
                              w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The chamfer anchors q (B, V, 3), w (B, V) with the border matches (weight border_weight)
         added at the border vertices: each such vertex's anchors are summed as weighted quadratics."""
-        border_vertices, edges, along = self._border
-        faces = self.topology.faces.cpu().numpy()
+        border_vertices, edges, along, faces = self._border
         q, w = q.clone(), w.clone()
         xs = x.detach().double().cpu().numpy()
         idx = torch.from_numpy(border_vertices).to(x.device)
