@@ -1,5 +1,7 @@
 """Borders of open surfaces: mesh borders, borders found in samples, border anchors, the kernel's use."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -54,7 +56,7 @@ def test_sample_borders_find_the_outline_of_a_sampled_square():
     radius = np.median(cKDTree(y).query(y, 26)[0][:, -1])
     # the detections lie in the band a 150-degree gap allows (0.26 radius, with slack for the
     # random neighbourhoods) but for a few interior samples whose random neighbours leave a gap
-    # (7 of 7481 measured), and the band itself is mostly found
+    # (0.1-0.2% measured), and the band itself is mostly found
     assert on_border.sum() > 100
     inner = to_outline > 0.4 * radius
     assert (on_border & inner).sum() < 0.003 * inner.sum()
@@ -99,6 +101,11 @@ def test_border_anchors_by_hand():
     assert q[0] == pytest.approx((np.array([-0.1, 0, 0]) + 3 * edge[0] + 3 * edge[1]) / 7)
     # vertex 1: the only point near it faces the other way: no anchor
     assert w[1] == 0.0 and np.all(q[1] == x[1])
+    # a vertex whose own nearest point faces the other way takes the nearest that faces its way
+    edge2 = np.array([[0.05, 0.0, 0.0], [-0.1, 0.3, 0.0]])  # nearest faces +x, the other -x
+    edge2_out = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    q2, w2 = border_anchors(x[:1], x_out[:1], edge2, edge2_out, cKDTree(edge2), reverse_weight=3.0, across_only=False)
+    assert w2[0] == pytest.approx(4.0) and q2[0] == pytest.approx(edge2[1])  # own pull and the reverse: both (-0.1, 0.3, 0)
     # across the border only: the same weights, each pull only along the points' outward -x
     q, w = border_anchors(x, x_out, edge, edge_out, cKDTree(edge), reverse_weight=3.0)
     assert w[0] == pytest.approx(7.0) and q[0] == pytest.approx([-0.1, 0.0, 0.0])
@@ -146,7 +153,7 @@ def test_border_matches_see_a_sheet_slide_along_itself():
     """A flat sheet moved 0.1 along itself: nearest-point matches see the motion only through the
     few samples beyond the sheet's outline, so the plain kernel keeps 27% of it; with the border
     matches the outline is pulled across and drags the sheet: 60% (measured mean errors 0.0732
-    and 0.0402 after 150 steps)."""
+    and 0.0402 after 150 steps; asserted: under 0.7x)."""
     v, f = _grid(21)
     shift = np.array([0.1, 0.0, 0.0])
     points, normals = _square_samples(6000, seed=1)
@@ -162,6 +169,19 @@ def test_border_matches_see_a_sheet_slide_along_itself():
     assert errors[20.0] < 0.7 * errors[0.0], errors
 
 
+def test_border_matches_of_a_batch_are_those_of_each_shape_alone():
+    v, f = _grid(11)
+    kernel = DeformationKernel(replace(_sheet_config(20.0), steps=20, interval=20), torch.tensor(v, dtype=torch.float32),
+                               topology_from_faces(f, len(v)))
+    targets = [_square_samples(1500, seed=s) for s in (2, 3)]
+    points = torch.tensor(np.stack([p + [0.05 * s, 0, 0] for s, (p, _) in enumerate(targets)]), dtype=torch.float32)
+    normals = torch.tensor(np.stack([n for _, n in targets]), dtype=torch.float32)
+    both = kernel.run(points, normals, [0, 1]).frames[:, 0]
+    for b in range(2):
+        alone = kernel.run(points[b:b + 1], normals[b:b + 1], [b]).frames[0, 0]
+        assert torch.allclose(both[b], alone, atol=1e-4)  # the batched CG solve stops on the slowest shape
+
+
 def test_border_matches_need_an_open_template_and_target_normals():
     import trimesh
 
@@ -174,3 +194,12 @@ def test_border_matches_need_an_open_template_and_target_normals():
     points, _ = _square_samples(500, seed=0)
     with pytest.raises(ValueError, match="border_weight > 0 needs target normals"):
         kernel.prepare(torch.tensor(points, dtype=torch.float32)[None], None)
+    with pytest.raises(ValueError, match="solver 'arap'"):
+        DeformationKernel(replace(_sheet_config(20.0), solver="gradient"), torch.tensor(v, dtype=torch.float32),
+                          topology_from_faces(f, len(v)))
+    # a target without borders (a closed surface's samples): no border pulls, nothing breaks
+    sphere_points = torch.tensor(sphere.sample(800, seed=0) * 0.1 + 0.5, dtype=torch.float32)[None]
+    sphere_normals = torch.nn.functional.normalize(sphere_points - 0.5, dim=-1)
+    targets = kernel.prepare(sphere_points, sphere_normals)
+    assert len(targets.borders[0][0]) < 5
+    assert torch.isfinite(kernel.run(sphere_points, sphere_normals, [0]).frames).all()

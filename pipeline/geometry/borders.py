@@ -9,8 +9,8 @@ is still only an unordered set of samples with normals.
 A sample lies on a border when its neighbours, seen in its tangent plane, leave an angular gap
 wider than ``gap_degrees``: inside the surface the neighbours surround it, on a border they fill
 a half-disk (a gap of 180 degrees).  With about 25 neighbours an interior sample's widest gap
-rarely exceeds 150 degrees: 4-9 of ~7500 interior samples of a uniformly sampled square
-(tests/test_borders.py), where the matches' outward-direction test refuses most of them.
+rarely exceeds 150 degrees: about 0.1-0.2% of the interior samples of a uniformly sampled square
+(tests/test_borders.py bounds it at 0.3%), and the matches' outward-direction test refuses most.
 
 Letters: V vertices, F faces, M samples.  Units: the data's.
 """
@@ -21,12 +21,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 # Median depth of the samples found on a border, in neighbourhood radii: 0.10-0.12 on uniformly
-# sampled straight borders at 3,000-20,000 samples (tests/test_borders.py checks it).
+# sampled straight borders at 3,000-20,000 samples (tests/test_borders.py checks it at 8,000).
 BORDER_DEPTH = 0.11
 # Passes of `smooth_along_border` per step: on four shared expressions the border's zig-zag (mean
 # distance of a border vertex from its two neighbours' midpoint) fell from 1.5-1.7x the true
 # border's to 1.1x, at the same per-vertex error (data_specs/README.md, "Border matches").
 BORDER_SMOOTHING_PASSES = 4
+# A border vertex's own pull goes to the nearest of this many border points that faces its way.
+OWN_CANDIDATES = 8
 
 
 def mesh_border_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -40,7 +42,7 @@ def mesh_border_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
 
 
 def sample_borders(points: np.ndarray, normals: np.ndarray, neighbours: int = 25,
-                   gap_degrees: float = 150.0, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   gap_degrees: float = 150.0, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which samples (M, 3) with unit normals (M, 3) lie on a border of the surface, and where it faces.
 
     Returns: on_border (M,) bool; outward (M, 3) the unit tangent direction through the middle of
@@ -54,6 +56,7 @@ def sample_borders(points: np.ndarray, normals: np.ndarray, neighbours: int = 25
     """
     points = np.asarray(points, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
     m = len(points)
     if m <= neighbours:
         raise ValueError(f"sample_borders: {m} samples, need more than neighbours = {neighbours}")
@@ -126,9 +129,10 @@ def border_anchors(x_border: np.ndarray, x_outward: np.ndarray, edge: np.ndarray
     ``reverse_weight``, if their outward directions agree (dot >= min_agreement: an upper lid's
     border is not pulled onto the lower lid's, an eye's not onto the outline's).  A vertex that
     one or more accepted points pull is also pulled, with weight 1, toward its own nearest border
-    point; a vertex that no point pulls gets weight 0 (a closed mouth has no border to match).
+    point among the OWN_CANDIDATES nearest whose outward direction agrees (none agreeing: no such
+    pull); a vertex that no point pulls gets weight 0 (a closed mouth has no border to match).
     across_only: each pull moves the vertex only across the border (along the point's outward
-    direction) and leaves it free along the border, which the sparse border points cannot place.
+    direction) and does not pull it along the border, which the sparse border points cannot place.
 
     Args: x_border (Vb, 3) the template's border vertices now, x_outward (Vb, 3) their outward
         directions (:func:`mesh_border_outward`); edge (Mb, 3) the target's border points and
@@ -153,10 +157,16 @@ def border_anchors(x_border: np.ndarray, x_outward: np.ndarray, edge: np.ndarray
     pulled_to = np.zeros_like(x_border)
     np.add.at(pulled_to, pulled, anchor(x_border[pulled], edge[accepted], edge_outward[accepted]))
     matched = np.flatnonzero(count > 0)
-    _, nearest_edge = edge_tree.query(x_border[matched])
-    own = anchor(x_border[matched], edge[nearest_edge], edge_outward[nearest_edge])
-    w[matched] = 1.0 + reverse_weight * count[matched]
-    q[matched] = (own + reverse_weight * pulled_to[matched]) / w[matched, None]
+    k = min(OWN_CANDIDATES, len(edge))
+    _, candidates = edge_tree.query(x_border[matched], k)
+    candidates = candidates.reshape(len(matched), k)
+    agrees = np.einsum("vkc,vc->vk", edge_outward[candidates], x_outward[matched]) >= min_agreement
+    has_own = agrees.any(1)
+    nearest_edge = candidates[np.arange(len(matched)), agrees.argmax(1)]  # the nearest that agrees
+    own = anchor(x_border[matched], edge[nearest_edge], edge_outward[nearest_edge]) * has_own[:, None]
+    w[matched] = has_own + reverse_weight * count[matched]
+    q[matched] = (own + reverse_weight * pulled_to[matched]) / np.maximum(w[matched, None], 1e-300)
+    q[w == 0] = x_border[w == 0]  # reverse_weight 0 and nothing agreeing of its own
     return q, w
 
 
@@ -168,7 +178,8 @@ def smooth_along_border(q: np.ndarray, w: np.ndarray, x_border: np.ndarray, pair
     vertices are pulled by different amounts and the border zig-zags; the true motion of a border
     is smooth along it.  pairs (P, 2): border-vertex neighbour pairs (indices into x_border, both
     directions); w (Vb,) the anchors' weights, which also weigh the average (0: no pull to share).
-    Returns q (Vb, 3) with the smoothed pulls.
+    Returns q (Vb, 3) with the smoothed pulls (a vertex without a pull of its own gets its
+    neighbours', which the kernel ignores: its weight stays 0).
     """
     pull = (q - x_border) * w[:, None]
     weight = w.copy()

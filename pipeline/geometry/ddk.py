@@ -203,16 +203,18 @@ class DeformationKernel:
         )
         self._border = None
         if config.border_weight > 0:
+            if config.solver != "arap" or self.topology is None:
+                raise ValueError("DDK: border_weight > 0 is a part of solver 'arap' on a mesh template")
             faces = self.topology.faces.cpu().numpy()
             border_vertices = np.flatnonzero(mesh_border_vertices(faces, self.topology.n_vertices))
             if border_vertices.size == 0:
                 raise ValueError("DDK: border_weight > 0 but the template has no border (a closed mesh); "
                                  "set [ddk] border_weight = 0")
-            edges = border_edges(faces)
+            edges, opposite = border_edges(faces)
             position = np.full(self.topology.n_vertices, -1)
             position[border_vertices] = np.arange(border_vertices.size)
-            along = position[edges[0]]  # border-vertex neighbour pairs, both directions
-            self._border = (border_vertices, edges, np.concatenate([along, along[:, ::-1]]), faces)
+            along = position[edges]  # border-vertex neighbour pairs, both directions
+            self._border = (border_vertices, (edges, opposite), np.concatenate([along, along[:, ::-1]]), faces)
         self._smoothing_graph = None
         if max(config.smoothing_passes, config.smoothing_passes_end) > 0:
             k = min(config.smoothing_k, template.shape[0] - 1)
