@@ -72,7 +72,7 @@ def test_face_kernel_follows_the_motion_better_than_the_paper_kernel(faces):
 def test_border_matches_open_the_jaw(faces):
     """jawOpen's chin moves along the skin, which nearest-point matches do not see; the mask's
     borders (the lower lip's, the chin's outline) move with it, and the border matches see them.
-    Measured at these 100 steps: jawOpen 0.867 -> 0.365, mouthSmile_L 0.763 -> 0.744."""
+    Measured at these 100 steps: jawOpen 0.867 -> 0.353, mouthSmile_L 0.763 -> 0.747."""
     section = load_spec(SPECS_DIR / "face_ict.toml").ddk
     assert section.border_weight > 0
     with_borders = _run(section, faces)

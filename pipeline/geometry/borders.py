@@ -27,6 +27,11 @@ BORDER_DEPTH = 0.11
 # distance of a border vertex from its two neighbours' midpoint) fell from 1.5-1.7x the true
 # border's to 1.1x, at the same per-vertex error (data_specs/README.md, "Border matches").
 BORDER_SMOOTHING_PASSES = 4
+# Each step's border pulls (the kernel's) are this share of the new ones and the rest of the
+# previous step's: with 1 (no memory) the trajectories' path length over their straight-line
+# length rose to 2.00 on eyeBlink_L and 1.75 on combo_038 (1.07 / 1.15 without border matches);
+# with 0.1, 1.33 / 1.26, the error within 0.025 (0.03: 1.40 / 1.32).
+BORDER_PULL_MEMORY = 0.1
 # A border vertex's own pull goes to the nearest of this many border points that faces its way.
 OWN_CANDIDATES = 8
 

@@ -84,8 +84,8 @@ from data_specs import DDKSection
 
 from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
-from .borders import (BORDER_SMOOTHING_PASSES, border_anchors, border_edges, mesh_border_outward,
-                      mesh_border_vertices, sample_borders, smooth_along_border)
+from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchors, border_edges,
+                      mesh_border_outward, mesh_border_vertices, sample_borders, smooth_along_border)
 from .fused_cpu import FusedTerms
 from .neighbors import PointIndex, drop_self
 from .grid_nn import UniformGrid, median_spacing
@@ -168,6 +168,8 @@ class Targets:
     # border_weight > 0: per shape, the border points found in its samples, their outward
     # directions and a KD-tree over them (`borders.sample_borders`), float64 numpy
     borders: list | None = None
+    # per shape, the previous step's border pulls (Vb, 3) and weights (Vb,), for their running mean
+    border_memory: dict = dataclasses.field(default_factory=dict)
 
 
 @dataclass
@@ -360,6 +362,15 @@ class DeformationKernel:
             qb, wb = border_anchors(xs[b][border_vertices], outward, edge, edge_outward, tree,
                                     self.config.border_reverse_weight)
             qb = smooth_along_border(qb, wb, xs[b][border_vertices], along, BORDER_SMOOTHING_PASSES)
+            # a running mean over the steps: matches that switch on and off from step to step
+            # would otherwise shake the border back and forth (the trajectories the model imitates)
+            pull = (qb - xs[b][border_vertices]) * wb[:, None]
+            if b in targets.border_memory:
+                old_pull, old_wb = targets.border_memory[b]
+                pull = (1.0 - BORDER_PULL_MEMORY) * old_pull + BORDER_PULL_MEMORY * pull
+                wb = (1.0 - BORDER_PULL_MEMORY) * old_wb + BORDER_PULL_MEMORY * wb
+            targets.border_memory[b] = (pull, wb)
+            qb = xs[b][border_vertices] + pull / np.maximum(wb, 1e-300)[:, None]
             wb = torch.from_numpy(self.config.border_weight * wb).to(w.dtype).to(x.device)
             qb = torch.from_numpy(qb).to(q.dtype).to(x.device)
             w_old = w[b, idx]
