@@ -38,11 +38,8 @@ OWN_CANDIDATES = 8
 
 def mesh_border_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(V,) bool: the vertices on an edge that only one face uses (faces (F, 3) int)."""
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    unique, count = np.unique(edges, axis=0, return_counts=True)
     border = np.zeros(n_vertices, dtype=bool)
-    border[unique[count == 1].ravel()] = True
+    border[border_edges(faces)[0].ravel()] = True
     return border
 
 

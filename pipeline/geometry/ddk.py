@@ -230,16 +230,18 @@ class DeformationKernel:
         points = points.to(self.template.device, self.template.dtype)
         if normals is not None:
             normals = normals.to(self.template.device, self.template.dtype)
+        index = PointIndex(points, self.config.workers)
         borders = None
         if self._border is not None:
             if normals is None:
                 raise ValueError("DDK: border_weight > 0 needs target normals (the border test looks in each "
                                  "sample's tangent plane)")
             borders = []
-            for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
-                on_border, outward, edge = sample_borders(y, n)
+            trees = index.trees or [None] * len(points)  # the index's KD-trees, where it has them (CPU)
+            for y, n, tree in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy(), trees):
+                on_border, outward, edge = sample_borders(y, n, tree=tree)
                 borders.append((edge[on_border], outward[on_border], cKDTree(edge[on_border])))
-        return Targets(points, normals, PointIndex(points, self.config.workers), borders=borders)
+        return Targets(points, normals, index, borders=borders)
 
     def gradient(self, x: torch.Tensor, targets: Targets, chamfer: bool = True,
                  state: dict | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -358,19 +360,19 @@ class DeformationKernel:
         xs = x.detach().double().cpu().numpy()
         idx = torch.from_numpy(border_vertices).to(x.device)
         for b, (edge, edge_outward, tree) in enumerate(targets.borders):
+            xb = xs[b][border_vertices]
             outward = mesh_border_outward(xs[b], faces, edges)[border_vertices]
-            qb, wb = border_anchors(xs[b][border_vertices], outward, edge, edge_outward, tree,
-                                    self.config.border_reverse_weight)
-            qb = smooth_along_border(qb, wb, xs[b][border_vertices], along, BORDER_SMOOTHING_PASSES)
+            qb, wb = border_anchors(xb, outward, edge, edge_outward, tree, self.config.border_reverse_weight)
+            qb = smooth_along_border(qb, wb, xb, along, BORDER_SMOOTHING_PASSES)
             # a running mean over the steps: matches that switch on and off from step to step
             # would otherwise shake the border back and forth (the trajectories the model imitates)
-            pull = (qb - xs[b][border_vertices]) * wb[:, None]
+            pull = (qb - xb) * wb[:, None]
             if b in targets.border_memory:
                 old_pull, old_wb = targets.border_memory[b]
                 pull = (1.0 - BORDER_PULL_MEMORY) * old_pull + BORDER_PULL_MEMORY * pull
                 wb = (1.0 - BORDER_PULL_MEMORY) * old_wb + BORDER_PULL_MEMORY * wb
             targets.border_memory[b] = (pull, wb)
-            qb = xs[b][border_vertices] + pull / np.maximum(wb, 1e-300)[:, None]
+            qb = xb + pull / np.maximum(wb, 1e-300)[:, None]
             wb = torch.from_numpy(self.config.border_weight * wb).to(w.dtype).to(x.device)
             qb = torch.from_numpy(qb).to(q.dtype).to(x.device)
             w_old = w[b, idx]
