@@ -84,6 +84,8 @@ from data_specs import DDKSection
 
 from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
+from .arap_cpu import CompiledArap
+from .kd_lists import NearestInMoving, NearestOfMoving
 from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchors, border_edges,
                       mesh_border_outward, mesh_border_vertices, sample_borders, smooth_along_border)
 from .fused_cpu import FusedTerms
@@ -183,9 +185,10 @@ class DeformationKernel:
 
     def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None,
                  compiled: bool | None = None):
-        """compiled: the gradient solver's CPU path (`_gradient_compiled`: Verlet lists and one
-        compiled pass per shape); None = whenever the template is on the CPU, False = the torch
-        terms (the GPU path) everywhere. Both compute the same step to float rounding."""
+        """compiled: the CPU path (gradient solver: `_gradient_compiled`, Verlet lists and one
+        compiled pass per shape; arap solver: :mod:`.arap_cpu`'s rotations and solve); None =
+        whenever the template is on the CPU, False = the torch terms (the GPU path) everywhere.
+        Both compute the same step to float rounding."""
         if config.uses_mesh and topology is None:
             raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap' and "
                              "tangential_smoothing need a mesh template (faces); for point clouds set them to 0 "
@@ -225,6 +228,8 @@ class DeformationKernel:
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
+        self._compiled_arap = (CompiledArap(self.topology, template.detach().double().cpu().numpy())
+                               if use_compiled and config.solver == "arap" else None)
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
         points = points.to(self.template.device, self.template.dtype)
@@ -318,13 +323,33 @@ class DeformationKernel:
         grad = torch.from_numpy(np.stack(grads) / c.tau).to(x.dtype)
         return grad, (torch.tensor(cds, dtype=x.dtype) if chamfer else None)
 
-    def arap_target(self, x: torch.Tensor, targets: Targets, j: int, warm: torch.Tensor | None = None) -> torch.Tensor:
+    def arap_target(self, x: torch.Tensor, targets: Targets, j: int, warm: torch.Tensor | None = None,
+                    state: dict | None = None) -> torch.Tensor:
         """Minimiser (B, V, 3) of the chamfer anchors plus the ARAP term of step j (solver 'arap').
 
         warm: a start for the linear solve (the previous step's minimiser; default x).
+        state: a dict kept across the steps of one run; the compiled path (CPU) keeps the one-ring
+        rotations there, each step's refined from the last's.
         """
         c, topo = self.config, self.topology
-        nw = c.normal_weight_at(j)
+        state = {} if state is None else state
+        idx_xy, idx_yx = self._matches(x, targets, c.normal_weight_at(j), state)
+        q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy.to(x.device), idx_yx.to(x.device),
+                               c.point_to_plane, c.reverse_weight)
+        if self._border is not None:
+            q, w = self._with_border_anchors(x, targets, q, w)
+        w = c.lambda_c * w
+        lam = c.arap_weight(j)
+        if self._compiled_arap is not None:
+            return self._arap_solve_compiled(x, q, w, lam, x if warm is None else warm, state)
+        rotations = one_ring_rotations(x, self.template, topo, self._adjacency)
+        rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
+        return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
+
+    def _matches(self, x: torch.Tensor, targets: Targets, nw: float, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The chamfer's matches of the face kernel: (nearest target of every vertex (B, V),
+        nearest vertex of every target (B, M)), int64, nearest in (position, nw * normal)."""
+        c = self.config
         if nw > 0:
             # nearest in (position, nw * normal): across a thin feature (the lips, an eyelid) the
             # two sides are near in position but not in normal, and a vertex keeps to its own side
@@ -334,22 +359,36 @@ class DeformationKernel:
                 targets.augmented.clear()
                 y_aug = torch.cat([targets.points, nw * targets.normals], -1)
                 targets.augmented[nw] = (y_aug, PointIndex(y_aug, c.workers))
-            y_aug, y_index = targets.augmented[nw]
-            x_aug = torch.cat([x, nw * E.vertex_normals(x, topo)], -1)
-            _, idx_xy = y_index.query(x_aug, 1, distances=False)
-            _, idx_yx = PointIndex(x_aug, c.workers).query(y_aug, 1, distances=False)
+            y, y_index = targets.augmented[nw]
+            x = torch.cat([x, nw * E.vertex_normals(x, self.topology)], -1)
         else:
-            _, idx_xy = targets.index.query(x, 1, distances=False)
-            _, idx_yx = PointIndex(x, c.workers).query(targets.points, 1, distances=False)
-        q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy[..., 0].to(x.device),
-                               idx_yx[..., 0].to(x.device), c.point_to_plane, c.reverse_weight)
-        if self._border is not None:
-            q, w = self._with_border_anchors(x, targets, q, w)
-        w = c.lambda_c * w
-        lam = c.arap_weight(j)
-        rotations = one_ring_rotations(x, self.template, topo, self._adjacency)
-        rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
-        return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
+            y, y_index = targets.points, targets.index
+        if self._compiled_arap is None:
+            _, idx_xy = y_index.query(x, 1, distances=False)
+            _, idx_yx = PointIndex(x, c.workers).query(y, 1, distances=False)
+            return idx_xy[..., 0], idx_yx[..., 0]
+        # the CPU path: exact answers from lists kept across the steps (.kd_lists)
+        if state.get("match_weight") != nw:
+            ys = y.detach().double().numpy()
+            state["match_weight"] = nw
+            state["matches"] = [(NearestOfMoving(yb, tree), NearestInMoving(yb)) for yb, tree in zip(ys, y_index.trees)]
+        xs = x.detach().double().numpy()
+        found = [(forward.query(xb)[0], reverse.query(xb)[0]) for xb, (forward, reverse) in zip(xs, state["matches"])]
+        return torch.from_numpy(np.stack([f for f, _ in found])), torch.from_numpy(np.stack([r for _, r in found]))
+
+    def _arap_solve_compiled(self, x: torch.Tensor, q: torch.Tensor, w: torch.Tensor, lam: float,
+                             warm: torch.Tensor, state: dict) -> torch.Tensor:
+        """The rotations, right-hand side and solve of `arap_target`, shape by shape (:mod:`.arap_cpu`)."""
+        arap = self._compiled_arap
+        xs, qs, ws = x.detach().double().numpy(), q.detach().double().numpy(), w.detach().double().numpy()
+        warms = warm.detach().double().numpy()
+        rotations = state.setdefault("rotations", [arap.identity_rotations() for _ in range(len(xs))])
+        solved = []
+        for b in range(len(xs)):
+            arap.refine_rotations(xs[b], rotations[b])
+            rhs = ws[b][:, None] * qs[b] + lam * arap.rhs(rotations[b])
+            solved.append(arap.solve(ws[b], lam, rhs, warms[b]))
+        return torch.from_numpy(np.stack(solved)).to(x.dtype)
 
     def _with_border_anchors(self, x: torch.Tensor, targets: Targets, q: torch.Tensor,
                              w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -389,7 +428,7 @@ class DeformationKernel:
         """
         if self.config.solver == "arap":
             state = {} if state is None else state
-            state["x_star"] = self.arap_target(x, targets, j, state.get("x_star"))
+            state["x_star"] = self.arap_target(x, targets, j, state.get("x_star"), state)
             x = x + self.config.eta * (state["x_star"] - x)
         else:
             grad, _ = self.gradient(x, targets, chamfer=False, state=state)
