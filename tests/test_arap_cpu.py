@@ -102,3 +102,23 @@ def test_face_kernel_cpu_path_follows_the_torch_path(sphere):
     # float32 rounding in the torch path and exact ties may flip a match: close, not bit-identical
     assert np.linalg.norm(compiled - plain, axis=1).mean() < 1e-3 * motion
     assert abs(float(runs[0].final_chamfer[0]) - float(runs[1].final_chamfer[0])) < 0.02 * float(runs[1].final_chamfer[0])
+
+
+def test_normals_and_anchors_match_the_torch_reference(sphere):
+    from pipeline.geometry.arap import chamfer_anchors
+    from pipeline.geometry.energies import vertex_normals
+
+    t, _, topo = sphere
+    arap = CompiledArap(topo, t)
+    x = _bent(t, 0.6)
+    assert np.abs(arap.vertex_normals(x) - vertex_normals(torch.tensor(x)[None], topo)[0].numpy()).max() < 1e-12
+    rng = np.random.default_rng(4)
+    y, n = rng.standard_normal((300, 3)), rng.standard_normal((300, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    idx_xy, idx_yx = rng.integers(0, 300, len(t)), rng.integers(0, len(t), 300)
+    for normals in (n, None):
+        q, w = arap.chamfer_anchors(x, y, normals, idx_xy, idx_yx, 0.8, 0.1)
+        qt, wt = chamfer_anchors(torch.tensor(x)[None], torch.tensor(y)[None],
+                                 None if normals is None else torch.tensor(normals)[None],
+                                 torch.tensor(idx_xy)[None], torch.tensor(idx_yx)[None], 0.8, 0.1)
+        assert np.abs(q - qt[0].numpy()).max() < 1e-12 and np.abs(w - wt[0].numpy()).max() < 1e-12

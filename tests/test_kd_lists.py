@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.geometry.kd_lists import NearestInMoving, NearestOfMoving, _build_tree
+from pipeline.geometry import kd_lists
+from pipeline.geometry.kd_lists import NearestInMoving, NearestOfMoving, _build_tree, _moving_nearest, _node_max
 
 
 def _moves(rng, shape, steps, fast_fraction=0.01):
@@ -39,7 +40,10 @@ def test_nearest_of_moving_queries_matches_a_fresh_search(dims):
 
 
 @pytest.mark.parametrize("dims", [3, 6])
-def test_nearest_in_moving_cloud_matches_a_fresh_search(dims):
+@pytest.mark.parametrize("never_retake", [False, True])
+def test_nearest_in_moving_cloud_matches_a_fresh_search(dims, never_retake, monkeypatch):
+    if never_retake:  # every unproven query goes to the snapshot's widened tree
+        monkeypatch.setattr(kd_lists, "MAX_SEARCHED_FRACTION", 1.0)
     rng = np.random.default_rng(1)
     queries = rng.random((900, dims))
     index = NearestInMoving(queries, leaf_size=8)
@@ -48,7 +52,28 @@ def test_nearest_in_moving_cloud_matches_a_fresh_search(dims):
         d, _ = cKDTree(x).query(queries)
         _same_distances(d2, x, queries, d)
         assert np.allclose(d2, ((queries - x[i]) ** 2).sum(1))
-    assert index.rebuilds < 60  # snapshots are kept over several steps
+    if never_retake:
+        assert index.rebuilds == 1 and index.searched > 0
+    else:
+        assert 1 < index.rebuilds < 30  # snapshots are retaken, but kept over several steps
+
+
+@pytest.mark.parametrize("dims", [3, 6])
+def test_snapshot_tree_widened_by_the_motion_finds_the_nearest(dims):
+    rng = np.random.default_rng(5)
+    snapshot = rng.random((700, dims))
+    queries = rng.random((400, dims))
+    tree = _build_tree(snapshot, 8)
+    order, first, stop, child, lo, hi = tree
+    x = snapshot + 0.02 * rng.standard_normal(snapshot.shape)
+    x[:10] += 0.5 * rng.standard_normal((10, dims))  # a few moved far
+    motion = np.linalg.norm(x - snapshot, axis=1)
+    index, d2 = rng.integers(0, 700, 400), np.empty(400)  # any start will do
+    rows = np.arange(0, 400, 2)
+    _moving_nearest(queries, rows, x, order, first, stop, child, lo, hi, _node_max(motion, order, first, stop, child),
+                    index, d2)
+    d, _ = cKDTree(x).query(queries[rows])
+    assert np.allclose(d2[rows], d**2, rtol=0, atol=1e-13)
 
 
 def test_ties_go_to_the_lower_index_and_tiny_clouds_work():

@@ -220,12 +220,79 @@ def _solve(w, lam, deg, nbr_off, nbr, rhs, x, iters, rtol):
     return iters
 
 
+@numba.njit(nogil=True, cache=True)
+def _vertex_normals(x, faces, out):
+    """out = the area-weighted unit vertex normals of x (energies.vertex_normals)."""
+    out[:] = 0.0
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        e1x, e1y, e1z = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+        e2x, e2y, e2z = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
+        cx = e1y * e2z - e1z * e2y
+        cy = e1z * e2x - e1x * e2z
+        cz = e1x * e2y - e1y * e2x
+        for v in (a, b, c):
+            out[v, 0] += cx
+            out[v, 1] += cy
+            out[v, 2] += cz
+    for v in range(x.shape[0]):
+        length = max(np.sqrt(out[v, 0] ** 2 + out[v, 1] ** 2 + out[v, 2] ** 2), 1e-30)
+        out[v, 0] /= length
+        out[v, 1] /= length
+        out[v, 2] /= length
+
+
+@numba.njit(nogil=True, cache=True)
+def _chamfer_anchors(x, y, normals, use_normals, idx_xy, idx_yx, point_to_plane, reverse_weight, q, w):
+    """q, w = arap.chamfer_anchors for one shape (see there)."""
+    V = x.shape[0]
+    for p in range(V):
+        j = idx_xy[p]
+        d0, d1, d2 = x[p, 0] - y[j, 0], x[p, 1] - y[j, 1], x[p, 2] - y[j, 2]
+        if use_normals:
+            n0, n1, n2 = normals[j, 0], normals[j, 1], normals[j, 2]
+            along = point_to_plane * (d0 * n0 + d1 * n1 + d2 * n2)
+            keep = 1.0 - point_to_plane
+            d0, d1, d2 = along * n0 + keep * d0, along * n1 + keep * d1, along * n2 + keep * d2
+        q[p, 0] = x[p, 0] - d0
+        q[p, 1] = x[p, 1] - d1
+        q[p, 2] = x[p, 2] - d2
+        w[p] = 1.0
+    for j in range(y.shape[0]):
+        p = idx_yx[j]
+        w[p] += reverse_weight
+        q[p, 0] += reverse_weight * y[j, 0]
+        q[p, 1] += reverse_weight * y[j, 1]
+        q[p, 2] += reverse_weight * y[j, 2]
+    for p in range(V):
+        q[p, 0] /= w[p]
+        q[p, 1] /= w[p]
+        q[p, 2] /= w[p]
+
+
 class CompiledArap:
     """The compiled rotations, right-hand side and solve of one template (float64 numpy arrays)."""
 
     def __init__(self, topo: MeshTopology, template: np.ndarray):
         self.nbr_off, self.nbr, self.deg = csr_neighbours(topo)  # degree at least 1, as topo.degree
         self.template = np.ascontiguousarray(template, dtype=np.float64)
+        self.faces = np.ascontiguousarray(topo.faces.cpu().numpy(), dtype=np.int64)
+
+    def vertex_normals(self, x: np.ndarray) -> np.ndarray:
+        """(V, 3) area-weighted unit normals of x (V, 3) (energies.vertex_normals)."""
+        out = np.empty_like(self.template)
+        _vertex_normals(np.ascontiguousarray(x, dtype=np.float64), self.faces, out)
+        return out
+
+    def chamfer_anchors(self, x: np.ndarray, points: np.ndarray, normals: np.ndarray | None, idx_xy: np.ndarray,
+                        idx_yx: np.ndarray, point_to_plane: float, reverse_weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """arap.chamfer_anchors of one shape: x (V, 3), points and normals (M, 3), idx_xy (V,),
+        idx_yx (M,) -> q (V, 3), w (V,)."""
+        q, w = np.empty_like(self.template), np.empty(len(self.template))
+        use_normals = normals is not None and point_to_plane > 0
+        _chamfer_anchors(x, points, normals if use_normals else points, use_normals, idx_xy, idx_yx,
+                         float(point_to_plane), float(reverse_weight), q, w)
+        return q, w
 
     def identity_rotations(self) -> np.ndarray:
         """(V, 3, 3) identities: the rotations of the template itself, where a run starts."""

@@ -333,6 +333,8 @@ class DeformationKernel:
         """
         c, topo = self.config, self.topology
         state = {} if state is None else state
+        if self._compiled_arap is not None:
+            return self._arap_target_compiled(x, targets, j, x if warm is None else warm, state)
         idx_xy, idx_yx = self._matches(x, targets, c.normal_weight_at(j), state)
         q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy.to(x.device), idx_yx.to(x.device),
                                c.point_to_plane, c.reverse_weight)
@@ -340,84 +342,111 @@ class DeformationKernel:
             q, w = self._with_border_anchors(x, targets, q, w)
         w = c.lambda_c * w
         lam = c.arap_weight(j)
-        if self._compiled_arap is not None:
-            return self._arap_solve_compiled(x, q, w, lam, x if warm is None else warm, state)
         rotations = one_ring_rotations(x, self.template, topo, self._adjacency)
         rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
         return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
 
     def _matches(self, x: torch.Tensor, targets: Targets, nw: float, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """The chamfer's matches of the face kernel: (nearest target of every vertex (B, V),
-        nearest vertex of every target (B, M)), int64, nearest in (position, nw * normal)."""
+        """The chamfer's matches of the face kernel (torch path): (nearest target of every vertex
+        (B, V), nearest vertex of every target (B, M)), int64, nearest in (position, nw * normal)."""
         c = self.config
         if nw > 0:
-            # nearest in (position, nw * normal): across a thin feature (the lips, an eyelid) the
-            # two sides are near in position but not in normal, and a vertex keeps to its own side
-            if targets.normals is None:
-                raise ValueError("DDK: normal_weight > 0 needs target normals")
-            if nw not in targets.augmented:  # a constant weight builds the targets' index once
-                targets.augmented.clear()
-                y_aug = torch.cat([targets.points, nw * targets.normals], -1)
-                targets.augmented[nw] = (y_aug, PointIndex(y_aug, c.workers))
-            y, y_index = targets.augmented[nw]
+            y, y_index = self._augmented_targets(targets, nw)
             x = torch.cat([x, nw * E.vertex_normals(x, self.topology)], -1)
         else:
             y, y_index = targets.points, targets.index
-        if self._compiled_arap is None:
-            _, idx_xy = y_index.query(x, 1, distances=False)
-            _, idx_yx = PointIndex(x, c.workers).query(y, 1, distances=False)
-            return idx_xy[..., 0], idx_yx[..., 0]
-        # the CPU path: exact answers from lists kept across the steps (.kd_lists)
-        if state.get("match_weight") != nw:
-            ys = y.detach().double().numpy()
-            state["match_weight"] = nw
-            state["matches"] = [(NearestOfMoving(yb, tree), NearestInMoving(yb)) for yb, tree in zip(ys, y_index.trees)]
-        xs = x.detach().double().numpy()
-        found = [(forward.query(xb)[0], reverse.query(xb)[0]) for xb, (forward, reverse) in zip(xs, state["matches"])]
-        return torch.from_numpy(np.stack([f for f, _ in found])), torch.from_numpy(np.stack([r for _, r in found]))
+        _, idx_xy = y_index.query(x, 1, distances=False)
+        _, idx_yx = PointIndex(x, c.workers).query(y, 1, distances=False)
+        return idx_xy[..., 0], idx_yx[..., 0]
 
-    def _arap_solve_compiled(self, x: torch.Tensor, q: torch.Tensor, w: torch.Tensor, lam: float,
-                             warm: torch.Tensor, state: dict) -> torch.Tensor:
-        """The rotations, right-hand side and solve of `arap_target`, shape by shape (:mod:`.arap_cpu`)."""
-        arap = self._compiled_arap
-        xs, qs, ws = x.detach().double().numpy(), q.detach().double().numpy(), w.detach().double().numpy()
-        warms = warm.detach().double().numpy()
+    def _augmented_targets(self, targets: Targets, nw: float) -> tuple[torch.Tensor, PointIndex]:
+        """The targets as (position, nw * normal) (B, M, 6) and their index. Across a thin feature
+        (the lips, an eyelid) the two sides are near in position but not in normal: matched so, a
+        vertex keeps to its own side."""
+        if targets.normals is None:
+            raise ValueError("DDK: normal_weight > 0 needs target normals")
+        if nw not in targets.augmented:  # a constant weight builds the targets' index once
+            targets.augmented.clear()
+            y_aug = torch.cat([targets.points, nw * targets.normals], -1)
+            targets.augmented[nw] = (y_aug, PointIndex(y_aug, self.config.workers))
+        return targets.augmented[nw]
+
+    def _arap_target_compiled(self, x: torch.Tensor, targets: Targets, j: int, warm: torch.Tensor,
+                              state: dict) -> torch.Tensor:
+        """`arap_target` on the CPU, shape by shape in float64: the same matches answered exactly
+        from lists kept across the steps (:mod:`.kd_lists`), the same anchors, and the rotations
+        (each refined from the last step's), right-hand side and solve of :mod:`.arap_cpu`."""
+        c, arap = self.config, self._compiled_arap
+        nw = c.normal_weight_at(j)
+        if state.get("match_weight") != nw:  # new lists for a new matching space
+            if nw > 0:
+                y, y_index = self._augmented_targets(targets, nw)
+            else:
+                y, y_index = targets.points, targets.index
+            state["match_weight"] = nw
+            state["matches"] = [(NearestOfMoving(yb, tree), NearestInMoving(yb))
+                                for yb, tree in zip(y.detach().double().numpy(), y_index.trees)]
+            state["targets_np"] = (targets.points.double().numpy(),
+                                   targets.normals.double().numpy() if targets.normals is not None else None)
+        xs, warms = x.detach().double().numpy(), warm.detach().double().numpy()
+        ys, ns = state["targets_np"]
         rotations = state.setdefault("rotations", [arap.identity_rotations() for _ in range(len(xs))])
+        lam = c.arap_weight(j)
         solved = []
-        for b in range(len(xs)):
-            arap.refine_rotations(xs[b], rotations[b])
-            rhs = ws[b][:, None] * qs[b] + lam * arap.rhs(rotations[b])
-            solved.append(arap.solve(ws[b], lam, rhs, warms[b]))
+        for b, (forward, reverse) in enumerate(state["matches"]):
+            xb = xs[b]
+            xq = np.concatenate([xb, nw * arap.vertex_normals(xb)], 1) if nw > 0 else xb
+            idx_xy, idx_yx = forward.query(xq)[0], reverse.query(xq)[0]
+            q, w = arap.chamfer_anchors(xb, ys[b], ns[b] if ns is not None else None, idx_xy, idx_yx,
+                                        c.point_to_plane, c.reverse_weight)
+            if self._border is not None:
+                qb, wb = self._border_anchors(xb, targets, b)
+                rows = self._border[0]
+                w_old = w[rows]
+                w[rows] = w_old + wb
+                q[rows] = (w_old[:, None] * q[rows] + wb[:, None] * qb) / w[rows][:, None]
+            w = c.lambda_c * w
+            arap.refine_rotations(xb, rotations[b])
+            rhs = w[:, None] * q + lam * arap.rhs(rotations[b])
+            solved.append(arap.solve(w, lam, rhs, warms[b]))
         return torch.from_numpy(np.stack(solved)).to(x.dtype)
 
     def _with_border_anchors(self, x: torch.Tensor, targets: Targets, q: torch.Tensor,
                              w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The chamfer anchors q (B, V, 3), w (B, V) with the border matches (weight border_weight)
         added at the border vertices: each such vertex's anchors are summed as weighted quadratics."""
-        border_vertices, edges, along, faces = self._border
+        border_vertices = self._border[0]
         q, w = q.clone(), w.clone()
         xs = x.detach().double().cpu().numpy()
         idx = torch.from_numpy(border_vertices).to(x.device)
-        for b, (edge, edge_outward, tree) in enumerate(targets.borders):
-            xb = xs[b][border_vertices]
-            outward = mesh_border_outward(xs[b], faces, edges)[border_vertices]
-            qb, wb = border_anchors(xb, outward, edge, edge_outward, tree, self.config.border_reverse_weight)
-            qb = smooth_along_border(qb, wb, xb, along, BORDER_SMOOTHING_PASSES)
-            # a running mean over the steps: matches that switch on and off from step to step
-            # would otherwise shake the border back and forth (the trajectories the model imitates)
-            pull = (qb - xb) * wb[:, None]
-            if b in targets.border_memory:
-                old_pull, old_wb = targets.border_memory[b]
-                pull = (1.0 - BORDER_PULL_MEMORY) * old_pull + BORDER_PULL_MEMORY * pull
-                wb = (1.0 - BORDER_PULL_MEMORY) * old_wb + BORDER_PULL_MEMORY * wb
-            targets.border_memory[b] = (pull, wb)
-            qb = xb + pull / np.maximum(wb, 1e-300)[:, None]
-            wb = torch.from_numpy(self.config.border_weight * wb).to(w.dtype).to(x.device)
+        for b in range(len(xs)):
+            qb, wb = self._border_anchors(xs[b], targets, b)
+            wb = torch.from_numpy(wb).to(w.dtype).to(x.device)
             qb = torch.from_numpy(qb).to(q.dtype).to(x.device)
             w_old = w[b, idx]
             w[b, idx] = w_old + wb
             q[b, idx] = (w_old.unsqueeze(-1) * q[b, idx] + wb.unsqueeze(-1) * qb) / w[b, idx].unsqueeze(-1)
         return q, w
+
+    def _border_anchors(self, x: np.ndarray, targets: Targets, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shape b's border matches at x (V, 3) float64: anchor positions (n, 3) and weights (n,)
+        (border_weight included) of the template's n border vertices, in their order."""
+        border_vertices, edges, along, faces = self._border
+        edge, edge_outward, tree = targets.borders[b]
+        xb = x[border_vertices]
+        outward = mesh_border_outward(x, faces, edges)[border_vertices]
+        qb, wb = border_anchors(xb, outward, edge, edge_outward, tree, self.config.border_reverse_weight)
+        qb = smooth_along_border(qb, wb, xb, along, BORDER_SMOOTHING_PASSES)
+        # a running mean over the steps: matches that switch on and off from step to step
+        # would otherwise shake the border back and forth (the trajectories the model imitates)
+        pull = (qb - xb) * wb[:, None]
+        if b in targets.border_memory:
+            old_pull, old_wb = targets.border_memory[b]
+            pull = (1.0 - BORDER_PULL_MEMORY) * old_pull + BORDER_PULL_MEMORY * pull
+            wb = (1.0 - BORDER_PULL_MEMORY) * old_wb + BORDER_PULL_MEMORY * wb
+        targets.border_memory[b] = (pull, wb)
+        qb = xb + pull / np.maximum(wb, 1e-300)[:, None]
+        return qb, self.config.border_weight * wb
 
     def step(self, x: torch.Tensor, targets: Targets, j: int, generators: Sequence[torch.Generator],
              state: dict | None = None) -> torch.Tensor:

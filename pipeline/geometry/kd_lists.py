@@ -30,8 +30,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 LIST_LENGTH = 8  # K; 8 and 16 timed alike on face runs, 4 searched afresh too often
-LEAF_SIZE = 16  # points per leaf of the moving cloud's tree
-RESNAPSHOT_SCANS = 1.5  # retake the snapshot once a search scans this many times the points it did after the last
+LEAF_SIZE = 16  # points per leaf of the trees over the queries and the moving cloud's snapshot
+FAST_FRACTION = 0.05  # of the moving points: those that moved most, offered to the queries one by one
+MAX_SEARCHED_FRACTION = 0.1  # of the reverse queries searched in the tree, before the snapshot is retaken
 _LEAF_SIZE = 64  # as pipeline.geometry.neighbors
 _ROUNDING = 1e-9  # relative; keeps a rounding of a distance from passing a proof it should fail
 
@@ -153,15 +154,16 @@ def _build_tree(points, leaf_size):
 
 
 @numba.njit(nogil=True, cache=True)
-def _node_motion(motion, order, first, stop, child):
-    """The farthest motion (since the snapshot) of the points under every node."""
+def _node_max(values, order, first, stop, child):
+    """The largest of values (one per point) under every node (the farthest motion since the
+    snapshot, the largest squared distance of a query's answer)."""
     n = first.shape[0]
     out = np.zeros(n)
     for node in range(n - 1, -1, -1):
         if child[node, 0] < 0:
             m = 0.0
             for c in range(first[node], stop[node]):
-                m = max(m, motion[order[c]])
+                m = max(m, values[order[c]])
             out[node] = m
         else:
             out[node] = max(out[child[node, 0]], out[child[node, 1]])
@@ -181,16 +183,17 @@ def _box_bound(q, i, box_lo, box_hi, node, node_motion):
 
 
 @numba.njit(nogil=True, cache=True)
-def _moving_nearest(q, x, order, first, stop, child, box_lo, box_hi, node_motion, index, d2):
+def _moving_nearest(q, rows, x, order, first, stop, child, box_lo, box_hi, node_motion, index, d2):
     """The nearest point of x (V, D) to every q (N, D), from the tree of x's snapshot: a node's
     points are at least (the distance to its snapshot box) - (their farthest motion) from q.
-    index (N,) holds a start (the last answer, any point will do) and is overwritten with the
-    answer, d2 (N,) with its squared distance. Returns the points scanned."""
-    N, D = q.shape
+    Only the given rows of q are searched; index (N,) holds their starts (an earlier answer, any
+    point will do) and is overwritten with the answers, d2 (N,) with their squared distances.
+    Returns the points scanned."""
+    D = q.shape[1]
     scanned = 0
     stack = np.empty(128, dtype=np.int64)
     bound = np.empty(128)
-    for i in range(N):
+    for i in rows:
         best_j = index[i]
         best = 0.0
         for a in range(D):
@@ -232,39 +235,103 @@ def _moving_nearest(q, x, order, first, stop, child, box_lo, box_hi, node_motion
     return scanned
 
 
-class NearestInMoving:
-    """The nearest of a moving cloud (V, D) to each of N fixed queries, step after step."""
+@numba.njit(nogil=True, cache=True)
+def _offer(points, x, q, order, first, stop, child, box_lo, box_hi, node_d2, index, d2):
+    """Offer every point x[points] to the queries q it is nearer to than their answers so far
+    (index, d2 updated; ties to the lower index), from the queries' tree, whose nodes hold the
+    largest d2 below them (node_d2, squared): a node farther than that from a point is skipped."""
+    D = q.shape[1]
+    stack = np.empty(128, dtype=np.int64)
+    for v in points:
+        stack[0] = 0
+        top = 1
+        while top:
+            top -= 1
+            node = stack[top]
+            gap2 = 0.0
+            for a in range(D):
+                g = max(box_lo[node, a] - x[v, a], x[v, a] - box_hi[node, a], 0.0)
+                gap2 += g * g
+            if gap2 * (1.0 - _ROUNDING) > node_d2[node]:
+                continue
+            if child[node, 0] < 0:
+                for c in range(first[node], stop[node]):
+                    i = order[c]
+                    e = 0.0
+                    for a in range(D):
+                        diff = q[i, a] - x[v, a]
+                        e += diff * diff
+                    if e < d2[i] or (e == d2[i] and v < index[i]):
+                        d2[i] = e
+                        index[i] = v
+            else:
+                stack[top] = child[node, 0]
+                stack[top + 1] = child[node, 1]
+                top += 2
 
-    def __init__(self, queries: np.ndarray, leaf_size: int = LEAF_SIZE):
+
+class NearestInMoving:
+    """The nearest of a moving cloud (V, D) to each of N fixed queries, step after step.
+
+    Each query keeps its K nearest points of a snapshot of the cloud. Per call, the points that
+    moved most since (``FAST_FRACTION`` of them, every one that moved more than tau) are offered
+    to every query they are nearer to, through a tree over the queries; any other point moved at
+    most tau, so a query whose best is nearer than its K-th snapshot distance less tau is proven.
+    The rest are searched in the snapshot's tree, whose nodes are widened by their points'
+    motion. Once more than ``MAX_SEARCHED_FRACTION`` of the queries need that, the snapshot is
+    retaken.
+    """
+
+    def __init__(self, queries: np.ndarray, list_length: int = LIST_LENGTH, leaf_size: int = LEAF_SIZE):
         self.queries = np.ascontiguousarray(queries, dtype=np.float64)
+        self.query_tree = _build_tree(self.queries, leaf_size)
+        self.list_length = list_length
         self.leaf_size = leaf_size
         self.snapshot = None
         self.rebuilds = 0  # snapshots taken, over all calls (for benchmarks and tests)
+        self.searched = 0  # queries searched in the snapshot's tree, over all calls
 
     def _rebuild(self, x: np.ndarray) -> None:
         self.snapshot = x.copy()
         self.tree = _build_tree(self.snapshot, self.leaf_size)
+        self.k = min(self.list_length, len(x))
+        d, i = cKDTree(self.snapshot, leafsize=_LEAF_SIZE).query(self.queries, k=self.k)
+        d, i = d.reshape(len(self.queries), self.k), i.reshape(len(self.queries), self.k)
+        self.reach = d[:, -1].copy() if self.k < len(x) else np.full(len(self.queries), np.inf)
+        self.candidates = np.ascontiguousarray(i)
         self.rebuilds += 1
-        self.fresh_scans = None
 
     def query(self, cloud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest point of cloud (V, D) to every query: (indices (N,) int64, squared distances (N,))."""
         x = np.ascontiguousarray(cloud, dtype=np.float64)
         if self.snapshot is None or self.snapshot.shape != x.shape:
             self._rebuild(x)
-            self.index = np.zeros(len(self.queries), dtype=np.int64)
-        order, first, stop, child, lo, hi = self.tree
-        motion = _row_motion(x, self.snapshot)
-        index, d2 = self.index.copy(), np.empty(len(self.queries))
-        scanned = _moving_nearest(self.queries, x, order, first, stop, child, lo, hi,
-                                  _node_motion(motion, order, first, stop, child), index, d2)
-        if self.fresh_scans is None:
-            self.fresh_scans = scanned
-        elif scanned > RESNAPSHOT_SCANS * self.fresh_scans:
-            # the motion since the snapshot has loosened the bounds: retake it for the next step
+        result = self._query(x)
+        if result is None:
             self._rebuild(x)
-            self.fresh_scans = None
-        self.index = index
+            result = self._query(x)
+        return result
+
+    def _query(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        motion = _row_motion(x, self.snapshot)
+        n_fast = min(int(FAST_FRACTION * len(x)), len(x) - 1)
+        order = np.argpartition(motion, len(x) - 1 - n_fast)
+        tau = float(motion[order[len(x) - 1 - n_fast]])
+        index, d2 = np.empty(len(self.queries), dtype=np.int64), np.empty(len(self.queries))
+        _scan(self.queries, x, self.candidates, self.reach, np.zeros(len(self.queries)), index, d2)
+        if n_fast:
+            q_order, q_first, q_stop, q_child, q_lo, q_hi = self.query_tree
+            _offer(order[len(x) - n_fast:], x, self.queries, q_order, q_first, q_stop, q_child, q_lo, q_hi,
+                   _node_max(d2, q_order, q_first, q_stop, q_child), index, d2)
+        bound = self.reach * (1.0 - _ROUNDING) - tau
+        unproven = np.flatnonzero(~((bound > 0) & (d2 <= bound * bound)))
+        if unproven.size > MAX_SEARCHED_FRACTION * len(self.queries) and tau > 0:  # tau = 0: just taken
+            return None
+        if unproven.size:
+            t_order, t_first, t_stop, t_child, t_lo, t_hi = self.tree
+            _moving_nearest(self.queries, unproven, x, t_order, t_first, t_stop, t_child, t_lo, t_hi,
+                            _node_max(motion, t_order, t_first, t_stop, t_child), index, d2)
+            self.searched += unproven.size
         return index, d2
 
 
