@@ -1,16 +1,18 @@
 """Meshes and faces: DDK seconds per shape for the paper's mesh and face configurations on 1 and
 2 threads, and sampling seconds per mesh for a tiny model on a 5k-vertex sphere template.
 
-* mesh paths: the whole 2,000-step run on spot, the compiled CPU path against the torch terms.
+* mesh paths, face paths: the whole run of one shape (2,000 steps on spot, 500 from the neutral
+  face to jawOpen), the compiled CPU path against the torch terms, the kernel alone.
 * mesh: mesh_shared.toml (5k-vertex sphere template, paper weights) on one shared mesh (spot),
   or on one synthetic blob when ../shared/data is absent.  The paper runs 2,000 steps; a
   measured prefix is extrapolated (the first steps, far from the target, are the slowest).
-* face: face_ict.toml (the neutral face, 6,706 vertices, toward jawOpen), 500 steps, a measured
-  prefix extrapolated likewise; skipped when the shared faces are absent.
+* face: face_ict.toml (the neutral face, 6,706 vertices, toward jawOpen), the whole 500 steps
+  through the ddk stage (store writes included); skipped when the shared faces are absent.
 * sampling: the reverse loop of `ddm-train sample` (noise, then one network step) for 40 steps
   with a tiny latent model, untrained: the cost does not depend on the weights.
 
-Each row's ratio is 1-thread seconds / 2-thread seconds (the baseline is the 1-thread run).
+The path rows' ratio is the torch terms' seconds over the compiled path's; every other row's is
+1-thread seconds / 2-thread seconds (the baseline is the 1-thread run).
 """
 
 from __future__ import annotations
@@ -83,17 +85,44 @@ def _mesh_row(tmp: Path) -> dict:
 
 
 def _mesh_path_row(tmp: Path) -> dict:
-    """Issue #15's target: mesh DDK <= 30 s per shape for the paper's 2000 steps on one core.
-    The whole run (no prefix: the far early steps cost more than the late ones), the compiled CPU
-    path (what `ddm-pipeline ddk` runs on a CPU) against the torch terms (the GPU path) on the CPU."""
+    """Issue #15's target: mesh DDK <= 30 s per shape for the paper's 2000 steps on one core."""
+    spec, source = _spot_spec(tmp / "mesh_paths")
+    return _path_row(spec, source, "mesh DDK, 5k sphere, mesh_shared.toml", 200, 30.0)
+
+
+def _face_spec(tmp: Path):
+    """face_ict.toml toward the shared jawOpen alone, writing under tmp; None without the shared faces."""
+    from data_specs import SPECS_DIR, load_spec
+
+    faces = SHARED / "faces"
+    if not (faces / "neutral.obj").exists() or not (faces / "jawOpen.obj").exists():
+        return None
+    spec = load_spec(SPECS_DIR / "face_ict.toml").replace("experiment", output=str(tmp))
+    spec = spec.replace("source", path=str(faces / "jawOpen.obj"), split_fractions=(1.0, 0.0, 0.0))
+    return spec.replace("template", path=str(faces / "neutral.obj"))
+
+
+def _face_path_row(tmp: Path) -> dict:
+    """Issue #14's target: face DDK under 10 s per face for the 500 steps on one core."""
+    name = "face DDK, neutral -> jawOpen, face_ict.toml"
+    spec = _face_spec(tmp / "face_paths")
+    if spec is None:
+        return {"name": name, "note": f"skipped: shared faces absent ({SHARED / 'faces'}; set DDM_SHARED_DATA)"}
+    return _path_row(spec, "shared jawOpen.obj", name, 100, 10.0)
+
+
+def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) -> dict:
+    """The whole run of one shape (no prefix: the far early steps cost more than the late ones),
+    the compiled CPU path (what `ddm-pipeline ddk` runs on a CPU) against the torch terms (the GPU
+    path) on the CPU, 1 thread; the kernel alone (no store writes)."""
     import torch
     from rich.console import Console
 
     from pipeline.geometry.ddk import DeformationKernel
     from pipeline.stages.deform import _kernel, _rows, coarse_to_fine_targets, open_or_create_store
 
-    spec, source = _spot_spec(tmp / "mesh_paths")
-    steps = 200 if QUICK else spec.ddk.steps
+    steps = quick_steps if QUICK else spec.ddk.steps
+    full = spec.ddk.steps
     # the full run's schedule (tau) even when QUICK measures a prefix
     spec = spec.replace("ddk", steps=steps, relaxation_steps=spec.ddk.tau, batch_size=1,
                         interval=spec.ddk.interval if steps % spec.ddk.interval == 0 else 1)
@@ -106,7 +135,7 @@ def _mesh_path_row(tmp: Path) -> dict:
     levels = (coarse_to_fine_targets(spec, None, [0], [0], points.shape[1], torch.device("cpu"))
               if spec.ddk.coarse_to_fine_levels else None)
     level_s = time.perf_counter() - t0  # the target's flow levels, part of every shape's cost
-    seconds, chamfer = {}, {}
+    seconds, chamfer, final = {}, {}, {}
     # untimed: loads (on a fresh clone, compiles) the numba kernels
     warm, state, prepared = compiled.template[None].clone(), {}, compiled.prepare(points, normals)  # level-free warm-up
     for j in range(3):
@@ -115,27 +144,26 @@ def _mesh_path_row(tmp: Path) -> dict:
         t0 = time.perf_counter()
         result = kernel.run(points, normals, [0], levels=levels)
         seconds[name], chamfer[name] = time.perf_counter() - t0 + level_s, float(result.final_chamfer[0])
-    full = spec.ddk.steps if not QUICK else 2000
+        final[name] = result.frames[0, 0]
     per_shape = {k: v * full / steps for k, v in seconds.items()}
-    return {"name": "mesh DDK, 5k sphere, mesh_shared.toml, s/shape, compiled CPU path vs torch terms, 1 thread",
+    apart = float((final["compiled"] - final["torch"]).norm(dim=-1).mean())
+    moved = float((final["torch"] - compiled.template).norm(dim=-1).mean())
+    return {"name": f"{title}, s/shape, compiled CPU path vs torch terms, 1 thread",
             "baseline": "the torch terms (the GPU path) on the CPU, same run", "baseline_s": per_shape["torch"],
             "ours_s": per_shape["compiled"], "ratio": per_shape["torch"] / per_shape["compiled"],
             "note": (f"{source}; {steps} steps measured{'' if steps == full else f', x{full / steps:g} extrapolated'}; "
-                     f"target <= 30 s per shape ({per_shape['compiled']:.1f} s); final chamfer "
-                     f"{chamfer['compiled']:.3e} vs {chamfer['torch']:.3e}")}
+                     f"target under {target_s:g} s per shape ({per_shape['compiled']:.1f} s); final chamfer "
+                     f"{chamfer['compiled']:.3e} vs {chamfer['torch']:.3e}; final frames {apart:.2e} apart "
+                     f"per vertex (mean), the motion {moved:.2e}")}
 
 
 def _face_row(tmp: Path) -> dict:
-    from data_specs import SPECS_DIR, load_spec
-
     name = "face DDK, neutral -> jawOpen, face_ict.toml"
-    faces = SHARED / "faces"
-    if not (faces / "neutral.obj").exists() or not (faces / "jawOpen.obj").exists():
-        return {"name": name, "note": f"skipped: shared faces absent ({faces}; set DDM_SHARED_DATA)"}
-    spec = load_spec(SPECS_DIR / "face_ict.toml").replace("experiment", output=str(tmp / "face"))
-    spec = spec.replace("source", path=str(faces / "jawOpen.obj"), split_fractions=(1.0, 0.0, 0.0))
-    spec = spec.replace("template", path=str(faces / "neutral.obj"))
-    return _ddk_row(name, spec, 500, 25 if QUICK else 100, "shared jawOpen.obj")
+    spec = _face_spec(tmp / "face")
+    if spec is None:
+        return {"name": name, "note": f"skipped: shared faces absent ({SHARED / 'faces'}; set DDM_SHARED_DATA)"}
+    # the whole 500 steps through the stage (store writes included), no extrapolation
+    return _ddk_row(name, spec, 500, 100 if QUICK else 500, "shared jawOpen.obj")
 
 
 def _sampling_seconds(threads: int, n_meshes: int, steps: int = 40) -> float:
@@ -182,6 +210,7 @@ def run() -> list[dict]:
         tmp = Path(d)
         rows.append(_mesh_path_row(tmp))
         rows.append(_mesh_row(tmp))
+        rows.append(_face_path_row(tmp))
         rows.append(_face_row(tmp))
     rows.append(_sampling_row())
     return rows

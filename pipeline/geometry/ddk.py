@@ -61,6 +61,12 @@ over a whole mesh run and 1.6x on the first point-cloud steps (`python -m bench 
 The torch terms stay the GPU path. The two agree per step to float rounding (about 2e-6 of the
 gradient); over thousands of steps a rounding can flip a nearest-neighbour tie, so trajectories
 agree in their statistics and final chamfer, not bit for bit. Each path is deterministic on its own.
+The face kernel (solver 'arap') has a CPU path of its own, shape by shape in float64: its 6-D
+matches answered exactly from lists kept across the steps (:mod:`.kd_lists`), the anchors, the
+one-ring rotations (each refined by Newton's method from the last step's instead of an SVD), the
+right-hand side and the CG solve compiled (:mod:`.arap_cpu`). 500 steps from the neutral to
+jawOpen take 8.9 s against 48.3 s for the torch path on one thread, the final frames 1.8e-6 apart
+per vertex (`python -m bench mesh`, face paths row).
 
 The DDK noise ``sigma_j`` falls linearly from ``noise_std_start`` to ``noise_std_end``; it is
 separate from the training noise beta of the trainer.
