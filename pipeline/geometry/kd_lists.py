@@ -1,9 +1,9 @@
-"""Exact nearest neighbours of slowly moving points in any dimension, from KD-tree candidate lists.
+"""Exact nearest neighbours of slowly moving points in any dimension, from candidate lists.
 
 The face kernel (solver 'arap') matches in six dimensions, position and ``normal_weight`` times
 the normal, at each of its hundreds of steps, where a vertex moves a tiny fraction of the point
 spacing per step. :mod:`.verlet` answers the gradient kernel's 3-D questions from uniform grids;
-this module answers the 6-D ones from cKDTree candidate lists, with the same idea: an answer is
+this module answers the 6-D ones from KD-tree candidate lists, with the same idea: an answer is
 proven unchanged from a short list kept from an earlier step, and searched afresh only where
 the proof fails.
 
@@ -13,11 +13,13 @@ the proof fails.
   when the best listed reference is nearer than that, it is the nearest. A failing row is
   searched afresh (and its list rebuilt).
 * :class:`NearestInMoving` (reverse: fixed queries, a moving reference cloud). The lists hold the
-  K nearest reference points of a snapshot x0 of the cloud; a point has moved at most
-  ``D = max_v |x_v - x0_v|`` since, so any unlisted one is at least ``d_K - D`` from the query
-  now. A failing row scans every snapshot point within ``d* + D`` of it (d* its best listed
-  distance now; the nearest is among them). When more than ``MAX_FAILING_FRACTION`` of the rows
-  fail, the snapshot is retaken and every list rebuilt.
+  K nearest points of a snapshot x0 of the cloud. A few fast points would fail every proof, so
+  the ``FAST_FRACTION`` that moved most since are offered to every query they are nearer to,
+  through a tree over the queries; every other point moved at most tau (the largest of their
+  motions), so it is at least ``d_K - tau`` from the query now, and a query whose best is nearer
+  than that is proven. The unproven queries are searched in a KD-tree of the snapshot whose
+  boxes are widened by their points' farthest motion. When more than ``MAX_SEARCHED_FRACTION``
+  of the queries need that, the snapshot is retaken and every list rebuilt.
 
 Answers are an exact search's (up to the order of exact ties), distances those of the float64
 coordinates. Letters: N queries, M references, D dimensions, K list length.
@@ -29,7 +31,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-LIST_LENGTH = 8  # K; 8 and 16 timed alike on face runs, 4 searched afresh too often
+LIST_LENGTH = 8  # K; 6, 8 and 12 timed alike on 300-step face runs
 LEAF_SIZE = 16  # points per leaf of the trees over the queries and the moving cloud's snapshot
 FAST_FRACTION = 0.05  # of the moving points: those that moved most, offered to the queries one by one
 MAX_SEARCHED_FRACTION = 0.1  # of the reverse queries searched in the tree, before the snapshot is retaken
