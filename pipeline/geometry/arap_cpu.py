@@ -24,7 +24,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .fused_cpu import csr_neighbours
+from .fused_cpu import _ring_sum, csr_neighbours, vertex_normals_into
 from .topology import MeshTopology
 
 ROTATION_TOL = 1e-10  # radians: far below float32 rounding of the coordinates
@@ -159,14 +159,7 @@ def _rhs(t, nbr_off, nbr, rotations, out):
 def _apply(diag, lam, nbr_off, nbr, v, out):
     """out = (diag - lam A) v: the screened Laplacian (diag = w + lam deg) on every coordinate."""
     for p in range(v.shape[0]):
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        for c in range(nbr_off[p], nbr_off[p + 1]):
-            k = nbr[c]
-            s0 += v[k, 0]
-            s1 += v[k, 1]
-            s2 += v[k, 2]
+        s0, s1, s2 = _ring_sum(v, nbr_off, nbr, p)
         out[p, 0] = diag[p] * v[p, 0] - lam * s0
         out[p, 1] = diag[p] * v[p, 1] - lam * s1
         out[p, 2] = diag[p] * v[p, 2] - lam * s2
@@ -221,28 +214,6 @@ def _solve(w, lam, deg, nbr_off, nbr, rhs, x, iters, rtol):
 
 
 @numba.njit(nogil=True, cache=True)
-def _vertex_normals(x, faces, out):
-    """out = the area-weighted unit vertex normals of x (energies.vertex_normals)."""
-    out[:] = 0.0
-    for f in range(faces.shape[0]):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        e1x, e1y, e1z = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
-        e2x, e2y, e2z = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
-        cx = e1y * e2z - e1z * e2y
-        cy = e1z * e2x - e1x * e2z
-        cz = e1x * e2y - e1y * e2x
-        for v in (a, b, c):
-            out[v, 0] += cx
-            out[v, 1] += cy
-            out[v, 2] += cz
-    for v in range(x.shape[0]):
-        length = max(np.sqrt(out[v, 0] ** 2 + out[v, 1] ** 2 + out[v, 2] ** 2), 1e-30)
-        out[v, 0] /= length
-        out[v, 1] /= length
-        out[v, 2] /= length
-
-
-@numba.njit(nogil=True, cache=True)
 def _chamfer_anchors(x, y, normals, use_normals, idx_xy, idx_yx, point_to_plane, reverse_weight, q, w):
     """q, w = arap.chamfer_anchors for one shape (see there)."""
     V = x.shape[0]
@@ -281,7 +252,7 @@ class CompiledArap:
     def vertex_normals(self, x: np.ndarray) -> np.ndarray:
         """(V, 3) area-weighted unit normals of x (V, 3) (energies.vertex_normals)."""
         out = np.empty_like(self.template)
-        _vertex_normals(np.ascontiguousarray(x, dtype=np.float64), self.faces, out)
+        vertex_normals_into(np.ascontiguousarray(x, dtype=np.float64), self.faces, out)
         return out
 
     def chamfer_anchors(self, x: np.ndarray, points: np.ndarray, normals: np.ndarray | None, idx_xy: np.ndarray,

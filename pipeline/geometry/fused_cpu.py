@@ -116,10 +116,10 @@ def _mesh_terms(x, nbr_off, nbr, deg, delta_ref, normals_at, lam_e, lam_l, lam_n
 
 
 @numba.njit(nogil=True, cache=True)
-def _tangential(x, faces, nbr_off, nbr, out):
-    """out = the tangential part of the umbrella vector of every vertex (energies.tangential_relaxation)."""
-    V = x.shape[0]
-    nrm = np.zeros((V, 3))
+def vertex_normals_into(x, faces, out):
+    """out (V, 3) = the area-weighted unit vertex normals of x (energies.vertex_normals; a vertex
+    whose faces are all degenerate gets 0)."""
+    out[:] = 0.0
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         e1x, e1y, e1z = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
@@ -128,9 +128,22 @@ def _tangential(x, faces, nbr_off, nbr, out):
         cy = e1z * e2x - e1x * e2z
         cz = e1x * e2y - e1y * e2x
         for v in (a, b, c):
-            nrm[v, 0] += cx
-            nrm[v, 1] += cy
-            nrm[v, 2] += cz
+            out[v, 0] += cx
+            out[v, 1] += cy
+            out[v, 2] += cz
+    for v in range(x.shape[0]):
+        length = max(np.sqrt(out[v, 0] ** 2 + out[v, 1] ** 2 + out[v, 2] ** 2), 1e-30)
+        out[v, 0] /= length
+        out[v, 1] /= length
+        out[v, 2] /= length
+
+
+@numba.njit(nogil=True, cache=True)
+def _tangential(x, faces, nbr_off, nbr, out):
+    """out = the tangential part of the umbrella vector of every vertex (energies.tangential_relaxation)."""
+    V = x.shape[0]
+    nrm = np.empty((V, 3))
+    vertex_normals_into(x, faces, nrm)
     for p in range(V):
         n = nbr_off[p + 1] - nbr_off[p]
         ux, uy, uz = _ring_sum(x, nbr_off, nbr, p)
@@ -138,9 +151,7 @@ def _tangential(x, faces, nbr_off, nbr, out):
         ux = ux / d - x[p, 0]
         uy = uy / d - x[p, 1]
         uz = uz / d - x[p, 2]
-        length = np.sqrt(nrm[p, 0] ** 2 + nrm[p, 1] ** 2 + nrm[p, 2] ** 2)
-        length = max(length, 1e-30)
-        nx, ny, nz = nrm[p, 0] / length, nrm[p, 1] / length, nrm[p, 2] / length
+        nx, ny, nz = nrm[p, 0], nrm[p, 1], nrm[p, 2]
         dot = ux * nx + uy * ny + uz * nz
         out[p, 0] = ux - dot * nx
         out[p, 1] = uy - dot * ny

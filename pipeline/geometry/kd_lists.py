@@ -39,22 +39,28 @@ _LEAF_SIZE = 64  # as pipeline.geometry.neighbors
 _ROUNDING = 1e-9  # relative; keeps a rounding of a distance from passing a proof it should fail
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _sq_dist(a, i, b, j):
+    """|a[i] - b[j]|^2 over the rows' D coordinates."""
+    e = 0.0
+    for k in range(a.shape[1]):
+        diff = a[i, k] - b[j, k]
+        e += diff * diff
+    return e
+
+
 @numba.njit(nogil=True, cache=True)
 def _scan(q, ref, candidates, reach, slack, best_index, best_d2):
     """For every row i: the nearest of ref[candidates[i]] to q[i] (index and squared distance),
     and whether it is proven nearest of all (nearer than reach[i] - slack[i])."""
     N, K = candidates.shape
-    D = q.shape[1]
     proven = np.empty(N, dtype=np.bool_)
     for i in range(N):
         best = np.inf
         arg = -1
         for c in range(K):
             j = candidates[i, c]
-            d2 = 0.0
-            for a in range(D):
-                diff = q[i, a] - ref[j, a]
-                d2 += diff * diff
+            d2 = _sq_dist(q, i, ref, j)
             if d2 < best or (d2 == best and j < arg):
                 best = d2
                 arg = j
@@ -191,16 +197,12 @@ def _moving_nearest(q, rows, x, order, first, stop, child, box_lo, box_hi, node_
     Only the given rows of q are searched; index (N,) holds their starts (an earlier answer, any
     point will do) and is overwritten with the answers, d2 (N,) with their squared distances.
     Returns the points scanned."""
-    D = q.shape[1]
     scanned = 0
     stack = np.empty(128, dtype=np.int64)
     bound = np.empty(128)
     for i in rows:
         best_j = index[i]
-        best = 0.0
-        for a in range(D):
-            diff = q[i, a] - x[best_j, a]
-            best += diff * diff
+        best = _sq_dist(q, i, x, best_j)
         stack[0] = 0
         bound[0] = 0.0
         top = 1
@@ -212,10 +214,7 @@ def _moving_nearest(q, rows, x, order, first, stop, child, box_lo, box_hi, node_
             if child[node, 0] < 0:
                 for c in range(first[node], stop[node]):
                     j = order[c]
-                    e = 0.0
-                    for a in range(D):
-                        diff = q[i, a] - x[j, a]
-                        e += diff * diff
+                    e = _sq_dist(q, i, x, j)
                     if e < best or (e == best and j < best_j):
                         best = e
                         best_j = j
@@ -259,10 +258,7 @@ def _offer(points, x, q, order, first, stop, child, box_lo, box_hi, node_d2, ind
             if child[node, 0] < 0:
                 for c in range(first[node], stop[node]):
                     i = order[c]
-                    e = 0.0
-                    for a in range(D):
-                        diff = q[i, a] - x[v, a]
-                        e += diff * diff
+                    e = _sq_dist(q, i, x, v)
                     if e < d2[i] or (e == d2[i] and v < index[i]):
                         d2[i] = e
                         index[i] = v
