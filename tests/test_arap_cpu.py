@@ -122,3 +122,24 @@ def test_normals_and_anchors_match_the_torch_reference(sphere):
                                  None if normals is None else torch.tensor(normals)[None],
                                  torch.tensor(idx_xy)[None], torch.tensor(idx_yx)[None], 0.8, 0.1)
         assert np.abs(q - qt[0].numpy()).max() < 1e-12 and np.abs(w - wt[0].numpy()).max() < 1e-12
+
+
+def test_a_state_reused_for_new_targets_rebuilds_its_lists(sphere):
+    t, faces, _ = sphere
+    t32 = torch.tensor(t, dtype=torch.float32)
+    cfg = DDKConfig(steps=10, interval=10, eta=0.2, lambda_p=0.0, solver="arap", noise_std_start=0.0,
+                    normal_weight=0.1, normal_weight_end=0.1)
+    kernel = DeformationKernel(cfg, t32, topology_from_faces(faces, len(t)))
+
+    def targets(scale):
+        m = trimesh.Trimesh(t * np.array(scale), faces)
+        pts, idx = trimesh.sample.sample_surface(m, 2000, seed=1)
+        return kernel.prepare(torch.tensor(pts, dtype=torch.float32)[None],
+                              torch.tensor(m.face_normals[idx], dtype=torch.float32)[None])
+
+    first, second = targets([1.3, 0.8, 1.0]), targets([0.7, 1.2, 1.1])
+    state = {}
+    kernel.arap_target(t32[None], first, 0, state=state)
+    reused = kernel.arap_target(t32[None], second, 0, state=state)
+    fresh = kernel.arap_target(t32[None], second, 0, state={})
+    assert torch.equal(reused, fresh)

@@ -334,14 +334,14 @@ class DeformationKernel:
         """Minimiser (B, V, 3) of the chamfer anchors plus the ARAP term of step j (solver 'arap').
 
         warm: a start for the linear solve (the previous step's minimiser; default x).
-        state: a dict kept across the steps of one run; the compiled path (CPU) keeps the one-ring
-        rotations there, each step's refined from the last's.
+        state: a dict kept across the steps of one run; the compiled path (CPU) keeps its match
+        lists and the one-ring rotations there (each step's refined from the last's).
         """
         c, topo = self.config, self.topology
         state = {} if state is None else state
         if self._compiled_arap is not None:
             return self._arap_target_compiled(x, targets, j, x if warm is None else warm, state)
-        idx_xy, idx_yx = self._matches(x, targets, c.normal_weight_at(j), state)
+        idx_xy, idx_yx = self._matches(x, targets, c.normal_weight_at(j))
         q, w = chamfer_anchors(x, targets.points, targets.normals, idx_xy.to(x.device), idx_yx.to(x.device),
                                c.point_to_plane, c.reverse_weight)
         if self._border is not None:
@@ -352,7 +352,7 @@ class DeformationKernel:
         rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
         return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
 
-    def _matches(self, x: torch.Tensor, targets: Targets, nw: float, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def _matches(self, x: torch.Tensor, targets: Targets, nw: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The chamfer's matches of the face kernel (torch path): (nearest target of every vertex
         (B, V), nearest vertex of every target (B, M)), int64, nearest in (position, nw * normal)."""
         c = self.config
@@ -384,19 +384,21 @@ class DeformationKernel:
         (each refined from the last step's), right-hand side and solve of :mod:`.arap_cpu`."""
         c, arap = self.config, self._compiled_arap
         nw = c.normal_weight_at(j)
-        if state.get("match_weight") != nw:  # new lists for a new matching space
+        if state.get("matched") != (id(targets), nw):  # new lists for new targets or a new matching space
             if nw > 0:
                 y, y_index = self._augmented_targets(targets, nw)
             else:
                 y, y_index = targets.points, targets.index
-            state["match_weight"] = nw
+            state["matched"] = (id(targets), nw)
             state["matches"] = [(NearestOfMoving(yb, tree), NearestInMoving(yb))
                                 for yb, tree in zip(y.detach().double().numpy(), y_index.trees)]
             state["targets_np"] = (targets.points.double().numpy(),
                                    targets.normals.double().numpy() if targets.normals is not None else None)
         xs, warms = x.detach().double().numpy(), warm.detach().double().numpy()
         ys, ns = state["targets_np"]
-        rotations = state.setdefault("rotations", [arap.identity_rotations() for _ in range(len(xs))])
+        if len(state.get("rotations", ())) != len(xs):  # refined from any start, one set per shape
+            state["rotations"] = [arap.identity_rotations() for _ in range(len(xs))]
+        rotations = state["rotations"]
         lam = c.arap_weight(j)
         solved = []
         for b, (forward, reverse) in enumerate(state["matches"]):
