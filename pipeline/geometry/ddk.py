@@ -231,6 +231,9 @@ class DeformationKernel:
             k = min(config.smoothing_k, template.shape[0] - 1)
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
+        if compiled and template.device.type != "cpu":
+            raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
+                             "(pass compiled=None or False there: the torch path)")
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
@@ -384,12 +387,13 @@ class DeformationKernel:
         (each refined from the last step's), right-hand side and solve of :mod:`.arap_cpu`."""
         c, arap = self.config, self._compiled_arap
         nw = c.normal_weight_at(j)
-        if state.get("matched") != (id(targets), nw):  # new lists for new targets or a new matching space
+        matched = state.get("matched")
+        if matched is None or matched[0] is not targets or matched[1] != nw:  # new targets or matching space
             if nw > 0:
                 y, y_index = self._augmented_targets(targets, nw)
             else:
                 y, y_index = targets.points, targets.index
-            state["matched"] = (id(targets), nw)
+            state["matched"] = (targets, nw)  # the object itself: an id can be reused once it is freed
             state["matches"] = [(NearestOfMoving(yb, tree), NearestInMoving(yb))
                                 for yb, tree in zip(y.detach().double().numpy(), y_index.trees)]
             state["targets_np"] = (targets.points.double().numpy(),
