@@ -143,3 +143,11 @@ def test_a_state_reused_for_new_targets_rebuilds_its_lists(sphere):
     reused = kernel.arap_target(t32[None], second, 0, state=state)
     fresh = kernel.arap_target(t32[None], second, 0, state={})
     assert torch.equal(reused, fresh)
+
+
+def test_the_compiled_path_is_refused_off_the_cpu(sphere):
+    t, faces, _ = sphere
+    off_cpu = torch.empty((len(t), 3), device="meta")  # stands in for a GPU template
+    with pytest.raises(ValueError, match="compiled path runs on the CPU"):
+        DeformationKernel(DDKConfig(solver="arap", lambda_p=0.0), off_cpu, topology_from_faces(faces, len(t)),
+                          compiled=True)

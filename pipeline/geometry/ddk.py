@@ -195,6 +195,9 @@ class DeformationKernel:
         compiled pass per shape; arap solver: :mod:`.arap_cpu`'s rotations and solve); None =
         whenever the template is on the CPU, False = the torch terms (the GPU path) everywhere.
         Both compute the same step to float rounding."""
+        if compiled and template.device.type != "cpu":
+            raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
+                             "(pass compiled=None or False there: the torch path)")
         if config.uses_mesh and topology is None:
             raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap' and "
                              "tangential_smoothing need a mesh template (faces); for point clouds set them to 0 "
@@ -231,9 +234,6 @@ class DeformationKernel:
             k = min(config.smoothing_k, template.shape[0] - 1)
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
-        if compiled and template.device.type != "cpu":
-            raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
-                             "(pass compiled=None or False there: the torch path)")
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
