@@ -31,6 +31,10 @@ from . import energies as E
 from .energies import _scatter_rows, gather_points
 from .topology import MeshTopology
 
+# The screened-Laplacian CG's limits, shared with the compiled solve (arap_cpu): the two paths stop alike.
+CG_ITERATIONS = 200
+CG_RTOL = 1e-5
+
 
 def adjacency_matrix(topo: MeshTopology, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """The (V, V) 0/1 adjacency as a sparse CSR tensor (on topo's device).
@@ -135,7 +139,8 @@ def chamfer_anchors(x: torch.Tensor, points: torch.Tensor, normals: torch.Tensor
 
 
 def solve_screened_laplacian(w: torch.Tensor, lam: float, rhs: torch.Tensor, topo: MeshTopology, x0: torch.Tensor,
-                             adjacency: torch.Tensor | None = None, iters: int = 200, rtol: float = 1e-5) -> torch.Tensor:
+                             adjacency: torch.Tensor | None = None, iters: int = CG_ITERATIONS,
+                             rtol: float = CG_RTOL) -> torch.Tensor:
     """Solve (diag(w) + lam L) x = rhs by Jacobi-preconditioned CG, every shape and coordinate at once.
 
     w (B, V) positive, rhs and x0 (B, V, 3) -> x (B, V, 3); adjacency: :func:`adjacency_matrix`

@@ -11,9 +11,11 @@ next, so each is refined from the previous step's by Newton's method on SO(3). R
 ``B = A R^T``, ``f = f(R) + g.w - w^T H w / 2 + O(|w|^3)`` for ``g = (B32 - B23, B13 - B31,
 B21 - B12)`` and ``H = tr(B) I - (B + B^T) / 2``. At the maximum H has the eigenvalues
 ``s_i + s_j`` of the singular values, so it is positive definite but where two of them vanish
-(a one-ring collapsed onto a line); there the step falls back to ``g / |tr B|`` (Mueller et al.
-2016, "A robust method to extract the rotational part of deformations"). Iterated until the
-step is under ``ROTATION_TOL`` radians: from the last step's rotations, 1 to 3 iterations.
+(a one-ring collapsed onto a line). Newton's step ``w = H^-1 g`` is taken only where H is
+safely positive definite (then it is near the maximum, not at a saddle) and the step is under
+``MAX_NEWTON_ANGLE``; iterated until the step is under ``ROTATION_TOL`` radians (from the last
+step's rotations, 1 to 3 iterations). Anywhere else, or after ``ROTATION_MAX_ITERATIONS``, that
+vertex takes the exact 3x3 SVD with its reflection fixed, as :func:`.arap.one_ring_rotations`.
 
 Arithmetic in float64. Letters: V vertices; ``nbr_off`` (V+1,), ``nbr`` (2E,) the one-rings
 (:func:`.fused_cpu.csr_neighbours`).
@@ -24,6 +26,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .arap import CG_ITERATIONS, CG_RTOL
 from .fused_cpu import _ring_sum, csr_neighbours, vertex_normals_into
 from .topology import MeshTopology
 
@@ -35,7 +38,7 @@ MAX_NEWTON_ANGLE = 0.5  # radians: a farther step goes to the SVD instead
 @numba.njit(nogil=True, cache=True)
 def _rotations(x, t, nbr_off, nbr, rotations, tol, max_iterations):
     """Refine rotations (V, 3, 3) in place to the one-ring rotations of x against t; returns the
-    largest number of iterations any vertex took."""
+    most Newton iterations a converged vertex took and how many vertices took the SVD instead."""
     V = x.shape[0]
     most = 0
     fallbacks = 0
@@ -129,30 +132,17 @@ def _rotations(x, t, nbr_off, nbr, rotations, tol, max_iterations):
 @numba.njit(nogil=True, cache=True)
 def _rhs(t, nbr_off, nbr, rotations, out):
     """out_p = sum_{k in N(p)} (R_p + R_k)(t_p - t_k) / 2 (arap.arap_rhs)."""
-    V = t.shape[0]
-    for p in range(V):
-        o0 = 0.0
-        o1 = 0.0
-        o2 = 0.0
+    out[:] = 0.0
+    for p in range(t.shape[0]):
         for c in range(nbr_off[p], nbr_off[p + 1]):
             k = nbr[c]
             d0 = t[p, 0] - t[k, 0]
             d1 = t[p, 1] - t[k, 1]
             d2 = t[p, 2] - t[k, 2]
             for i in range(3):
-                m0 = rotations[p, i, 0] + rotations[k, i, 0]
-                m1 = rotations[p, i, 1] + rotations[k, i, 1]
-                m2 = rotations[p, i, 2] + rotations[k, i, 2]
-                v = 0.5 * (m0 * d0 + m1 * d1 + m2 * d2)
-                if i == 0:
-                    o0 += v
-                elif i == 1:
-                    o1 += v
-                else:
-                    o2 += v
-        out[p, 0] = o0
-        out[p, 1] = o1
-        out[p, 2] = o2
+                out[p, i] += 0.5 * ((rotations[p, i, 0] + rotations[k, i, 0]) * d0
+                                    + (rotations[p, i, 1] + rotations[k, i, 1]) * d1
+                                    + (rotations[p, i, 2] + rotations[k, i, 2]) * d2)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -282,8 +272,8 @@ class CompiledArap:
         _rhs(self.template, self.nbr_off, self.nbr, rotations, out)
         return out
 
-    def solve(self, w: np.ndarray, lam: float, rhs: np.ndarray, x0: np.ndarray, iters: int = 200,
-              rtol: float = 1e-5) -> np.ndarray:
+    def solve(self, w: np.ndarray, lam: float, rhs: np.ndarray, x0: np.ndarray, iters: int = CG_ITERATIONS,
+              rtol: float = CG_RTOL) -> np.ndarray:
         """x (V, 3) solving (diag(w) + lam L) x = rhs from x0 (arap.solve_screened_laplacian)."""
         x = np.array(x0, dtype=np.float64, order="C")
         _solve(np.ascontiguousarray(w, dtype=np.float64), float(lam), self.deg, self.nbr_off, self.nbr,

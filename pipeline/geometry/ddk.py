@@ -358,20 +358,20 @@ class DeformationKernel:
     def _matches(self, x: torch.Tensor, targets: Targets, nw: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The chamfer's matches of the face kernel (torch path): (nearest target of every vertex
         (B, V), nearest vertex of every target (B, M)), int64, nearest in (position, nw * normal)."""
-        c = self.config
+        y, y_index = self._match_targets(targets, nw)
         if nw > 0:
-            y, y_index = self._augmented_targets(targets, nw)
             x = torch.cat([x, nw * E.vertex_normals(x, self.topology)], -1)
-        else:
-            y, y_index = targets.points, targets.index
         _, idx_xy = y_index.query(x, 1, distances=False)
-        _, idx_yx = PointIndex(x, c.workers).query(y, 1, distances=False)
+        _, idx_yx = PointIndex(x, self.config.workers).query(y, 1, distances=False)
         return idx_xy[..., 0], idx_yx[..., 0]
 
-    def _augmented_targets(self, targets: Targets, nw: float) -> tuple[torch.Tensor, PointIndex]:
-        """The targets as (position, nw * normal) (B, M, 6) and their index. Across a thin feature
+    def _match_targets(self, targets: Targets, nw: float) -> tuple[torch.Tensor, PointIndex]:
+        """The space the face kernel matches in: the targets as (position, nw * normal) (B, M, 6)
+        and their index, or with nw = 0 the points (B, M, 3) and theirs. Across a thin feature
         (the lips, an eyelid) the two sides are near in position but not in normal: matched so, a
         vertex keeps to its own side."""
+        if nw <= 0:
+            return targets.points, targets.index
         if targets.normals is None:
             raise ValueError("DDK: normal_weight > 0 needs target normals")
         if nw not in targets.augmented:  # a constant weight builds the targets' index once
@@ -389,10 +389,7 @@ class DeformationKernel:
         nw = c.normal_weight_at(j)
         matched = state.get("matched")
         if matched is None or matched[0] is not targets or matched[1] != nw:  # new targets or matching space
-            if nw > 0:
-                y, y_index = self._augmented_targets(targets, nw)
-            else:
-                y, y_index = targets.points, targets.index
+            y, y_index = self._match_targets(targets, nw)
             state["matched"] = (targets, nw)  # the object itself: an id can be reused once it is freed
             state["matches"] = [(NearestOfMoving(yb, tree), NearestInMoving(yb))
                                 for yb, tree in zip(y.detach().double().numpy(), y_index.trees)]
@@ -412,11 +409,7 @@ class DeformationKernel:
             q, w = arap.chamfer_anchors(xb, ys[b], ns[b] if ns is not None else None, idx_xy, idx_yx,
                                         c.point_to_plane, c.reverse_weight)
             if self._border is not None:
-                qb, wb = self._border_anchors(xb, targets, b)
-                rows = self._border[0]
-                w_old = w[rows]
-                w[rows] = w_old + wb
-                q[rows] = (w_old[:, None] * q[rows] + wb[:, None] * qb) / w[rows][:, None]
+                _add_anchors(q, w, self._border[0], *self._border_anchors(xb, targets, b))
             w = c.lambda_c * w
             arap.refine_rotations(xb, rotations[b])
             rhs = w[:, None] * q + lam * arap.rhs(rotations[b])
@@ -433,11 +426,8 @@ class DeformationKernel:
         idx = torch.from_numpy(border_vertices).to(x.device)
         for b in range(len(xs)):
             qb, wb = self._border_anchors(xs[b], targets, b)
-            wb = torch.from_numpy(wb).to(w.dtype).to(x.device)
-            qb = torch.from_numpy(qb).to(q.dtype).to(x.device)
-            w_old = w[b, idx]
-            w[b, idx] = w_old + wb
-            q[b, idx] = (w_old.unsqueeze(-1) * q[b, idx] + wb.unsqueeze(-1) * qb) / w[b, idx].unsqueeze(-1)
+            _add_anchors(q[b], w[b], idx, torch.from_numpy(qb).to(q.dtype).to(x.device),
+                         torch.from_numpy(wb).to(w.dtype).to(x.device))
         return q, w
 
     def _border_anchors(self, x: np.ndarray, targets: Targets, b: int) -> tuple[np.ndarray, np.ndarray]:
@@ -535,6 +525,15 @@ class DeformationKernel:
         _, final_cd = self.gradient(x, targets, state=state)
         frames = torch.stack(kept[::-1], dim=1)  # (B, K, V, 3), t = 0 first
         return KernelResult(frames=frames, final_chamfer=final_cd)
+
+
+def _add_anchors(q, w, rows, q_more, w_more) -> None:
+    """Add the anchors (q_more, w_more) to one shape's q (V, 3), w (V,) at the given rows, in place
+    (numpy arrays or torch tensors): w |x - q|^2 + w' |x - q'|^2 is (w + w') |x - m|^2 plus a
+    constant, m the weighted mean of q and q'."""
+    w_old = w[rows]
+    w[rows] = w_old + w_more
+    q[rows] = (w_old[:, None] * q[rows] + w_more[:, None] * q_more) / w[rows][:, None]
 
 
 def _noise(x: torch.Tensor, generators: Sequence[torch.Generator]) -> torch.Tensor:

@@ -31,11 +31,12 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .neighbors import _LEAF_SIZE
+
 LIST_LENGTH = 8  # K; 6, 8 and 12 timed alike on 300-step face runs
 LEAF_SIZE = 16  # points per leaf of the trees over the queries and the moving cloud's snapshot
 FAST_FRACTION = 0.05  # of the moving points: those that moved most, offered to the queries one by one
 MAX_SEARCHED_FRACTION = 0.1  # of the reverse queries searched in the tree, before the snapshot is retaken
-_LEAF_SIZE = 64  # as pipeline.geometry.neighbors
 _ROUNDING = 1e-9  # relative; keeps a rounding of a distance from passing a proof it should fail
 
 
@@ -72,13 +73,22 @@ def _scan(q, ref, candidates, reach, slack, best_index, best_d2):
 
 @numba.njit(nogil=True, cache=True, inline="always")
 def _proven(best_d2, reach, slack):
+    """best_d2 is nearer than every point beyond reach less slack (the proof of every list)."""
     bound = reach * (1.0 - _ROUNDING) - slack
     return bound > 0.0 and best_d2 <= bound * bound
 
 
+@numba.njit(nogil=True, cache=True)
+def _all_proven(best_d2, reach, slack):
+    """_proven for every row (N,), with one slack for all."""
+    out = np.empty(best_d2.shape[0], dtype=np.bool_)
+    for i in range(best_d2.shape[0]):
+        out[i] = _proven(best_d2[i], reach[i], slack)
+    return out
+
+
 def _row_motion(now: np.ndarray, then: np.ndarray) -> np.ndarray:
-    diff = now - then
-    return np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    return np.sqrt(_d2(now, then))
 
 
 class NearestOfMoving:
@@ -179,14 +189,20 @@ def _node_max(values, order, first, stop, child):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
+def _box_gap2(p, i, box_lo, box_hi, node):
+    """The squared distance from p[i] to node's bounding box (0 inside it)."""
+    gap2 = 0.0
+    for a in range(p.shape[1]):
+        g = max(box_lo[node, a] - p[i, a], p[i, a] - box_hi[node, a], 0.0)
+        gap2 += g * g
+    return gap2
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
 def _box_bound(q, i, box_lo, box_hi, node, node_motion):
     """A lower bound on the squared distance from q[i] to the points under node now: their
     snapshot box's distance less their farthest motion since (0 when that is negative)."""
-    gap2 = 0.0
-    for a in range(q.shape[1]):
-        g = max(box_lo[node, a] - q[i, a], q[i, a] - box_hi[node, a], 0.0)
-        gap2 += g * g
-    reach = np.sqrt(gap2) - node_motion[node]
+    reach = np.sqrt(_box_gap2(q, i, box_lo, box_hi, node)) - node_motion[node]
     return reach * reach * (1.0 - _ROUNDING) if reach > 0.0 else 0.0
 
 
@@ -195,9 +211,7 @@ def _moving_nearest(q, rows, x, order, first, stop, child, box_lo, box_hi, node_
     """The nearest point of x (V, D) to every q (N, D), from the tree of x's snapshot: a node's
     points are at least (the distance to its snapshot box) - (their farthest motion) from q.
     Only the given rows of q are searched; index (N,) holds their starts (an earlier answer, any
-    point will do) and is overwritten with the answers, d2 (N,) with their squared distances.
-    Returns the points scanned."""
-    scanned = 0
+    point will do) and is overwritten with the answers, d2 (N,) with their squared distances."""
     stack = np.empty(128, dtype=np.int64)
     bound = np.empty(128)
     for i in rows:
@@ -218,7 +232,6 @@ def _moving_nearest(q, rows, x, order, first, stop, child, box_lo, box_hi, node_
                     if e < best or (e == best and j < best_j):
                         best = e
                         best_j = j
-                scanned += stop[node] - first[node]
             else:
                 c0, c1 = child[node, 0], child[node, 1]
                 b0 = _box_bound(q, i, box_lo, box_hi, c0, node_motion)
@@ -233,7 +246,6 @@ def _moving_nearest(q, rows, x, order, first, stop, child, box_lo, box_hi, node_
                     top += 1
         index[i] = best_j
         d2[i] = best
-    return scanned
 
 
 @numba.njit(nogil=True, cache=True)
@@ -241,7 +253,6 @@ def _offer(points, x, q, order, first, stop, child, box_lo, box_hi, node_d2, ind
     """Offer every point x[points] to the queries q it is nearer to than their answers so far
     (index, d2 updated; ties to the lower index), from the queries' tree, whose nodes hold the
     largest d2 below them (node_d2, squared): a node farther than that from a point is skipped."""
-    D = q.shape[1]
     stack = np.empty(128, dtype=np.int64)
     for v in points:
         stack[0] = 0
@@ -249,11 +260,7 @@ def _offer(points, x, q, order, first, stop, child, box_lo, box_hi, node_d2, ind
         while top:
             top -= 1
             node = stack[top]
-            gap2 = 0.0
-            for a in range(D):
-                g = max(box_lo[node, a] - x[v, a], x[v, a] - box_hi[node, a], 0.0)
-                gap2 += g * g
-            if gap2 * (1.0 - _ROUNDING) > node_d2[node]:
+            if _box_gap2(x, v, box_lo, box_hi, node) * (1.0 - _ROUNDING) > node_d2[node]:
                 continue
             if child[node, 0] < 0:
                 for c in range(first[node], stop[node]):
@@ -321,8 +328,7 @@ class NearestInMoving:
             q_order, q_first, q_stop, q_child, q_lo, q_hi = self.query_tree
             _offer(order[len(x) - n_fast:], x, self.queries, q_order, q_first, q_stop, q_child, q_lo, q_hi,
                    _node_max(d2, q_order, q_first, q_stop, q_child), index, d2)
-        bound = self.reach * (1.0 - _ROUNDING) - tau
-        unproven = np.flatnonzero(~((bound > 0) & (d2 <= bound * bound)))
+        unproven = np.flatnonzero(~_all_proven(d2, self.reach, tau))
         if unproven.size > MAX_SEARCHED_FRACTION * len(self.queries) and tau > 0:  # tau = 0: just taken
             return None
         if unproven.size:
