@@ -140,6 +140,10 @@ class DDKSection:
     coarse_to_fine_dt: float = 0.0025
     coarse_to_fine_growth: float = 1.0
     coarse_to_fine_fraction: float = 0.6
+    # Mesh templates: every untangle_every steps, and after the last, the vertices of the faces
+    # that intersect other faces (and their one-ring) move half way to their neighbours' mean, a
+    # fold flattening within a few such passes (0 = off, the paper's kernel)
+    untangle_every: int = 0
     # solver "arap": correspondences are nearest in (position, normal_weight * unit normal), the
     # vertex normals against the target normals; linear from the first value to the second (0 = by
     # position only)
@@ -178,6 +182,7 @@ class DDKSection:
             raise SpecError(f"{where}.coarse_to_fine_levels: {self.coarse_to_fine_levels} levels need at least one step "
                             f"each, but coarse_to_fine_fraction * steps = {self.steps * self.coarse_to_fine_fraction:g}; "
                             f"use fewer levels or more steps")
+        _at_least(where, "untangle_every", self.untangle_every, 0)
         _at_least(where, "normal_weight", self.normal_weight, 0.0)
         _at_least(where, "normal_weight_end", self.normal_weight_end, 0.0)
         if max(self.normal_weight, self.normal_weight_end) > 0 and self.solver != "arap":
@@ -410,7 +415,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
-            "border_reverse_weight"),
+            "border_reverse_weight", "untangle_every"),
 }
 
 SECTIONS: dict[str, type] = {

@@ -64,16 +64,16 @@ def test_shared_meshes_all_stages(tmp_path):
     # (3.4e-3); spot 0% (0.5%). Against the template sphere's own faces 2.5% of the bunny's turn
     # over (1.1% straight): its ears' faces turn past 90 degrees without folding. The 5k-vertex
     # figures are in data_specs/README.md, "Sphere to mesh, coarse to fine"
-    _assert_valid_meshes(g, info, chamfer_below=0.003, flipped_below=0.04, inverted_below=0.01)
+    _assert_valid_meshes(g, info, chamfer_below=0.003, flipped_below=0.04, inverted_below=0.01, crossing_faces=0)
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     radii = np.linalg.norm(np.asarray(norm["points"][:]), axis=-1)
     assert radii.max() <= 1.0 + 1e-5, "unit_sphere convention: targets inside the template sphere"
 
 
 def _assert_valid_meshes(g, info, chamfer_below: float, flipped_below: float = 0.01,
-                         inverted_below: float | None = None) -> None:
+                         inverted_below: float | None = None, crossing_faces: int | None = None) -> None:
     """Every final frame: edge-manifold, watertight, Euler unchanged, few flipped (and inverted)
-    faces, close to its target."""
+    faces, close to its target (and with at most `crossing_faces` self-intersecting faces)."""
     from pipeline.quality import mesh_quality
 
     faces = np.asarray(g["template_faces"][:])
@@ -86,6 +86,8 @@ def _assert_valid_meshes(g, info, chamfer_below: float, flipped_below: float = 0
         if inverted_below is not None:
             assert q["inverted_fraction"] < inverted_below, (s, q["inverted_fraction"])
         assert q["chamfer"] < chamfer_below, (s, q["chamfer"])
+        if crossing_faces is not None:
+            assert q["self_intersecting_faces"] <= crossing_faces, (s, q["self_intersecting_faces"])
 
 
 def test_synthetic_meshes_stay_valid(tmp_path):

@@ -54,6 +54,13 @@ equal share of those steps; the rest toward the target.  Each level is near the 
 the pull stays local and the limbs grow out of a blob.  The terms and the step are the kernel's
 own; only the chamfer's target changes (and with it the neighbour lists, rebuilt per level).
 
+Untangling (``untangle_every`` = N > 0, mesh templates): where the sphere folds over itself
+(a stretched spike) or two of its sheets cross (between two limbs), faces intersect that the
+chamfer cannot tell apart from a good fit. Every N steps, and after the last (up to
+:data:`.untangle.FINAL_PASSES` passes), the vertices of the intersecting faces and their one-ring
+move half way to their neighbours' mean (:mod:`.untangle`); the steps in between fit them to the
+target again.
+
 CPU path: on a CPU `run` answers the neighbour queries from Verlet lists carried from step to
 step (:mod:`.verlet`: exact, most steps move a vertex far less than the lists' margin) and sums
 the terms in one compiled pass (:mod:`.fused_cpu`). It is 4.3x faster than the torch terms
@@ -99,6 +106,7 @@ from .neighbors import PointIndex, drop_self
 from .grid_nn import UniformGrid, median_spacing
 from .verlet import ForwardLists, MovingLists
 from .topology import MeshTopology
+from .untangle import FINAL_PASSES, Untangler
 
 
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
@@ -133,7 +141,7 @@ class DDKConfig(DDKSection):
     @property
     def uses_mesh(self) -> bool:
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
-                or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0)
+                or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -199,8 +207,8 @@ class DeformationKernel:
             raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
                              "(pass compiled=None or False there: the torch path)")
         if config.uses_mesh and topology is None:
-            raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap' and "
-                             "tangential_smoothing need a mesh template (faces); for point clouds set them to 0 "
+            raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap', tangential_smoothing and "
+                             "untangle_every need a mesh template (faces); for point clouds set them to 0 "
                              "and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
             raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
@@ -234,6 +242,8 @@ class DeformationKernel:
             k = min(config.smoothing_k, template.shape[0] - 1)
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
+        self._untangler = (Untangler(self.topology.faces.cpu().numpy(), self.topology.n_vertices)
+                           if config.untangle_every > 0 else None)
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
@@ -416,6 +426,12 @@ class DeformationKernel:
             solved.append(arap.solve(w, lam, rhs, warms[b]))
         return torch.from_numpy(np.stack(solved)).to(x.dtype)
 
+    def _untangle(self, x: torch.Tensor, passes: int) -> torch.Tensor:
+        """x (B, V, 3) with each shape's self-intersecting faces smoothed, up to `passes` passes
+        (:mod:`.untangle`; on the CPU in float64, whatever x's device)."""
+        moved = [self._untangler.untangle(xb, passes)[0] for xb in x.detach().double().cpu().numpy()]
+        return torch.from_numpy(np.stack(moved)).to(x.device, x.dtype)
+
     def _with_border_anchors(self, x: torch.Tensor, targets: Targets, q: torch.Tensor,
                              w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The chamfer anchors q (B, V, 3), w (B, V) with the border matches (weight border_weight)
@@ -518,6 +534,8 @@ class DeformationKernel:
                 targets = (self.prepare(points, normals) if row is None
                            else self.prepare(levels[0][:, row], None if normals is None else levels[1][:, row]))
             x = self.step(x, targets, j, generators, state)
+            if self._untangler is not None and ((j + 1) % c.untangle_every == 0 or j == c.steps - 1):
+                x = self._untangle(x, FINAL_PASSES if j == c.steps - 1 else 1)
             if (j + 1) % c.interval == 0:
                 kept.append(x)
             if progress is not None:

@@ -31,6 +31,7 @@ import pymeshlab
 import trimesh
 
 from ..geometry.surface import face_areas as _face_areas
+from ..geometry.untangle import self_intersection_mask
 
 MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb")
 # faces this small relative to the squared bbox diagonal are rounding noise, not geometry
@@ -391,6 +392,4 @@ def _nf(meshset: pymeshlab.MeshSet) -> int:
 
 def self_intersecting_faces(vertices: np.ndarray, faces: np.ndarray) -> int:
     """Number of faces that intersect another face of the same mesh (pymeshlab's per-face test)."""
-    meshset = _meshset(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
-    meshset.compute_selection_by_self_intersections_per_face()
-    return int(meshset.current_mesh().selected_face_number())
+    return int(self_intersection_mask(vertices, faces).sum())

@@ -1,0 +1,63 @@
+"""Self-intersections of a triangle mesh, found and smoothed away locally (mesh DDK, `untangle_every`).
+
+Where the deforming sphere folds over itself (a stretched spike such as the bunny's far ear,
+homer's hand) or two of its sheets cross (a curtain between two legs), faces that are not
+neighbours intersect. The chamfer does not see it: both sheets lie near the target. The kernel
+therefore checks the mesh every few steps and moves the vertices of the intersecting faces, and
+their one-ring, a fraction of the way to the mean of their neighbours (the umbrella operator).
+A fold flattens within a few such passes; the steps in between fit the surface to the target
+again, so the fit loses little (data_specs/README.md, "Sphere to mesh, untangled").
+
+The test is pymeshlab's per-face self-intersection selection (the one `ddm-pipeline quality`
+counts). Letters: V vertices, F faces.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pymeshlab
+import scipy.sparse as sp
+
+UMBRELLA_FRACTION = 0.5  # of the way to the neighbours' mean, per pass (0.5: a fold flattens in a few passes)
+FINAL_PASSES = 30  # at most, after the last step: the final frame is left with none where this suffices
+
+
+def self_intersection_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: the faces that intersect another face of the same mesh (vertices (V, 3), faces (F, 3))."""
+    meshset = pymeshlab.MeshSet()
+    meshset.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(vertices, dtype=np.float64),
+                                    np.ascontiguousarray(faces, dtype=np.int32)))
+    meshset.compute_selection_by_self_intersections_per_face()
+    return np.asarray(meshset.current_mesh().face_selection_array(), dtype=bool)
+
+
+class Untangler:
+    """Local umbrella smoothing of the self-intersecting faces of meshes on one topology."""
+
+    def __init__(self, faces: np.ndarray, n_vertices: int):
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
+        edges = np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
+        rows = np.concatenate([edges[:, 0], edges[:, 1]])
+        cols = np.concatenate([edges[:, 1], edges[:, 0]])
+        adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
+        adjacency.data[:] = 1.0  # each edge is listed by both of its faces
+        self.adjacency = adjacency
+        self.degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+
+    def untangle(self, x: np.ndarray, passes: int,
+                 fraction: float = UMBRELLA_FRACTION) -> tuple[np.ndarray, int]:
+        """Up to `passes` passes over x (V, 3) float64: each finds the self-intersecting faces and
+        moves their vertices and those vertices' neighbours `fraction` of the way to the mean of
+        their neighbours; it stops early when none is left. Returns (x moved (a copy), the number of
+        self-intersecting faces left, counted after the last pass)."""
+        x = np.array(x, dtype=np.float64)
+        for _ in range(passes):
+            crossing = self_intersection_mask(x, self.faces)
+            if not crossing.any():
+                return x, 0
+            active = np.zeros(len(x), dtype=bool)
+            active[self.faces[crossing].ravel()] = True
+            active |= (self.adjacency @ active.astype(np.float64)) > 0
+            umbrella = (self.adjacency @ x) / self.degree[:, None] - x
+            x[active] += fraction * umbrella[active]
+        return x, int(self_intersection_mask(x, self.faces).sum())
