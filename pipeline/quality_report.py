@@ -124,6 +124,11 @@ def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
     if samples.ndim != 3 or samples.shape[1:] != template.shape:
         raise InputError(samples_npy, f"shape {samples.shape} does not match the template's {template.shape}",
                          "sample from a checkpoint trained on this spec's store (GDK samples have no mesh)")
+    finite = np.isfinite(samples).all(axis=(1, 2))
+    if not finite.all():
+        raise InputError(samples_npy, f"sample {int(np.flatnonzero(~finite)[0])} (of {len(samples)}) has NaN or inf "
+                         f"coordinates ({int((~finite).sum())} such samples)",
+                         "sample again from a checkpoint whose training loss stayed finite")
     rows_done = store.shapes()
     targets = [store.target_points(s) for s in rows_done]
     target_ids = [store.shape_ids[s] for s in rows_done]

@@ -137,6 +137,11 @@ def test_synthetic_meshes_stay_valid(tmp_path):
     np.save(samples, finals[:, :10])
     with pytest.raises(InputError, match="samples.npy.*does not match the template"):
         samples_quality(spec, samples)
+    diverged = finals.copy()
+    diverged[1, 3] = np.nan  # a sample of a diverged model: refused by name, not scored as crossing-free
+    np.save(samples, diverged)
+    with pytest.raises(InputError, match=r"samples.npy.*sample 1 \(of 2\) has NaN or inf"):
+        samples_quality(spec, samples)
 
 
 @pytest.mark.slow

@@ -43,7 +43,7 @@ def test_one_pass_moves_the_crossing_faces_and_their_ring_half_way_to_the_umbrel
     ring = {int(b) for a, b in trimesh.Trimesh(v, f, process=False).edges if active[a]}
     active[list(ring)] = True
     neighbours = trimesh.Trimesh(v, f, process=False).vertex_neighbors
-    for i in np.flatnonzero(active)[:40]:  # by hand: x + 0.5 (mean of the neighbours - x)
+    for i in np.flatnonzero(active):  # by hand: x + 0.5 (mean of the neighbours - x)
         expected = v[i] + 0.5 * (v[neighbours[i]].mean(axis=0) - v[i])
         assert np.allclose(out[i], expected, atol=1e-12)
     assert np.array_equal(out[~active], v[~active]), "nothing else moves"
@@ -67,9 +67,9 @@ def test_the_kernel_untangles_every_n_steps_and_after_the_last(monkeypatch):
     calls = []
     original = U.Untangler.untangle
 
-    def spy(self, x, passes, fraction=U.UMBRELLA_FRACTION):
+    def spy(self, x, passes, **kwargs):
         calls.append(passes)
-        return original(self, x, passes, fraction)
+        return original(self, x, passes, **kwargs)
 
     monkeypatch.setattr(U.Untangler, "untangle", spy)
     m = trimesh.creation.icosphere(2)
@@ -82,6 +82,11 @@ def test_the_kernel_untangles_every_n_steps_and_after_the_last(monkeypatch):
     DeformationKernel(DDKConfig(steps=10, interval=5, lambda_e=0.8), template,
                       topology_from_faces(m.faces, len(template))).run(target, None, seeds=[0])
     assert calls == [], "off by default: the paper's kernel"
+    kernel = DeformationKernel(cfg, template, topology_from_faces(m.faces, len(template)))
+    diverged = template[None].clone()
+    diverged[0, 5] = float("nan")
+    assert torch.equal(kernel._untangle(diverged, 3).isnan(), diverged.isnan()), \
+        "a diverged shape is left for the store writer to refuse (with its fix), not failed here"
     with pytest.raises(ValueError, match="untangle_every need a mesh template"):
         DeformationKernel(DDKConfig(untangle_every=3), template)
 
@@ -120,3 +125,25 @@ def test_two_legs_end_without_crossing_faces_and_no_worse_a_fit():
     assert quality[0]["self_intersecting_faces"] > 0  # the failure it mends
     assert quality[10]["self_intersecting_faces"] == 0 and quality[10]["watertight"]
     assert quality[10]["chamfer"] <= 1.05 * quality[0]["chamfer"]
+
+
+def test_the_neighbours_of_an_open_mesh_count_once_and_nan_is_refused():
+    """At an open border an edge belongs to one face, inside to two: each neighbour must count
+    once either way, or the umbrella would lean toward the interior."""
+    m = trimesh.creation.icosphere(2)
+    keep = m.triangles_center[:, 2] < 0.5  # a cap cut off: an open border
+    faces = m.faces[keep]
+    v = np.asarray(m.vertices)
+    untangler = U.Untangler(faces, len(v))
+    open_mesh = trimesh.Trimesh(v, faces, process=False)
+    for i, nbrs in enumerate(open_mesh.vertex_neighbors):
+        row = untangler.adjacency.getrow(i)
+        assert sorted(row.indices) == sorted(nbrs) and np.all(row.data == 1.0), i
+        assert untangler.degree[i] == max(len(nbrs), 1)
+    assert len(open_mesh.outline().entities) == 1, "the cut really left a border"
+    bad = v.copy()
+    bad[7] = np.nan
+    with pytest.raises(ValueError, match="vertex 7 is not finite"):
+        U.self_intersection_mask(bad, faces)
+    with pytest.raises(ValueError, match="not finite"):
+        untangler.untangle(bad, 1)

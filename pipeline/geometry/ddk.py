@@ -428,8 +428,10 @@ class DeformationKernel:
 
     def _untangle(self, x: torch.Tensor, passes: int) -> torch.Tensor:
         """x (B, V, 3) with each shape's self-intersecting faces smoothed, up to `passes` passes
-        (:mod:`.untangle`; on the CPU in float64, whatever x's device)."""
-        moved = [self._untangler.untangle(xb, passes)[0] for xb in x.detach().double().cpu().numpy()]
+        (:mod:`.untangle`; on the CPU in float64, whatever x's device). A shape that has diverged
+        (NaN or inf) is left as it is, for the store writer to refuse with the fix."""
+        moved = [self._untangler.untangle(xb, passes, count_left=False)[0] if np.isfinite(xb).all() else xb
+                 for xb in x.detach().double().cpu().numpy()]
         return torch.from_numpy(np.stack(moved)).to(x.device, x.dtype)
 
     def _with_border_anchors(self, x: torch.Tensor, targets: Targets, q: torch.Tensor,

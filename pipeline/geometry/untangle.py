@@ -23,7 +23,15 @@ FINAL_PASSES = 30  # at most, after the last step: the final frame is left with 
 
 
 def self_intersection_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F,) bool: the faces that intersect another face of the same mesh (vertices (V, 3), faces (F, 3))."""
+    """(F,) bool: the faces that intersect another face of the same mesh (vertices (V, 3), faces (F, 3)).
+
+    A face listed twice intersects its copy. Raises ValueError on a non-finite vertex: pymeshlab
+    would report no intersection at all for such a mesh."""
+    vertices = np.asarray(vertices)
+    if not np.isfinite(vertices).all():
+        bad = int(np.flatnonzero(~np.isfinite(vertices).all(axis=1))[0])
+        raise ValueError(f"self-intersection test: vertex {bad} is not finite ({vertices[bad]}); "
+                         "the mesh has NaN or inf coordinates")
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(vertices, dtype=np.float64),
                                     np.ascontiguousarray(faces, dtype=np.int32)))
@@ -44,12 +52,13 @@ class Untangler:
         self.adjacency = adjacency
         self.degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
 
-    def untangle(self, x: np.ndarray, passes: int,
-                 fraction: float = UMBRELLA_FRACTION) -> tuple[np.ndarray, int]:
+    def untangle(self, x: np.ndarray, passes: int, fraction: float = UMBRELLA_FRACTION,
+                 count_left: bool = True) -> tuple[np.ndarray, int | None]:
         """Up to `passes` passes over x (V, 3) float64: each finds the self-intersecting faces and
         moves their vertices and those vertices' neighbours `fraction` of the way to the mean of
         their neighbours; it stops early when none is left. Returns (x moved (a copy), the number of
-        self-intersecting faces left, counted after the last pass)."""
+        self-intersecting faces left: 0 when a pass found none, else counted after the last pass
+        with `count_left`, None without it, which spares one test)."""
         x = np.array(x, dtype=np.float64)
         for _ in range(passes):
             crossing = self_intersection_mask(x, self.faces)
@@ -60,4 +69,4 @@ class Untangler:
             active |= (self.adjacency @ active.astype(np.float64)) > 0
             umbrella = (self.adjacency @ x) / self.degree[:, None] - x
             x[active] += fraction * umbrella[active]
-        return x, int(self_intersection_mask(x, self.faces).sum())
+        return x, (int(self_intersection_mask(x, self.faces).sum()) if count_left else None)
