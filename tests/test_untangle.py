@@ -35,7 +35,7 @@ def test_the_mask_finds_the_crossing_faces_and_none_on_a_clean_sphere():
 
 def test_one_pass_moves_the_crossing_faces_and_their_ring_half_way_to_the_umbrella():
     v, f = _pierced_sphere()
-    untangler = U.Untangler(f, len(v))
+    untangler = U.Untangler(topology_from_faces(f, len(v)))
     out, _ = untangler.untangle(v, passes=1)
     mask = U.self_intersection_mask(v, f)
     active = np.zeros(len(v), dtype=bool)
@@ -53,13 +53,13 @@ def test_one_pass_moves_the_crossing_faces_and_their_ring_half_way_to_the_umbrel
 def test_passes_stop_once_nothing_crosses_and_the_spike_is_pulled_back():
     v, f = _pierced_sphere()
     before = U.self_intersection_mask(v, f).sum()
-    out, left = U.Untangler(f, len(v)).untangle(v, passes=U.FINAL_PASSES)
+    out, left = U.Untangler(topology_from_faces(f, len(v))).untangle(v, passes=U.FINAL_PASSES)
     assert before > 0 and left == 0 and not U.self_intersection_mask(out, f).any()
     assert np.linalg.norm(out[0]) < 1.0, "the spike is pulled back inside the sphere (the passes stop there)"
     far = np.linalg.norm(out - v, axis=1) > 0
     assert far.sum() < 0.2 * len(v), "a local repair"
     clean = trimesh.creation.icosphere(3).vertices
-    same, left = U.Untangler(f, len(v)).untangle(clean, passes=5)
+    same, left = U.Untangler(topology_from_faces(f, len(v))).untangle(clean, passes=5)
     assert left == 0 and np.array_equal(same, clean)
 
 
@@ -134,7 +134,7 @@ def test_the_neighbours_of_an_open_mesh_count_once_and_nan_is_refused():
     keep = m.triangles_center[:, 2] < 0.5  # a cap cut off: an open border
     faces = m.faces[keep]
     v = np.asarray(m.vertices)
-    untangler = U.Untangler(faces, len(v))
+    untangler = U.Untangler(topology_from_faces(faces, len(v)))
     open_mesh = trimesh.Trimesh(v, faces, process=False)
     for i, nbrs in enumerate(open_mesh.vertex_neighbors):
         row = untangler.adjacency.getrow(i)

@@ -242,8 +242,7 @@ class DeformationKernel:
             k = min(config.smoothing_k, template.shape[0] - 1)
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
-        self._untangler = (Untangler(self.topology.faces.cpu().numpy(), self.topology.n_vertices)
-                           if config.untangle_every > 0 else None)
+        self._untangler = Untangler(self.topology) if config.untangle_every > 0 else None
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0

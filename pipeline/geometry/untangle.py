@@ -18,6 +18,9 @@ import numpy as np
 import pymeshlab
 import scipy.sparse as sp
 
+from .fused_cpu import csr_neighbours
+from .topology import MeshTopology
+
 UMBRELLA_FRACTION = 0.5  # of the way to the neighbours' mean, per pass (0.5: a fold flattens in a few passes)
 FINAL_PASSES = 30  # at most, after the last step: the final frame is left with none where this suffices
 
@@ -42,15 +45,11 @@ def self_intersection_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
 class Untangler:
     """Local umbrella smoothing of the self-intersecting faces of meshes on one topology."""
 
-    def __init__(self, faces: np.ndarray, n_vertices: int):
-        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
-        edges = np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
-        rows = np.concatenate([edges[:, 0], edges[:, 1]])
-        cols = np.concatenate([edges[:, 1], edges[:, 0]])
-        adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
-        adjacency.data[:] = 1.0  # each edge is listed by both of its faces
-        self.adjacency = adjacency
-        self.degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    def __init__(self, topo: MeshTopology):
+        self.faces = np.ascontiguousarray(topo.faces.cpu().numpy(), dtype=np.int64)
+        offsets, neighbours, self.degree = csr_neighbours(topo)  # the one-rings, degree at least 1
+        V = topo.n_vertices
+        self.adjacency = sp.csr_matrix((np.ones(len(neighbours)), neighbours, offsets), shape=(V, V))
 
     def untangle(self, x: np.ndarray, passes: int, fraction: float = UMBRELLA_FRACTION,
                  count_left: bool = True) -> tuple[np.ndarray, int | None]:
