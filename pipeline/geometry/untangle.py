@@ -8,8 +8,10 @@ their one-ring, a fraction of the way to the mean of their neighbours (the umbre
 A fold flattens within a few such passes; the steps in between fit the surface to the target
 again, so the fit loses little (data_specs/README.md, "Sphere to mesh, untangled").
 
-The test is pymeshlab's per-face self-intersection selection (the one `ddm-pipeline quality`
-counts). Letters: V vertices, F faces.
+The kernel's test is the compiled :func:`.crossings.crossing_faces`, 2x faster than pymeshlab's
+per-face self-intersection selection (`self_intersection_mask` below, the one `ddm-pipeline
+quality` counts) and the same faces on every DDK frame compared (`tests/test_crossings.py`), so
+`quality` stays an independent yardstick. Letters: V vertices, F faces.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 import pymeshlab
 import scipy.sparse as sp
 
+from .crossings import crossing_faces
 from .fused_cpu import csr_neighbours
 from .topology import MeshTopology
 
@@ -60,7 +63,7 @@ class Untangler:
         with `count_left`, None without it, which spares one test)."""
         x = np.array(x, dtype=np.float64)
         for _ in range(passes):
-            crossing = self_intersection_mask(x, self.faces)
+            crossing = crossing_faces(x, self.faces)
             if not crossing.any():
                 return x, 0
             active = np.zeros(len(x), dtype=bool)
@@ -68,4 +71,4 @@ class Untangler:
             active |= (self.adjacency @ active.astype(np.float64)) > 0
             umbrella = (self.adjacency @ x) / self.degree[:, None] - x
             x[active] += fraction * umbrella[active]
-        return x, (int(self_intersection_mask(x, self.faces).sum()) if count_left else None)
+        return x, (int(crossing_faces(x, self.faces).sum()) if count_left else None)

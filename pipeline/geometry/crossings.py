@@ -1,0 +1,193 @@
+"""Faces of a triangle mesh that cross other faces of it: a compiled test (numba) for the DDK.
+
+The same question as pymeshlab's per-face self-intersection selection, which `ddm-pipeline
+quality` counts and :func:`.untangle.self_intersection_mask` wraps, answered without building a
+MeshSet: the mesh kernel asks it every few steps (`untangle_every`), where pymeshlab's 17 ms per
+10k faces was most of the untangling's cost.
+
+Which pairs of faces count:
+- faces with no vertex in common: any of the six edges crosses the other triangle;
+- faces sharing one vertex: the edge opposite it in one crosses the other triangle (two
+  triangles that share a vertex and are not coplanar meet in a segment from that vertex, which
+  leaves the vertex only through such an edge);
+- faces sharing an edge: never (neighbours meet along it);
+- a face listed twice (three shared vertices): always, as pymeshlab counts it.
+
+Coplanar overlaps are not detected (a measure-zero case for deformed meshes). Candidate pairs
+come from a uniform grid over the faces' bounding boxes; each pair is tested once, in the cell
+that holds the low corner of the two boxes' overlap. Letters: V vertices, F faces.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(inline="always")
+def _segment_crosses(x, a, b, p0, p1, p2) -> bool:
+    """Whether the segment between vertices a and b of x (V, 3) meets the closed triangle of
+    vertices p0 p1 p2; False when they are parallel (Moller-Trumbore, with the segment's parameter
+    in [0, 1])."""
+    dx, dy, dz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+    e1x, e1y, e1z = x[p1, 0] - x[p0, 0], x[p1, 1] - x[p0, 1], x[p1, 2] - x[p0, 2]
+    e2x, e2y, e2z = x[p2, 0] - x[p0, 0], x[p2, 1] - x[p0, 1], x[p2, 2] - x[p0, 2]
+    hx, hy, hz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * hx + e1y * hy + e1z * hz
+    if det == 0.0:
+        return False
+    inv = 1.0 / det
+    sx, sy, sz = x[a, 0] - x[p0, 0], x[a, 1] - x[p0, 1], x[a, 2] - x[p0, 2]
+    u = inv * (sx * hx + sy * hy + sz * hz)
+    if u < 0.0 or u > 1.0:
+        return False
+    qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+    v = inv * (dx * qx + dy * qy + dz * qz)
+    if v < 0.0 or u + v > 1.0:
+        return False
+    t = inv * (e2x * qx + e2y * qy + e2z * qz)
+    return 0.0 <= t <= 1.0
+
+
+@numba.njit(inline="always")
+def _one_side(x, f, i, j) -> bool:
+    """Whether the vertices of face i that are not vertices of face j all lie strictly on one side
+    of face j's plane (then no edge of i crosses j)."""
+    p0, p1, p2 = f[j, 0], f[j, 1], f[j, 2]
+    ax, ay, az = x[p1, 0] - x[p0, 0], x[p1, 1] - x[p0, 1], x[p1, 2] - x[p0, 2]
+    bx, by, bz = x[p2, 0] - x[p0, 0], x[p2, 1] - x[p0, 1], x[p2, 2] - x[p0, 2]
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    above = below = False
+    for c in range(3):
+        k = f[i, c]
+        if k == p0 or k == p1 or k == p2:
+            continue
+        side = nx * (x[k, 0] - x[p0, 0]) + ny * (x[k, 1] - x[p0, 1]) + nz * (x[k, 2] - x[p0, 2])
+        if side >= 0.0:
+            above = True
+        if side <= 0.0:
+            below = True
+    return not (above and below)
+
+
+@numba.njit(inline="always")
+def _edges_cross(x, f, first, second) -> bool:
+    """Whether an edge of face `first` with neither end a vertex of face `second` crosses it (all
+    three edges, or the one opposite the one shared vertex)."""
+    q0, q1, q2 = f[second, 0], f[second, 1], f[second, 2]
+    for c in range(3):
+        u, w = f[first, c], f[first, (c + 1) % 3]
+        if u == q0 or u == q1 or u == q2 or w == q0 or w == q1 or w == q2:
+            continue
+        if _segment_crosses(x, u, w, q0, q1, q2):
+            return True
+    return False
+
+
+@numba.njit(inline="always")
+def _faces_cross(x, f, i, j) -> bool:
+    """Whether faces i and j of (x (V, 3), f (F, 3)) cross, by the rules of the module docstring."""
+    shared = 0
+    for a in range(3):
+        for b in range(3):
+            if f[i, a] == f[j, b]:
+                shared += 1
+    if shared >= 3:
+        return True
+    if shared == 2:
+        return False
+    # faces meet only where each has vertices on both sides of the other's plane
+    if _one_side(x, f, i, j) or _one_side(x, f, j, i):
+        return False
+    return _edges_cross(x, f, i, j) or _edges_cross(x, f, j, i)
+
+
+@numba.njit(cache=True)
+def _crossing_mask(x, f, cell):
+    n_faces = f.shape[0]
+    lo = np.empty((n_faces, 3))
+    hi = np.empty((n_faces, 3))
+    for i in range(n_faces):
+        for a in range(3):
+            v0, v1, v2 = x[f[i, 0], a], x[f[i, 1], a], x[f[i, 2], a]
+            lo[i, a] = min(v0, v1, v2)
+            hi[i, a] = max(v0, v1, v2)
+    origin = np.empty(3)
+    dims = np.empty(3, np.int64)
+    for a in range(3):
+        origin[a] = lo[:, a].min()
+        dims[a] = int((hi[:, a].max() - origin[a]) / cell) + 1
+    first = np.empty((n_faces, 3), np.int64)
+    last = np.empty((n_faces, 3), np.int64)
+    counts = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
+    for i in range(n_faces):
+        for a in range(3):
+            first[i, a] = int((lo[i, a] - origin[a]) / cell)
+            last[i, a] = int((hi[i, a] - origin[a]) / cell)
+        for cx in range(first[i, 0], last[i, 0] + 1):
+            for cy in range(first[i, 1], last[i, 1] + 1):
+                for cz in range(first[i, 2], last[i, 2] + 1):
+                    counts[(cx * dims[1] + cy) * dims[2] + cz + 1] += 1
+    offsets = np.cumsum(counts)
+    members = np.empty(offsets[-1], np.int64)
+    fill = offsets[:-1].copy()
+    for i in range(n_faces):
+        for cx in range(first[i, 0], last[i, 0] + 1):
+            for cy in range(first[i, 1], last[i, 1] + 1):
+                for cz in range(first[i, 2], last[i, 2] + 1):
+                    c = (cx * dims[1] + cy) * dims[2] + cz
+                    members[fill[c]] = i
+                    fill[c] += 1
+    # the members' boxes and first cells in cell order: the pair loop reads them in sequence
+    box = np.empty((len(members), 6))
+    low = np.empty((len(members), 3), np.int64)
+    for p in range(len(members)):
+        i = members[p]
+        for a in range(3):
+            box[p, a] = lo[i, a]
+            box[p, 3 + a] = hi[i, a]
+            low[p, a] = first[i, a]
+    mask = np.zeros(n_faces, np.bool_)
+    for c in range(len(offsets) - 1):
+        start, stop = offsets[c], offsets[c + 1]
+        if stop - start < 2:
+            continue
+        cz = c % dims[2]
+        cy = (c // dims[2]) % dims[1]
+        cx = c // (dims[1] * dims[2])
+        for p in range(start, stop):
+            i = members[p]
+            for r in range(p + 1, stop):
+                if (box[p, 0] > box[r, 3] or box[r, 0] > box[p, 3] or box[p, 1] > box[r, 4]
+                        or box[r, 1] > box[p, 4] or box[p, 2] > box[r, 5] or box[r, 2] > box[p, 5]):
+                    continue
+                # test the pair only in the cell of the low corner of the boxes' overlap
+                if (max(low[p, 0], low[r, 0]) != cx or max(low[p, 1], low[r, 1]) != cy
+                        or max(low[p, 2], low[r, 2]) != cz):
+                    continue
+                j = members[r]
+                if mask[i] and mask[j]:
+                    continue
+                if _faces_cross(x, f, i, j):
+                    mask[i] = True
+                    mask[j] = True
+    return mask
+
+
+def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: the faces that cross another face of the mesh (vertices (V, 3), faces (F, 3)),
+    by the rules of the module docstring. Raises ValueError on a non-finite vertex."""
+    x = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    if not np.isfinite(x).all():
+        bad = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
+        raise ValueError(f"self-intersection test: vertex {bad} is not finite ({x[bad]}); "
+                         "the mesh has NaN or inf coordinates")
+    if len(f) == 0:
+        return np.zeros(0, dtype=bool)
+    corners = x[f]
+    extent = float(np.median((corners.max(axis=1) - corners.min(axis=1)).max(axis=1)))
+    span = float((x.max(axis=0) - x.min(axis=0)).max())
+    # about two faces across a cell; never more than 256 cells a side, nor a zero cell
+    cell = max(2.0 * extent, span / 256, 1e-12)
+    return _crossing_mask(x, f, cell)
