@@ -8,6 +8,9 @@
   measured prefix is extrapolated (the first steps, far from the target, are the slowest).
 * face: face_ict.toml (the neutral face, 6,706 vertices, toward jawOpen), the whole 500 steps
   through the ddk stage (store writes included); skipped when the shared faces are absent.
+* crossing test: the untangling's self-intersection test (`untangle_every`) on a 5k-vertex sphere
+  folded by random bumps (10k faces), the compiled `pipeline.geometry.crossings` against
+  pymeshlab's per-face selection (the one `quality` counts), which must find the same faces.
 * sampling: the reverse loop of `ddm-train sample` (noise, then one network step) for 40 steps
   with a tiny latent model, untrained: the cost does not depend on the weights.
 
@@ -201,6 +204,29 @@ def _sampling_row() -> dict:
             "note": f"batch of {n} mesh(es); {1 / per[1]:.2f} meshes/s on 1 thread"}
 
 
+def _crossings_row(repeats: int = 5 if QUICK else 30) -> dict:
+    import numpy as np
+
+    from pipeline.geometry.crossings import crossing_faces
+    from pipeline.geometry.template import sphere_mesh
+    from pipeline.geometry.untangle import self_intersection_mask
+
+    v, f = sphere_mesh(5000)
+    rng = np.random.default_rng(0)
+    v = v * (1 + 0.04 * rng.standard_normal((len(v), 1))) + 0.012 * rng.standard_normal(v.shape)
+    ours, theirs = crossing_faces(v, f), self_intersection_mask(v, f)  # the first call compiles
+    timings = {}
+    for name, test in (("ours", crossing_faces), ("pymeshlab", self_intersection_mask)):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            test(v, f)
+        timings[name] = (time.perf_counter() - t0) / repeats
+    same = "the same faces" if np.array_equal(ours, theirs) else f"DIFFERENT faces ({int((ours != theirs).sum())})"
+    return {"name": f"crossing test, folded 5k-vertex sphere ({len(f)} faces), s/call",
+            "baseline": "pymeshlab per-face selection", "baseline_s": timings["pymeshlab"], "ours_s": timings["ours"],
+            "ratio": timings["pymeshlab"] / timings["ours"], "note": f"{int(theirs.sum())} crossing faces, {same}"}
+
+
 def run() -> list[dict]:
     import torch
 
@@ -212,6 +238,7 @@ def run() -> list[dict]:
         rows.append(_mesh_row(tmp))
         rows.append(_face_path_row(tmp))
         rows.append(_face_row(tmp))
+    rows.append(_crossings_row())
     rows.append(_sampling_row())
     return rows
 
