@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .geometry.surface import vertex_normals
 from .io.meshes import mesh_topology, self_intersecting_faces
 
 
@@ -22,6 +23,13 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     d_ab, _ = cKDTree(b).query(a)
     d_ba, _ = cKDTree(a).query(b)
     return float((d_ab**2).mean() + (d_ba**2).mean())
+
+
+def _split_by_normal(d: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lengths (V,) of the parts of the vectors d (V, 3) along the unit normals (V, 3) and across
+    them (in the tangent plane)."""
+    along_normal = np.einsum("ij,ij->i", d, normals)
+    return np.abs(along_normal), np.linalg.norm(d - along_normal[:, None] * normals, axis=1)
 
 
 def flipped_fraction(v: np.ndarray, f: np.ndarray, v_ref: np.ndarray) -> float:
@@ -62,6 +70,14 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     true displacement, their ratio `error_to_displacement` (1 = no better than not moving), and
     per vertex subset of `regions` ({"mouth": indices, ...}) `<name>_error_mean` and
     `<name>_error_to_displacement` (the region's mean error over its mean true displacement).
+
+    The error split by direction (also over the mean true displacement):
+    `error_across_to_displacement`, its part along the true mesh's vertex normals (off the
+    surface), and `error_along_to_displacement`, the rest (sliding along the surface, which
+    unordered surface samples do not show). `normal_only_error_to_displacement` is what a
+    kernel scores that moves every vertex by exactly the part of its true motion along the
+    template's vertex normal and not at all along the surface: the share of the motion that lies
+    along the surface.
     """
     topo = mesh_topology(v, f)
     ref = mesh_topology(template, f)
@@ -83,9 +99,15 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     if true_vertices is not None:
         err = np.linalg.norm(v - true_vertices, axis=1)
         moved = np.linalg.norm(true_vertices - template, axis=1)
+        scale = max(moved.mean(), 1e-12)
+        across, along = _split_by_normal(v - true_vertices, vertex_normals(true_vertices, f))
+        _, motion_along = _split_by_normal(true_vertices - template, vertex_normals(template, f))
         out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
                     "true_displacement_mean": float(moved.mean()),
-                    "error_to_displacement": float(err.mean() / max(moved.mean(), 1e-12))})
+                    "error_to_displacement": float(err.mean() / scale),
+                    "error_across_to_displacement": float(across.mean() / scale),
+                    "error_along_to_displacement": float(along.mean() / scale),
+                    "normal_only_error_to_displacement": float(motion_along.mean() / scale)})
         for name, idx in (regions or {}).items():
             if len(idx):
                 out[f"{name}_error_mean"] = float(err[idx].mean())

@@ -147,6 +147,7 @@ def print_quality(rows: list[dict], console: Console, title: str = "mesh quality
     cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction", "inverted_fraction",
             "self_intersecting_faces", "target_self_intersecting_faces",
             "min_angle_p5", "aspect_p95", "chamfer", "chamfer_floor", "chamfer_to_floor", "normal_consistency", "error_to_displacement",
+            "error_across_to_displacement", "error_along_to_displacement", "normal_only_error_to_displacement",
             *(f"{name}_error_to_displacement" for name in FACE_REGIONS), "path_to_displacement"]
     cols = [c for c in cols if any(c in r for r in rows)]
     table = Table(title=title)

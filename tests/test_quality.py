@@ -121,3 +121,22 @@ def test_face_meta_is_found_beside_the_template_first(tmp_path):
     assert set(range(48, 68)) <= set(region.tolist())
     assert set(range(0, 17)) <= set(regions["jaw"].tolist()) and set(range(36, 48)) <= set(regions["eyes"].tolist())
     assert face_regions(verts, tmp_path / "targets" / "face_meta.json") is None  # no landmark list
+
+
+def test_the_error_split_across_and_along_the_surface_by_hand():
+    # a flat 3 x 3 grid in z = 0: every vertex normal is (0, 0, +-1)
+    xs, ys = np.meshgrid(np.arange(3.0), np.arange(3.0))
+    grid = np.stack([xs.ravel(), ys.ravel(), np.zeros(9)], axis=1)
+    f = np.array([[r * 3 + c, r * 3 + c + 1, r * 3 + c + 4] for r in range(2) for c in range(2)]
+                 + [[r * 3 + c, r * 3 + c + 4, r * 3 + c + 3] for r in range(2) for c in range(2)])
+    true = grid + [0.03, 0.0, 0.04]  # motion 0.05: 0.04 across the surface, 0.03 along it
+    still = mesh_quality(grid, f, grid, true_vertices=true)
+    assert still["error_to_displacement"] == pytest.approx(1.0)
+    assert still["error_across_to_displacement"] == pytest.approx(0.8)
+    assert still["error_along_to_displacement"] == pytest.approx(0.6)
+    assert still["normal_only_error_to_displacement"] == pytest.approx(0.6)
+    # the motion across the surface got exactly, none along it: what the normal-only yardstick scores
+    lifted = mesh_quality(grid + [0.0, 0.0, 0.04], f, grid, true_vertices=true)
+    assert lifted["error_to_displacement"] == pytest.approx(0.6)
+    assert lifted["error_across_to_displacement"] == pytest.approx(0.0, abs=1e-12)
+    assert lifted["error_along_to_displacement"] == pytest.approx(0.6)
