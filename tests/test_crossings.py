@@ -78,3 +78,5 @@ def test_a_clean_sphere_has_none_and_bad_input_is_refused_by_vertex():
     bad[7] = np.nan
     with pytest.raises(ValueError, match="vertex 7 is not finite"):
         C.crossing_faces(bad, m.faces)
+    with pytest.raises(ValueError, match="face indices must lie in"):
+        C.crossing_faces(m.vertices, np.asarray(m.faces) + 1)

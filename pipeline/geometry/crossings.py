@@ -176,15 +176,20 @@ def _crossing_mask(x, f, cell):
 
 def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) bool: the faces that cross another face of the mesh (vertices (V, 3), faces (F, 3)),
-    by the rules of the module docstring. Raises ValueError on a non-finite vertex."""
+    by the rules of the module docstring. Raises ValueError on a non-finite vertex or a face
+    index outside the vertices (the compiled loop would read past them)."""
     x = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
     if not np.isfinite(x).all():
         bad = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
         raise ValueError(f"self-intersection test: vertex {bad} is not finite ({x[bad]}); "
                          "the mesh has NaN or inf coordinates")
+    if f.ndim != 2 or f.shape[1] != 3 or x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"self-intersection test: needs vertices (V, 3) and faces (F, 3), got {x.shape} and {f.shape}")
     if len(f) == 0:
         return np.zeros(0, dtype=bool)
+    if f.min() < 0 or f.max() >= len(x):
+        raise ValueError(f"self-intersection test: face indices must lie in [0, {len(x)}), got {f.min()}..{f.max()}")
     corners = x[f]
     extent = float(np.median((corners.max(axis=1) - corners.min(axis=1)).max(axis=1)))
     span = float((x.max(axis=0) - x.min(axis=0)).max())
