@@ -2,8 +2,8 @@
 
 The same question as pymeshlab's per-face self-intersection selection, which `ddm-pipeline
 quality` counts and :func:`.untangle.self_intersection_mask` wraps, answered without building a
-MeshSet: the mesh kernel asks it every few steps (`untangle_every`), where pymeshlab's 17 ms per
-10k faces was most of the untangling's cost.
+MeshSet: the mesh kernel asks it every few steps (`untangle_every`), where pymeshlab's 17-40 ms per
+10k faces was most of the untangling's cost (`python -m bench mesh`: 2.3x faster, the same faces).
 
 Which pairs of faces count:
 - faces with no vertex in common: any of the six edges crosses the other triangle;
