@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry.surface import vertex_normals
+from .geometry.surface import face_areas, vertex_normals
 from .io.meshes import mesh_topology, self_intersecting_faces
 
 
@@ -30,6 +30,25 @@ def _split_by_normal(d: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np
     them (in the tangent plane)."""
     along_normal = np.einsum("ij,ij->i", d, normals)
     return np.abs(along_normal), np.linalg.norm(d - along_normal[:, None] * normals, axis=1)
+
+
+# Beyond this many target sample spacings (median nearest-neighbour distances) a face is off the
+# target. A point of a surface has no i.i.d. sample within n spacings with probability 2^-(n^2):
+# 3 would count 0.2% of a surface against its own samples, 4 counts 0.002%.
+OFF_TARGET_SPACINGS = 4.0
+
+
+def off_target_area_fraction(v: np.ndarray, f: np.ndarray, target_points: np.ndarray,
+                             spacings: float = OFF_TARGET_SPACINGS) -> float:
+    """Share of the surface area of (v (V, 3), f (F, 3)) in faces whose centre lies farther from
+    the nearest target point (M, 3) than `spacings` times the targets' median nearest-neighbour
+    spacing: membranes spanning a gap between limbs and sheets bridging a cavity, which lie near
+    no part of the target. Area-weighted because such faces are stretched: they are few, large."""
+    tree = cKDTree(target_points)
+    spacing = float(np.median(tree.query(target_points, 2)[0][:, 1]))
+    distance, _ = tree.query(v[f].mean(axis=1))
+    area = face_areas(v, f)
+    return float(area[distance > spacings * spacing].sum() / max(area.sum(), 1e-300))
 
 
 def flipped_fraction(v: np.ndarray, f: np.ndarray, v_ref: np.ndarray) -> float:
@@ -65,7 +84,8 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     `inverted_fraction`, the faces whose normal points against that target normal: folds, where
     the surface turned inside out.  `flipped_fraction` compares with the template's own face
     instead, so on a sphere deformed into a shape with protrusions it also counts faces that
-    rotated intact around a leg or a horn; `inverted_fraction` does not.  With
+    rotated intact around a leg or a horn; `inverted_fraction` does not.  `off_target_area_fraction`
+    is the share of the area far from every target point: membranes (see that function). With
     true_vertices (same topology): per-vertex error (mean, p95, in the data's units), the mean
     true displacement, their ratio `error_to_displacement` (1 = no better than not moving), and
     per vertex subset of `regions` ({"mouth": indices, ...}) `<name>_error_mean` and
@@ -96,6 +116,7 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
             cos = np.sum(face_normals(v, f) * target_normals[idx], axis=1)
             out["normal_consistency"] = float(np.abs(cos).mean())
             out["inverted_fraction"] = float((cos < 0).mean())
+        out["off_target_area_fraction"] = off_target_area_fraction(v, f, target_points)
     if true_vertices is not None:
         err = np.linalg.norm(v - true_vertices, axis=1)
         moved = np.linalg.norm(true_vertices - template, axis=1)

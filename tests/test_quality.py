@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pipeline.geometry.template import sphere_mesh
-from pipeline.geometry.surface import sample_surface
+from pipeline.geometry.surface import face_areas, sample_surface
 from pipeline.quality import flipped_fraction, mesh_quality, target_reference, triangle_quality
 
 
@@ -140,3 +140,20 @@ def test_the_error_split_across_and_along_the_surface_by_hand():
     assert lifted["error_to_displacement"] == pytest.approx(0.6)
     assert lifted["error_across_to_displacement"] == pytest.approx(0.0, abs=1e-12)
     assert lifted["error_along_to_displacement"] == pytest.approx(0.6)
+
+
+def test_the_area_off_the_target_is_the_lifted_cap():
+    from pipeline.quality import off_target_area_fraction
+
+    v, f = sphere_mesh(2000)
+    targets, _ = sample_surface(v, f, 20000, seed=0)
+    assert off_target_area_fraction(v, f, targets) == 0.0  # on its own surface
+    lifted = v.copy()
+    cap = v[:, 2] > 0.8
+    lifted[cap] *= 1.2  # far beyond 4 sample spacings (about 0.05 here)
+    share = off_target_area_fraction(lifted, f, targets)
+    faces_off = np.all(cap[f], axis=1)  # faces with every corner lifted
+    area = face_areas(lifted, f)
+    low, high = area[faces_off].sum() / area.sum(), area[np.any(cap[f], axis=1)].sum() / area.sum()
+    assert 0.05 < low <= share <= high  # the cap's faces, give or take its rim
+    assert mesh_quality(lifted, f, v, targets)["off_target_area_fraction"] == share
