@@ -94,7 +94,8 @@ def main() -> None:
         from pipeline.render import render_meshes
 
         args.render.mkdir(parents=True, exist_ok=True)
-        norm = zarr.open_group(str(spec.normalized_store), mode="r")
+        # the target's mesh, when the normalized store keeps it (drawn beside the output)
+        norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
         mesh = target_mesh(norm, s)
         for k, p in enumerate(patches[: args.top]):
             items = [_around(v, f, p["centre"], 0.3)] + ([_around(*mesh, p["centre"], 0.3)] if mesh else [])

@@ -97,7 +97,8 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     unordered surface samples do not show). `normal_only_error_to_displacement` is what a
     kernel scores that moves every vertex by exactly the part of its true motion along the
     template's vertex normal and not at all along the surface: the share of the motion that lies
-    along the surface.
+    along the surface. These three are over the vertices that some face uses (the others have no
+    normal), against those vertices' mean true displacement.
     """
     topo = mesh_topology(v, f)
     ref = mesh_topology(template, f)
@@ -121,14 +122,18 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
         err = np.linalg.norm(v - true_vertices, axis=1)
         moved = np.linalg.norm(true_vertices - template, axis=1)
         scale = max(moved.mean(), 1e-12)
-        across, along = _split_by_normal(v - true_vertices, vertex_normals(true_vertices, f))
-        _, motion_along = _split_by_normal(true_vertices - template, vertex_normals(template, f))
+        true_normals, template_normals = vertex_normals(true_vertices, f), vertex_normals(template, f)
+        # a vertex no face uses has no normal to split by: the split is over the others
+        has_normal = (np.abs(true_normals).sum(axis=1) > 0) & (np.abs(template_normals).sum(axis=1) > 0)
+        split_scale = max(moved[has_normal].mean(), 1e-12) if has_normal.any() else 1.0
+        across, along = _split_by_normal((v - true_vertices)[has_normal], true_normals[has_normal])
+        _, motion_along = _split_by_normal((true_vertices - template)[has_normal], template_normals[has_normal])
         out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
                     "true_displacement_mean": float(moved.mean()),
                     "error_to_displacement": float(err.mean() / scale),
-                    "error_across_to_displacement": float(across.mean() / scale),
-                    "error_along_to_displacement": float(along.mean() / scale),
-                    "normal_only_error_to_displacement": float(motion_along.mean() / scale)})
+                    "error_across_to_displacement": float(across.mean() / split_scale) if has_normal.any() else float("nan"),
+                    "error_along_to_displacement": float(along.mean() / split_scale) if has_normal.any() else float("nan"),
+                    "normal_only_error_to_displacement": float(motion_along.mean() / split_scale) if has_normal.any() else float("nan")})
         for name, idx in (regions or {}).items():
             if len(idx):
                 out[f"{name}_error_mean"] = float(err[idx].mean())

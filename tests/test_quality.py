@@ -157,3 +157,13 @@ def test_the_area_off_the_target_is_the_lifted_cap():
     low, high = area[faces_off].sum() / area.sum(), area[np.any(cap[f], axis=1)].sum() / area.sum()
     assert 0.05 < low <= share <= high  # the cap's faces, give or take its rim
     assert mesh_quality(lifted, f, v, targets)["off_target_area_fraction"] == share
+
+
+def test_a_vertex_no_face_uses_stays_out_of_the_split():
+    # one triangle in z = 0 plus a free vertex; everything moves 0.1 along +z (across the surface)
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [5.0, 5.0, 5.0]])
+    f = np.array([[0, 1, 2]])
+    q = mesh_quality(v, f, v, true_vertices=v + [0.0, 0.0, 0.1])
+    assert q["error_across_to_displacement"] == pytest.approx(1.0)
+    assert q["error_along_to_displacement"] == pytest.approx(0.0, abs=1e-12)
+    assert q["normal_only_error_to_displacement"] == pytest.approx(0.0, abs=1e-12)

@@ -6,16 +6,22 @@ MeshSet: the mesh kernel asks it every few steps (`untangle_every`), where pymes
 10k faces was most of the untangling's cost (`python -m bench mesh`: 2.3x faster, the same faces).
 
 Which pairs of faces count:
-- faces with no vertex in common: any of the six edges crosses the other triangle;
-- faces sharing one vertex: the edge opposite it in one crosses the other triangle (two
+- faces with no vertex in common: an edge of one passes through the other's interior;
+- faces sharing one vertex: the edge opposite it in one passes through the other's interior (two
   triangles that share a vertex and are not coplanar meet in a segment from that vertex, which
   leaves the vertex only through such an edge);
 - faces sharing an edge: never (neighbours meet along it);
 - a face listed twice (three shared vertices): always, as pymeshlab counts it.
 
-Coplanar overlaps are not detected (a measure-zero case for deformed meshes). Candidate pairs
-come from a uniform grid over the faces' bounding boxes; each pair is tested once, in the cell
-that holds the low corner of the two boxes' overlap. Letters: V vertices, F faces.
+Touching does not count (an edge ending on the other face, a vertex on a vertex with another
+index), nor do coplanar overlaps: an edge parallel to the other face's plane to within 1e-12 of
+its size is never crossing, so an exactly planar region, whose in-plane determinants are rounding
+noise, has no crossings (`PARALLEL`). Candidate pairs come from a uniform grid over the faces'
+bounding boxes, each pair tested once, in the cell that holds the low corner of the two boxes'
+overlap. The grid spans the bulk of the faces; cell indices beyond it are clamped to its border
+(a monotone map keeps overlapping boxes overlapping), and a face whose box covers more than
+`MAX_CELLS_PER_FACE` cells (a vertex flown far off) is tested against every face instead, so the
+grid's memory stays bounded. Letters: V vertices, F faces.
 """
 
 from __future__ import annotations
@@ -23,30 +29,35 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+PARALLEL = 1e-12  # |det| below this times |edge| |e1| |e2|: the edge is parallel to the face's plane
+MAX_CELLS_PER_FACE = 512  # a face covering more grid cells is tested against all faces instead
+
 
 @numba.njit(inline="always")
 def _segment_crosses(x, a, b, p0, p1, p2) -> bool:
-    """Whether the segment between vertices a and b of x (V, 3) meets the closed triangle of
-    vertices p0 p1 p2; False when they are parallel (Moller-Trumbore, with the segment's parameter
-    in [0, 1])."""
+    """Whether the segment between vertices a and b of x (V, 3) passes through the interior of the
+    triangle of vertices p0 p1 p2 (Moller-Trumbore, every parameter strictly inside: touching does
+    not count); False when the segment is parallel to the triangle's plane (`PARALLEL`)."""
     dx, dy, dz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
     e1x, e1y, e1z = x[p1, 0] - x[p0, 0], x[p1, 1] - x[p0, 1], x[p1, 2] - x[p0, 2]
     e2x, e2y, e2z = x[p2, 0] - x[p0, 0], x[p2, 1] - x[p0, 1], x[p2, 2] - x[p0, 2]
     hx, hy, hz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
     det = e1x * hx + e1y * hy + e1z * hz
-    if det == 0.0:
+    scale = np.sqrt((dx * dx + dy * dy + dz * dz) * (e1x * e1x + e1y * e1y + e1z * e1z)
+                    * (e2x * e2x + e2y * e2y + e2z * e2z))
+    if abs(det) <= PARALLEL * scale:
         return False
     inv = 1.0 / det
     sx, sy, sz = x[a, 0] - x[p0, 0], x[a, 1] - x[p0, 1], x[a, 2] - x[p0, 2]
     u = inv * (sx * hx + sy * hy + sz * hz)
-    if u < 0.0 or u > 1.0:
+    if u <= 0.0 or u >= 1.0:
         return False
     qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
     v = inv * (dx * qx + dy * qy + dz * qz)
-    if v < 0.0 or u + v > 1.0:
+    if v <= 0.0 or u + v >= 1.0:
         return False
     t = inv * (e2x * qx + e2y * qy + e2z * qz)
-    return 0.0 <= t <= 1.0
+    return 0.0 < t < 1.0
 
 
 @numba.njit(inline="always")
@@ -87,11 +98,14 @@ def _edges_cross(x, f, first, second) -> bool:
 @numba.njit(inline="always")
 def _faces_cross(x, f, i, j) -> bool:
     """Whether faces i and j of (x (V, 3), f (F, 3)) cross, by the rules of the module docstring."""
-    shared = 0
+    shared = 0  # distinct vertices of face i that face j has too
     for a in range(3):
+        if (a >= 1 and f[i, a] == f[i, 0]) or (a == 2 and f[i, 2] == f[i, 1]):
+            continue  # a repeated index of a degenerate face counts once
         for b in range(3):
             if f[i, a] == f[j, b]:
                 shared += 1
+                break
     if shared >= 3:
         return True
     if shared == 2:
@@ -103,27 +117,23 @@ def _faces_cross(x, f, i, j) -> bool:
 
 
 @numba.njit(cache=True)
-def _crossing_mask(x, f, cell):
+def _crossing_mask(x, f, lo, hi, origin, cell, dims):
+    """The crossing mask (F,) of (x (V, 3), f (F, 3)); lo, hi (F, 3) the faces' boxes; the grid's
+    cells of side `cell` from `origin` (3,), dims (3,) of them, indices beyond clamped."""
     n_faces = f.shape[0]
-    lo = np.empty((n_faces, 3))
-    hi = np.empty((n_faces, 3))
-    for i in range(n_faces):
-        for a in range(3):
-            v0, v1, v2 = x[f[i, 0], a], x[f[i, 1], a], x[f[i, 2], a]
-            lo[i, a] = min(v0, v1, v2)
-            hi[i, a] = max(v0, v1, v2)
-    origin = np.empty(3)
-    dims = np.empty(3, np.int64)
-    for a in range(3):
-        origin[a] = lo[:, a].min()
-        dims[a] = int((hi[:, a].max() - origin[a]) / cell) + 1
     first = np.empty((n_faces, 3), np.int64)
     last = np.empty((n_faces, 3), np.int64)
+    large = np.zeros(n_faces, np.bool_)
     counts = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
     for i in range(n_faces):
+        covered = 1
         for a in range(3):
-            first[i, a] = int((lo[i, a] - origin[a]) / cell)
-            last[i, a] = int((hi[i, a] - origin[a]) / cell)
+            first[i, a] = min(max(int(np.floor((lo[i, a] - origin[a]) / cell)), 0), dims[a] - 1)
+            last[i, a] = min(max(int(np.floor((hi[i, a] - origin[a]) / cell)), 0), dims[a] - 1)
+            covered *= last[i, a] - first[i, a] + 1
+        if covered > MAX_CELLS_PER_FACE:
+            large[i] = True
+            continue
         for cx in range(first[i, 0], last[i, 0] + 1):
             for cy in range(first[i, 1], last[i, 1] + 1):
                 for cz in range(first[i, 2], last[i, 2] + 1):
@@ -132,6 +142,8 @@ def _crossing_mask(x, f, cell):
     members = np.empty(offsets[-1], np.int64)
     fill = offsets[:-1].copy()
     for i in range(n_faces):
+        if large[i]:
+            continue
         for cx in range(first[i, 0], last[i, 0] + 1):
             for cy in range(first[i, 1], last[i, 1] + 1):
                 for cz in range(first[i, 2], last[i, 2] + 1):
@@ -171,7 +183,32 @@ def _crossing_mask(x, f, cell):
                 if _faces_cross(x, f, i, j):
                     mask[i] = True
                     mask[j] = True
+    # the few faces too large for the grid, against every face (a pair of two of them once)
+    for i in range(n_faces):
+        if not large[i]:
+            continue
+        for j in range(n_faces):
+            if j == i or (large[j] and j < i):
+                continue
+            if (lo[i, 0] > hi[j, 0] or lo[j, 0] > hi[i, 0] or lo[i, 1] > hi[j, 1]
+                    or lo[j, 1] > hi[i, 1] or lo[i, 2] > hi[j, 2] or lo[j, 2] > hi[i, 2]):
+                continue
+            if not (mask[i] and mask[j]) and _faces_cross(x, f, i, j):
+                mask[i] = True
+                mask[j] = True
     return mask
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, cell: float | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """(origin (3,), cell side, dims (3,) int64) of a grid over the bulk of the boxes lo, hi (F, 3):
+    cells about two median faces wide, at most 256 a side, over the boxes' 1st-99th percentiles."""
+    origin = np.quantile(lo, 0.01, axis=0)
+    top = np.maximum(np.quantile(hi, 0.99, axis=0), origin)
+    if cell is None:
+        extent = float(np.median((hi - lo).max(axis=1)))
+        cell = max(2.0 * extent, float((top - origin).max()) / 256, 1e-12)
+    dims = np.minimum(np.floor((top - origin) / cell).astype(np.int64) + 1, 257)
+    return origin, float(cell), dims
 
 
 def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -191,8 +228,6 @@ def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if f.min() < 0 or f.max() >= len(x):
         raise ValueError(f"self-intersection test: face indices must lie in [0, {len(x)}), got {f.min()}..{f.max()}")
     corners = x[f]
-    extent = float(np.median((corners.max(axis=1) - corners.min(axis=1)).max(axis=1)))
-    span = float((x.max(axis=0) - x.min(axis=0)).max())
-    # about two faces across a cell; never more than 256 cells a side, nor a zero cell
-    cell = max(2.0 * extent, span / 256, 1e-12)
-    return _crossing_mask(x, f, cell)
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    origin, cell, dims = _grid(lo, hi)
+    return _crossing_mask(x, f, lo, hi, origin, cell, dims)

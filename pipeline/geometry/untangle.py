@@ -8,10 +8,12 @@ their one-ring, a fraction of the way to the mean of their neighbours (the umbre
 A fold flattens within a few such passes; the steps in between fit the surface to the target
 again, so the fit loses little (data_specs/README.md, "Sphere to mesh, untangled").
 
-The kernel's test is the compiled :func:`.crossings.crossing_faces`, 2x faster than pymeshlab's
-per-face self-intersection selection (`self_intersection_mask` below, the one `ddm-pipeline
-quality` counts) and the same faces on every DDK frame compared (`tests/test_crossings.py`), so
-`quality` stays an independent yardstick. Letters: V vertices, F faces.
+The kernel's test is the compiled :func:`.crossings.crossing_faces`, about 2.3x faster than
+pymeshlab's per-face self-intersection selection (`self_intersection_mask` below, the one
+`ddm-pipeline quality` counts; `python -m bench mesh`, crossing test row). The two found the same
+faces on 48 DDK frames of the 8 shared meshes (data_specs/README.md, "Sphere to mesh,
+untangled") and on the folded spheres of `tests/test_crossings.py`, so `quality` stays an
+independent yardstick. Letters: V vertices, F faces.
 """
 
 from __future__ import annotations
