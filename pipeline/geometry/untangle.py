@@ -10,10 +10,10 @@ again, so the fit loses little (data_specs/README.md, "Sphere to mesh, untangled
 
 The kernel's test is the compiled :func:`.crossings.crossing_faces`, about 2.3x faster than
 pymeshlab's per-face self-intersection selection (`self_intersection_mask` below, the one
-`ddm-pipeline quality` counts; `python -m bench mesh`, crossing test row). The two found the same
-faces on 48 DDK frames of the 8 shared meshes (data_specs/README.md, "Sphere to mesh,
-untangled") and on the folded spheres of `tests/test_crossings.py`, so `quality` stays an
-independent yardstick. Letters: V vertices, F faces.
+`ddm-pipeline quality` counts; `python -m bench mesh`, crossing test row). The two find the same
+faces on the shared meshes and on the folded spheres of `tests/test_crossings.py`, and the
+shipped mesh spec's trajectories are bit-identical with either (data_specs/README.md, "Sphere to
+mesh, untangled"), so `quality` stays an independent yardstick. Letters: V vertices, F faces.
 """
 
 from __future__ import annotations
