@@ -170,8 +170,9 @@ def quality(
     samples: Annotated[Optional[Path], typer.Option("--samples", help="Assess sampled meshes instead: the samples.npy (n, V, 3) of `ddm-train sample`, on the store's template faces; chamfer/normals against each sample's nearest target.")] = None,
 ):
     """Mesh quality of the DDK final frames (or of sampled meshes): manifoldness, Euler, flips,
-    self-intersections, triangle shape, chamfer/normal fit, and per-vertex error where the targets
-    share the topology."""
+    inverted faces, membranes (area off the target), self-intersections, triangle shape,
+    chamfer/normal fit, and where the targets share the topology the per-vertex error, split
+    across and along the surface."""
     from .quality_report import print_quality, samples_quality, store_quality
 
     if samples is not None:
