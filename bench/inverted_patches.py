@@ -24,24 +24,19 @@ from scipy.spatial import cKDTree
 
 from data_specs import TrajectoryStore, load_spec
 from pipeline.geometry.surface import face_areas
-from pipeline.quality import OFF_TARGET_SPACINGS, face_normals
+from pipeline.quality import face_target_cosines, off_target_faces
 from pipeline.quality_report import target_mesh
 
 
 def inverted_patches(v: np.ndarray, f: np.ndarray, points: np.ndarray, normals: np.ndarray,
                      off_target: bool = False) -> list[dict]:
     """The inverted faces of (v (V, 3), f (F, 3)) against target samples points / normals (M, 3)
-    (with `off_target`: the faces farther than OFF_TARGET_SPACINGS sample spacings from every
-    sample), as patches of faces sharing a vertex, largest first: {"faces": indices, "centre":
+    (with `off_target`: `pipeline.quality.off_target_faces`, the membranes), as patches of faces sharing a vertex, largest first: {"faces": indices, "centre":
     (3,), "distance": mean distance of their centres to the nearest sample, "area": their area}."""
     centres = v[f].mean(axis=1)
-    tree = cKDTree(points)
-    distance, nearest = tree.query(centres)
-    if off_target:
-        spacing = float(np.median(tree.query(points, 2)[0][:, 1]))
-        inverted = np.flatnonzero(distance > OFF_TARGET_SPACINGS * spacing)
-    else:
-        inverted = np.flatnonzero(np.einsum("ij,ij->i", face_normals(v, f), normals[nearest]) < 0)
+    distance, _ = cKDTree(points).query(centres)
+    inverted = np.flatnonzero(off_target_faces(v, f, points) if off_target
+                              else face_target_cosines(v, f, points, normals) < 0)
     if inverted.size == 0:
         return []
     incidence = sp.csr_matrix((np.ones(3 * len(inverted)), (np.repeat(np.arange(len(inverted)), 3), f[inverted].ravel())),

@@ -38,17 +38,31 @@ def _split_by_normal(d: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np
 OFF_TARGET_SPACINGS = 4.0
 
 
-def off_target_area_fraction(v: np.ndarray, f: np.ndarray, target_points: np.ndarray,
-                             spacings: float = OFF_TARGET_SPACINGS) -> float:
-    """Share of the surface area of (v (V, 3), f (F, 3)) in faces whose centre lies farther from
-    the nearest target point (M, 3) than `spacings` times the targets' median nearest-neighbour
-    spacing: membranes spanning a gap between limbs and sheets bridging a cavity, which lie near
-    no part of the target. Area-weighted because such faces are stretched: they are few, large."""
+def off_target_faces(v: np.ndarray, f: np.ndarray, target_points: np.ndarray,
+                     spacings: float = OFF_TARGET_SPACINGS) -> np.ndarray:
+    """(F,) bool: the faces of (v (V, 3), f (F, 3)) whose centre lies farther from the nearest
+    target point (M, 3) than `spacings` times the targets' median nearest-neighbour spacing:
+    membranes spanning a gap between limbs and sheets bridging a cavity, near no part of the target."""
     tree = cKDTree(target_points)
     spacing = float(np.median(tree.query(target_points, 2)[0][:, 1]))
     distance, _ = tree.query(v[f].mean(axis=1))
+    return distance > spacings * spacing
+
+
+def off_target_area_fraction(v: np.ndarray, f: np.ndarray, target_points: np.ndarray,
+                             spacings: float = OFF_TARGET_SPACINGS) -> float:
+    """Share of the surface area in the `off_target_faces`. Area-weighted because such faces are
+    stretched: they are few, and large."""
     area = face_areas(v, f)
-    return float(area[distance > spacings * spacing].sum() / max(area.sum(), 1e-300))
+    return float(area[off_target_faces(v, f, target_points, spacings)].sum() / max(area.sum(), 1e-300))
+
+
+def face_target_cosines(v: np.ndarray, f: np.ndarray, target_points: np.ndarray,
+                        target_normals: np.ndarray) -> np.ndarray:
+    """(F,) cosine between each face's normal and the normal of the target point (M, 3) nearest
+    its centre; below 0 the face is inverted (turned against the target)."""
+    _, nearest = cKDTree(target_points).query(v[f].mean(axis=1))
+    return np.sum(face_normals(v, f) * target_normals[nearest], axis=1)
 
 
 def flipped_fraction(v: np.ndarray, f: np.ndarray, v_ref: np.ndarray) -> float:
@@ -112,9 +126,7 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     if target_points is not None:
         out["chamfer"] = chamfer(v, target_points)
         if target_normals is not None:
-            centers = v[f].mean(1)
-            _, idx = cKDTree(target_points).query(centers)
-            cos = np.sum(face_normals(v, f) * target_normals[idx], axis=1)
+            cos = face_target_cosines(v, f, target_points, target_normals)
             out["normal_consistency"] = float(np.abs(cos).mean())
             out["inverted_fraction"] = float((cos < 0).mean())
         out["off_target_area_fraction"] = off_target_area_fraction(v, f, target_points)
@@ -125,15 +137,18 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
         true_normals, template_normals = vertex_normals(true_vertices, f), vertex_normals(template, f)
         # a vertex no face uses has no normal to split by: the split is over the others
         has_normal = (np.abs(true_normals).sum(axis=1) > 0) & (np.abs(template_normals).sum(axis=1) > 0)
-        split_scale = max(moved[has_normal].mean(), 1e-12) if has_normal.any() else 1.0
-        across, along = _split_by_normal((v - true_vertices)[has_normal], true_normals[has_normal])
-        _, motion_along = _split_by_normal((true_vertices - template)[has_normal], template_normals[has_normal])
+        split = dict.fromkeys(("error_across_to_displacement", "error_along_to_displacement",
+                               "normal_only_error_to_displacement"), float("nan"))
+        if has_normal.any():
+            split_scale = max(moved[has_normal].mean(), 1e-12)
+            across, along = _split_by_normal((v - true_vertices)[has_normal], true_normals[has_normal])
+            _, motion_along = _split_by_normal((true_vertices - template)[has_normal], template_normals[has_normal])
+            split = {"error_across_to_displacement": float(across.mean() / split_scale),
+                     "error_along_to_displacement": float(along.mean() / split_scale),
+                     "normal_only_error_to_displacement": float(motion_along.mean() / split_scale)}
         out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
                     "true_displacement_mean": float(moved.mean()),
-                    "error_to_displacement": float(err.mean() / scale),
-                    "error_across_to_displacement": float(across.mean() / split_scale) if has_normal.any() else float("nan"),
-                    "error_along_to_displacement": float(along.mean() / split_scale) if has_normal.any() else float("nan"),
-                    "normal_only_error_to_displacement": float(motion_along.mean() / split_scale) if has_normal.any() else float("nan")})
+                    "error_to_displacement": float(err.mean() / scale), **split})
         for name, idx in (regions or {}).items():
             if len(idx):
                 out[f"{name}_error_mean"] = float(err[idx].mean())

@@ -211,16 +211,23 @@ def _grid(lo: np.ndarray, hi: np.ndarray, cell: float | None = None) -> tuple[np
     return origin, float(cell), dims
 
 
+def require_finite(vertices: np.ndarray) -> None:
+    """Raise ValueError naming the first non-finite vertex of vertices (V, 3), if any (a test of
+    crossings on NaN coordinates answers nothing meaningful; pymeshlab's reports none at all)."""
+    finite = np.isfinite(vertices).all(axis=1)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"self-intersection test: vertex {bad} is not finite ({vertices[bad]}); "
+                         "the mesh has NaN or inf coordinates")
+
+
 def crossing_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) bool: the faces that cross another face of the mesh (vertices (V, 3), faces (F, 3)),
     by the rules of the module docstring. Raises ValueError on a non-finite vertex or a face
     index outside the vertices (the compiled loop would read past them)."""
     x = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
-    if not np.isfinite(x).all():
-        bad = int(np.flatnonzero(~np.isfinite(x).all(axis=1))[0])
-        raise ValueError(f"self-intersection test: vertex {bad} is not finite ({x[bad]}); "
-                         "the mesh has NaN or inf coordinates")
+    require_finite(x)
     if f.ndim != 2 or f.shape[1] != 3 or x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"self-intersection test: needs vertices (V, 3) and faces (F, 3), got {x.shape} and {f.shape}")
     if len(f) == 0:

@@ -22,7 +22,7 @@ import numpy as np
 import pymeshlab
 import scipy.sparse as sp
 
-from .crossings import crossing_faces
+from .crossings import crossing_faces, require_finite
 from .fused_cpu import csr_neighbours
 from .topology import MeshTopology
 
@@ -36,10 +36,7 @@ def self_intersection_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarra
     A face listed twice intersects its copy. Raises ValueError on a non-finite vertex: pymeshlab
     would report no intersection at all for such a mesh."""
     vertices = np.asarray(vertices)
-    if not np.isfinite(vertices).all():
-        bad = int(np.flatnonzero(~np.isfinite(vertices).all(axis=1))[0])
-        raise ValueError(f"self-intersection test: vertex {bad} is not finite ({vertices[bad]}); "
-                         "the mesh has NaN or inf coordinates")
+    require_finite(vertices)
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(vertices, dtype=np.float64),
                                     np.ascontiguousarray(faces, dtype=np.int32)))
