@@ -102,7 +102,8 @@ def _face_spec(tmp: Path):
         return None
     spec = load_spec(SPECS_DIR / "face_ict.toml").replace("experiment", output=str(tmp))
     spec = spec.replace("source", path=str(faces / "jawOpen.obj"), split_fractions=(1.0, 0.0, 0.0))
-    return spec.replace("template", path=str(faces / "neutral.obj"))
+    # the rig found wherever the shared faces are (the spec's patterns are relative to the run directory)
+    return spec.replace("template", path=str(faces / "neutral.obj"), basis=(str(faces / "*.obj"),))
 
 
 def _face_path_row(tmp: Path) -> dict:
@@ -132,7 +133,11 @@ def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) 
     _prepare(spec)
     group = open_or_create_store(spec, False, Console(quiet=True))
     compiled = _kernel(group, spec, torch.device("cpu"), 1)
-    plain = DeformationKernel(compiled.config, compiled.template, compiled.topology, compiled=False)
+    from pipeline.stages.template import read_template
+
+    basis = read_template(spec).basis if spec.template.basis else None  # the same shape basis (fitted on the CPU)
+    plain = DeformationKernel(compiled.config, compiled.template, compiled.topology, compiled=False,
+                              basis=None if basis is None else torch.tensor(basis))
     points, normals = _rows(group["target_points"], [0]), _rows(group["target_normals"], [0])
     t0 = time.perf_counter()
     levels = (coarse_to_fine_targets(spec, None, [0], [0], points.shape[1], torch.device("cpu"))

@@ -93,9 +93,19 @@ class TemplateSection:
     average_batch: int = 8
     average_lambda_p: float = 0.01
     average_eta: float = 1.0
+    # kind = "given": a shape basis (a rig's blendshapes), meshes with the template's vertices and
+    # faces, as file patterns (globs, relative to the run directory); the face kernel fits their
+    # combination to each target and keeps its motion along the skin ([ddk] basis_iterations)
+    basis: tuple[str, ...] = ()
+    basis_exclude: tuple[str, ...] = ()  # file-name patterns left out of `basis` (e.g. "combo_*")
 
     def check(self, where: str) -> None:
         _choice(where, "kind", self.kind, TEMPLATE_KINDS)
+        if self.basis and self.kind != "given":
+            raise SpecError(f"{where}.basis: a shape basis deforms a given template (kind = 'given'), got "
+                            f"kind = {self.kind!r}; remove basis or set kind = 'given' and path")
+        if self.basis_exclude and not self.basis:
+            raise SpecError(f"{where}.basis_exclude: set without basis; remove it or add basis = [\"DIR/*.obj\"]")
         _at_least(where, "n_vertices", self.n_vertices, 4)
         if self.kind == "given" and not self.path:
             raise SpecError(f"{where}.path: required when kind = 'given' (a mesh file, e.g. the neutral face)")
@@ -155,6 +165,18 @@ class DDKSection:
     # border_reverse_weight times that
     border_weight: float = 0.0
     border_reverse_weight: float = 3.0
+    # solver "arap" with a [template] basis: iterations of its fit to each target (0 = not fitted),
+    # the weight of the normals in its matches (as normal_weight: lower, since the fit moves a
+    # whole shape at once and a strong normal weight holds it at the template's side), and the
+    # bounds of its weights (a rig's blendshape weights lie in [0, 1])
+    basis_iterations: int = 30
+    basis_restarts: int = 3  # more fits, from the single basis shapes nearest the samples; the nearest fit is kept
+    basis_normal_weight: float = 0.005
+    basis_weight_min: float = 0.0
+    basis_weight_max: float = 1.0
+    # every vertex is also pulled toward its place in the basis' fit with this weight (the chamfer
+    # anchors weigh at least 1): the fit says where along the skin a vertex goes, the samples do not
+    basis_anchor_weight: float = 20.0
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -190,6 +212,13 @@ class DDKSection:
                             f"set normal_weight and normal_weight_end to 0 or use solver = 'arap'")
         _at_least(where, "border_weight", self.border_weight, 0.0)
         _at_least(where, "border_reverse_weight", self.border_reverse_weight, 0.0)
+        _at_least(where, "basis_iterations", self.basis_iterations, 0)
+        _at_least(where, "basis_restarts", self.basis_restarts, 0)
+        _at_least(where, "basis_normal_weight", self.basis_normal_weight, 0.0)
+        _at_least(where, "basis_anchor_weight", self.basis_anchor_weight, 0.0)
+        if self.basis_weight_min >= self.basis_weight_max:
+            raise SpecError(f"{where}.basis_weight_min: must be below basis_weight_max, got "
+                            f"{self.basis_weight_min:g} >= {self.basis_weight_max:g}")
         if self.border_weight > 0 and self.solver != "arap":
             raise SpecError(f"{where}.border_weight: border matches are a part of solver = 'arap'; "
                             f"set border_weight = 0 or use solver = 'arap'")
@@ -377,7 +406,7 @@ class Spec:
         for section, names in FIELDS_ADDED_LATER.items():
             default = SECTIONS[section]()
             for name in names:
-                if d[section].get(name) == getattr(default, name):
+                if d[section].get(name) == _jsonable(getattr(default, name)):
                     d[section].pop(name, None)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
@@ -393,6 +422,9 @@ class Spec:
             if f.name != "path":
                 check_finite(f"{where}: [{f.name}]", getattr(self, f.name))
                 getattr(self, f.name).check(f"{where}: [{f.name}]")
+        if self.template.basis and self.ddk.solver != "arap":
+            raise SpecError(f"{where}: [template].basis: a shape basis is fitted by the face kernel (solver = 'arap'), "
+                            f"got [ddk].solver = {self.ddk.solver!r}; remove basis or set solver = 'arap'")
 
 
 def check_finite(where: str, section: Any) -> None:
@@ -415,7 +447,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
-            "border_reverse_weight", "untangle_every"),
+            "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight"),
+    "template": ("basis", "basis_exclude"),
 }
 
 SECTIONS: dict[str, type] = {

@@ -154,8 +154,9 @@ def test_new_ddk_fields_at_their_defaults_keep_the_spec_hash(tmp_path):
     spec = load_spec(SPECS_DIR / "demo.toml")
     d = spec.precompute_dict()
     d["experiment"] = {k: v for k, v in d["experiment"].items() if k != "output"}
-    for name in FIELDS_ADDED_LATER["ddk"]:
-        del d["ddk"][name]
+    for section, names in FIELDS_ADDED_LATER.items():
+        for name in names:
+            del d[section][name]
     old = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
     assert spec.precompute_sha256() == old
     changed = dataclasses.replace(spec, ddk=dataclasses.replace(spec.ddk, point_to_plane=0.9))

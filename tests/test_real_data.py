@@ -148,7 +148,8 @@ def test_synthetic_meshes_stay_valid(tmp_path):
 def test_face_spec_every_step_is_a_frame(tmp_path):
     shared_path("faces", "neutral.obj")
     spec = _shipped("face_ict.toml", tmp_path, source={"path": str(SHARED_DATA / "faces" / "jaw*.obj")},
-                    template={"path": str(SHARED_DATA / "faces" / "neutral.obj")},
+                    template={"path": str(SHARED_DATA / "faces" / "neutral.obj"),
+                              "basis": (str(SHARED_DATA / "faces" / "*.obj"),)},
                     ddk={"steps": 12, "interval": 1, "relaxation_steps": 3.0, "batch_size": 2})
     info = _run_all(spec)
     assert info.n_frames == 13 and info.n_vertices == 6706 and info.task == "face"

@@ -65,10 +65,12 @@ def laplacian_apply(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
 
 def one_ring_rotations(x: torch.Tensor, template: torch.Tensor, topo: MeshTopology,
                        adjacency: torch.Tensor | None = None) -> torch.Tensor:
-    """R_p = argmin over rotations of sum_k |(x_p - x_k) - R (t_p - t_k)|^2. x (B, V, 3) -> (B, V, 3, 3)."""
+    """R_p = argmin over rotations of sum_k |(x_p - x_k) - R (t_p - t_k)|^2. x (B, V, 3) -> (B, V, 3, 3).
+
+    template: the reference shape t, (V, 3) for every shape or (B, V, 3) one per shape."""
     adjacency = adjacency_matrix(topo, x.dtype) if adjacency is None else adjacency
     B, V, _ = x.shape
-    t = template.unsqueeze(0).expand(B, -1, -1)
+    t = template.expand(B, -1, -1) if template.dim() == 3 else template.unsqueeze(0).expand(B, -1, -1)
     # Covariance S_p = sum_k (t_p - t_k)(x_p - x_k)^T, expanded into neighbour sums (sparse matmuls).
     outer = lambda a, b: a.unsqueeze(-1) * b.unsqueeze(-2)  # noqa: E731
     sum_x, sum_t = _neighbour_sum(adjacency, x), _neighbour_sum(adjacency, t)
@@ -96,10 +98,12 @@ def arap_energy(x: torch.Tensor, template: torch.Tensor, topo: MeshTopology, rot
 
 def arap_rhs(template: torch.Tensor, topo: MeshTopology, rotations: torch.Tensor,
              adjacency: torch.Tensor | None = None) -> torch.Tensor:
-    """b_p = sum_{k in N(p)} (R_p + R_k)(t_p - t_k) / 2, so that grad_x E_arap = 4 (L x - b). (B, V, 3)."""
+    """b_p = sum_{k in N(p)} (R_p + R_k)(t_p - t_k) / 2, so that grad_x E_arap = 4 (L x - b). (B, V, 3).
+
+    template: the reference shape t, (V, 3) for every shape or (B, V, 3) one per shape."""
     adjacency = adjacency_matrix(topo, rotations.dtype) if adjacency is None else adjacency
     B, V = rotations.shape[:2]
-    t = template.unsqueeze(0).expand(B, -1, -1)
+    t = template.expand(B, -1, -1) if template.dim() == 3 else template.unsqueeze(0).expand(B, -1, -1)
     deg = topo.degree.to(t.dtype).view(1, -1, 1)
     apply = lambda r, v: (r @ v.unsqueeze(-1)).squeeze(-1)  # noqa: E731
     # sum_k R_p (t_p - t_k) = R_p L t;  sum_k R_k (t_p - t_k) = deg_p... expanded as neighbour sums.

@@ -259,18 +259,26 @@ class CompiledArap:
         """(V, 3, 3) identities: the rotations of the template itself, where a run starts."""
         return np.tile(np.eye(3), (len(self.template), 1, 1))
 
-    def refine_rotations(self, x: np.ndarray, rotations: np.ndarray) -> tuple[int, int]:
-        """Overwrite rotations (V, 3, 3) with the one-ring rotations of x (V, 3), refined from
-        them; returns the most Newton iterations a vertex took and how many vertices fell back to
-        an SVD."""
-        return _rotations(np.ascontiguousarray(x, dtype=np.float64), self.template, self.nbr_off, self.nbr,
-                          rotations, ROTATION_TOL, ROTATION_MAX_ITERATIONS)
+    def refine_rotations(self, x: np.ndarray, rotations: np.ndarray,
+                         reference: np.ndarray | None = None) -> tuple[int, int]:
+        """Overwrite rotations (V, 3, 3) with the one-ring rotations of x (V, 3) against the
+        reference shape (V, 3; default the template), refined from them; returns the most Newton
+        iterations a vertex took and how many vertices fell back to an SVD."""
+        return _rotations(np.ascontiguousarray(x, dtype=np.float64), self._reference(reference), self.nbr_off,
+                          self.nbr, rotations, ROTATION_TOL, ROTATION_MAX_ITERATIONS)
 
-    def rhs(self, rotations: np.ndarray) -> np.ndarray:
-        """b (V, 3) of arap.arap_rhs for rotations (V, 3, 3)."""
+    def rhs(self, rotations: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+        """b (V, 3) of arap.arap_rhs for rotations (V, 3, 3) of the reference (default the template)."""
         out = np.empty_like(self.template)
-        _rhs(self.template, self.nbr_off, self.nbr, rotations, out)
+        _rhs(self._reference(reference), self.nbr_off, self.nbr, rotations, out)
         return out
+
+    def _reference(self, reference: np.ndarray | None) -> np.ndarray:
+        if reference is None:
+            return self.template
+        if reference.shape != self.template.shape:
+            raise ValueError(f"ARAP: the reference shape must be {self.template.shape}, got {reference.shape}")
+        return np.ascontiguousarray(reference, dtype=np.float64)
 
     def solve(self, w: np.ndarray, lam: float, rhs: np.ndarray, x0: np.ndarray, iters: int = CG_ITERATIONS,
               rtol: float = CG_RTOL) -> np.ndarray:

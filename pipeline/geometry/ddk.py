@@ -99,6 +99,7 @@ from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
 from .arap_cpu import CompiledArap
 from .kd_lists import NearestInMoving, NearestOfMoving
+from .shape_basis import EARLY_FRACTION, EARLY_REVERSE_WEIGHT, FIT_POINT_TO_PLANE, basis_deltas, best_basis_fit
 from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchors, border_edges,
                       mesh_border_outward, mesh_border_vertices, sample_borders, smooth_along_border)
 from .fused_cpu import FusedTerms
@@ -186,23 +187,34 @@ class Targets:
     borders: list | None = None
     # per shape, the previous step's border pulls (Vb, 3) and weights (Vb,), for their running mean
     border_memory: dict = dataclasses.field(default_factory=dict)
+    # with a shape basis: per shape, the basis' fit to its samples (B, V, 3), the shape the ARAP
+    # term is measured from instead of the template, and its weights (B, K) (`shape_basis`)
+    reference: torch.Tensor | None = None
+    basis_weights: torch.Tensor | None = None
+    basis_used: list[bool] | None = None  # per shape: the fit is nearer the samples than the template
 
 
 @dataclass
 class KernelResult:
     frames: torch.Tensor  # (B, K, V, 3), frame k at t = k * interval (0 = data end)
     final_chamfer: torch.Tensor  # (B,) mean-reduced CD(frame t=0, target)
+    basis_weights: torch.Tensor | None = None  # (B, K_basis): the shape basis' fit to each target, if any
 
 
 class DeformationKernel:
     """Deforms a template toward batches of targets. Pure tensors in and out; no I/O."""
 
     def __init__(self, config: DDKConfig, template: torch.Tensor, topology: MeshTopology | None = None,
-                 compiled: bool | None = None):
+                 compiled: bool | None = None, basis: torch.Tensor | None = None):
         """compiled: the CPU path (gradient solver: `_gradient_compiled`, Verlet lists and one
         compiled pass per shape; arap solver: :mod:`.arap_cpu`'s rotations and solve); None =
         whenever the template is on the CPU, False = the torch terms (the GPU path) everywhere.
-        Both compute the same step to float rounding."""
+        Both compute the same step to float rounding.
+
+        basis: (K, V, 3) shapes in the template's vertex order (a rig's blendshapes; solver
+        'arap'): `prepare` fits their combination to each target (:mod:`.shape_basis`,
+        ``basis_iterations`` > 0) and the ARAP term is measured from that fit instead of the
+        template. None or K = 0: from the template."""
         if compiled and template.device.type != "cpu":
             raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
                              "(pass compiled=None or False there: the torch path)")
@@ -248,6 +260,13 @@ class DeformationKernel:
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
         self._compiled_arap = (CompiledArap(self.topology, template.detach().double().cpu().numpy())
                                if use_compiled and config.solver == "arap" else None)
+        self._basis = None
+        if basis is not None and len(basis) and config.basis_iterations > 0:
+            if config.solver != "arap":
+                raise ValueError("DDK: a shape basis is a part of solver 'arap' (its fit is the ARAP term's reference)")
+            t = template.detach().double().cpu().numpy()
+            self._basis = (basis_deltas(t, basis.detach().double().cpu().numpy()),
+                           self._compiled_arap or CompiledArap(self.topology, t))
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
         points = points.to(self.template.device, self.template.dtype)
@@ -264,7 +283,33 @@ class DeformationKernel:
             for y, n, tree in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy(), trees):
                 on_border, outward, edge = sample_borders(y, n, tree=tree)
                 borders.append((edge[on_border], outward[on_border], cKDTree(edge[on_border])))
-        return Targets(points, normals, index, borders=borders)
+        reference = basis_weights = used = None
+        if self._basis is not None:
+            reference, basis_weights, used = self._fit_basis(points, normals)
+        return Targets(points, normals, index, borders=borders, reference=reference, basis_weights=basis_weights,
+                       basis_used=used)
+
+    def _fit_basis(self, points: torch.Tensor, normals: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, list[bool]]:
+        """Per target, the shape basis' fit to its samples (:func:`.shape_basis.fit_basis`, on
+        the CPU in float64): the ARAP reference (B, V, 3) and the weights (B, K). A fit whose
+        chamfer is no better than the template's is not used (the template is the reference,
+        the weights 0, no anchors toward it): the basis does not describe that target."""
+        if normals is None:
+            raise ValueError("DDK: a shape basis needs target normals (its fit matches as the face kernel does)")
+        c = self.config
+        deltas, arap = self._basis
+        references, weights, used = [], [], []
+        for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
+            fit = best_basis_fit(arap, deltas, y, n, restarts=c.basis_restarts, iterations=c.basis_iterations,
+                                 lower=c.basis_weight_min, upper=c.basis_weight_max, point_to_plane=FIT_POINT_TO_PLANE,
+                                 reverse_weight=c.reverse_weight, normal_weight=c.basis_normal_weight,
+                                 early_reverse_weight=EARLY_REVERSE_WEIGHT, early_fraction=EARLY_FRACTION)
+            better = fit.chamfer < fit.template_chamfer
+            references.append(fit.vertices if better else arap.template)
+            weights.append(fit.weights if better else np.zeros_like(fit.weights))
+            used.append(bool(better))
+        to = lambda a: torch.from_numpy(np.stack(a)).to(self.template.device, self.template.dtype)  # noqa: E731
+        return to(references), to(weights), used
 
     def gradient(self, x: torch.Tensor, targets: Targets, chamfer: bool = True,
                  state: dict | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -358,10 +403,16 @@ class DeformationKernel:
                                c.point_to_plane, c.reverse_weight)
         if self._border is not None:
             q, w = self._with_border_anchors(x, targets, q, w)
+        if targets.reference is not None and c.basis_anchor_weight > 0:
+            q, w = q.clone(), w.clone()
+            every = torch.arange(x.shape[1], device=x.device)
+            for b in (b for b in range(len(q)) if targets.basis_used[b]):
+                _add_anchors(q[b], w[b], every, targets.reference[b], torch.full_like(w[b], c.basis_anchor_weight))
         w = c.lambda_c * w
         lam = c.arap_weight(j)
-        rotations = one_ring_rotations(x, self.template, topo, self._adjacency)
-        rhs = w.unsqueeze(-1) * q + lam * arap_rhs(self.template, topo, rotations, self._adjacency)
+        reference = self.template if targets.reference is None else targets.reference
+        rotations = one_ring_rotations(x, reference, topo, self._adjacency)
+        rhs = w.unsqueeze(-1) * q + lam * arap_rhs(reference, topo, rotations, self._adjacency)
         return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
 
     def _matches(self, x: torch.Tensor, targets: Targets, nw: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -409,6 +460,9 @@ class DeformationKernel:
         if len(state.get("rotations", ())) != len(xs):  # refined from any start, one set per shape
             state["rotations"] = [arap.identity_rotations() for _ in range(len(xs))]
         rotations = state["rotations"]
+        references = ([r if used else None for r, used in
+                       zip(targets.reference.detach().double().cpu().numpy(), targets.basis_used)]
+                      if targets.reference is not None else [None] * len(xs))
         lam = c.arap_weight(j)
         solved = []
         for b, (forward, reverse) in enumerate(state["matches"]):
@@ -419,9 +473,11 @@ class DeformationKernel:
                                         c.point_to_plane, c.reverse_weight)
             if self._border is not None:
                 _add_anchors(q, w, self._border[0], *self._border_anchors(xb, targets, b))
+            if references[b] is not None and c.basis_anchor_weight > 0:
+                _add_anchors(q, w, slice(None), references[b], np.full(len(w), c.basis_anchor_weight))
             w = c.lambda_c * w
-            arap.refine_rotations(xb, rotations[b])
-            rhs = w[:, None] * q + lam * arap.rhs(rotations[b])
+            arap.refine_rotations(xb, rotations[b], references[b])
+            rhs = w[:, None] * q + lam * arap.rhs(rotations[b], references[b])
             solved.append(arap.solve(w, lam, rhs, warms[b]))
         return torch.from_numpy(np.stack(solved)).to(x.dtype)
 
@@ -543,14 +599,14 @@ class DeformationKernel:
                 progress(j + 1)
         _, final_cd = self.gradient(x, targets, state=state)
         frames = torch.stack(kept[::-1], dim=1)  # (B, K, V, 3), t = 0 first
-        return KernelResult(frames=frames, final_chamfer=final_cd)
+        return KernelResult(frames=frames, final_chamfer=final_cd, basis_weights=targets.basis_weights)
 
 
 def _add_anchors(q, w, rows, q_more, w_more) -> None:
     """Add the anchors (q_more, w_more) to one shape's q (V, 3), w (V,) at the given rows, in place
     (numpy arrays or torch tensors): w |x - q|^2 + w' |x - q'|^2 is (w + w') |x - m|^2 plus a
     constant, m the weighted mean of q and q'."""
-    w_old = w[rows]
+    w_old = w[rows] * 1.0  # a copy: basic indexing (a slice) would give a view that the next line changes
     w[rows] = w_old + w_more
     q[rows] = (w_old[:, None] * q[rows] + w_more[:, None] * q_more) / w[rows][:, None]
 

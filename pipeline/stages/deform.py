@@ -374,7 +374,9 @@ def _kernel(group: zarr.Group, spec: Spec, dev: torch.device, workers: int) -> D
     if cfg.uses_mesh and faces.size == 0:
         raise StageError("ddk: lambda_e/lambda_n/lambda_l, solver 'arap' and tangential_smoothing "
                          "need a mesh template; use template.kind = sphere/given or set them to 0")
-    return DeformationKernel(cfg, template, topo)
+    basis = read_template(spec).basis if spec.template.basis else None  # [template] basis: the rig's shapes
+    return DeformationKernel(cfg, template, topo,
+                             basis=None if basis is None else torch.tensor(basis, device=dev))
 
 
 def run_ddk_jobs(spec: Spec, jobs: int, device: str = "auto", workers: int = 1, force: bool = False,

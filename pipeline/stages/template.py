@@ -28,6 +28,50 @@ class Template:
     vertices: np.ndarray  # (V, 3) float32, normalized frame
     faces: np.ndarray  # (F, 3) int32, F = 0 for point-cloud templates
     kind: str
+    # [template] basis: (K, V, 3) float32 in the template's frame and vertex order, K = 0 without
+    basis: np.ndarray | None = None
+    basis_names: tuple[str, ...] = ()
+
+
+def basis_files(spec: Spec) -> list[Path]:
+    """The files of `[template] basis` (globs, sorted, duplicates once), less `basis_exclude`
+    (file-name patterns) and the template's own file."""
+    t = spec.template
+    files: dict[Path, None] = {}
+    for pattern in t.basis:
+        matched = sorted(Path().glob(pattern)) if not Path(pattern).is_absolute() else sorted(
+            Path(pattern).parent.glob(Path(pattern).name))
+        if not matched:
+            raise StageError(f"template: [template] basis pattern {pattern!r} matches no file (relative patterns "
+                             f"are read from the run directory, {Path.cwd()}); fix the pattern or remove it")
+        for path in matched:
+            files[path] = None
+    own = Path(t.path).resolve() if t.path else None
+    kept = [p for p in files if p.resolve() != own and not any(p.match(x) for x in t.basis_exclude)]
+    if t.basis and not kept:
+        raise StageError(f"template: [template] basis {list(t.basis)} less basis_exclude {list(t.basis_exclude)} "
+                         "leaves no file; loosen basis_exclude")
+    return kept
+
+
+def load_basis(spec: Spec, template_vertices: np.ndarray, template_faces: np.ndarray, center: np.ndarray,
+               scale: float, console: Console) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The basis meshes in the template's frame (same center and scale), checked to share the
+    template's vertex count and faces: (K, V, 3) float32 and their file names."""
+    files = basis_files(spec)
+    shapes = []
+    with progress_bar(console, unit="meshes") as bar:
+        task = bar.add_task(f"shape basis: {len(files)} meshes", total=len(files))
+        for path in files:
+            v, f = load_mesh(path)
+            if v.shape != template_vertices.shape or not np.array_equal(f, template_faces):
+                raise StageError(f"{path}: a [template] basis mesh must have the template's {len(template_vertices)} "
+                                 f"vertices and faces in the same order ({spec.template.path}); it has {len(v)} vertices "
+                                 f"and {len(f)} faces{'' if len(f) != len(template_faces) else ' in another order'}. "
+                                 "Remove it from the basis (basis_exclude) or re-export it with the template's topology")
+            shapes.append((v - center) / scale)
+            bar.update(task, advance=1)
+    return np.asarray(shapes, np.float32).reshape(len(files), *template_vertices.shape), tuple(p.name for p in files)
 
 
 def template_sha256(spec: Spec) -> str:
@@ -56,7 +100,8 @@ def build_template(spec: Spec, norm: zarr.Group | None, console: Console, device
             from ..geometry.normalize import normalize_vertices
 
             _, center, scale = normalize_vertices(v, spec.normalize.convention)
-        return Template(((v - center) / scale).astype(np.float32), f.astype(np.int32), "given")
+        basis, names = (load_basis(spec, v, f, center, scale, console) if t.basis else (None, ()))
+        return Template(((v - center) / scale).astype(np.float32), f.astype(np.int32), "given", basis, names)
     # average: the data-driven shape over the training split
     split = np.asarray(norm["split"][:])
     train = np.flatnonzero(split == SPLITS["train"])
@@ -94,8 +139,15 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     g.create_array("faces", shape=faces.shape, dtype="int32", chunks=(max(1, len(faces)), 3))
     if faces.size:
         g["faces"][:] = faces
+    basis = tmpl.basis if tmpl.basis is not None else np.zeros((0, *tmpl.vertices.shape), np.float32)
+    g.create_array("basis", shape=basis.shape, dtype="float32", chunks=(1, *tmpl.vertices.shape))
+    if basis.size:
+        g["basis"][:] = basis
+    fingerprint = (content_fingerprint(tmpl.vertices, faces) if not basis.size
+                   else content_fingerprint(tmpl.vertices, faces, basis))
     g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True,
-                    "upstream_sha256": upstream, "content_sha256": content_fingerprint(tmpl.vertices, faces)})
+                    "upstream_sha256": upstream, "content_sha256": fingerprint,
+                    "basis_names": list(tmpl.basis_names)})
     publish(partial, store)
     _export(spec, tmpl, console)
     return store
@@ -112,9 +164,12 @@ def _export(spec: Spec, tmpl: Template, console: Console) -> None:
     else:
         path = write_ply_points(out / "template.ply", tmpl.vertices)
         render_points([tmpl.vertices], png, titles=[f"template ({tmpl.kind}, {len(tmpl.vertices)} points)"])
-    console.print(f"template: {tmpl.kind}, {len(tmpl.vertices)} vertices -> {spec.template_store}, {path}, {png}")
+    basis = f", a shape basis of {len(tmpl.basis_names)} meshes" if tmpl.basis_names else ""
+    console.print(f"template: {tmpl.kind}, {len(tmpl.vertices)} vertices{basis} -> {spec.template_store}, {path}, {png}")
 
 
 def read_template(spec: Spec) -> Template:
     g = open_checked(spec.template_store, template_sha256(spec), f"ddm-pipeline template {spec.path}")
-    return Template(np.asarray(g["vertices"][:]), np.asarray(g["faces"][:]), g.attrs["kind"])
+    basis = np.asarray(g["basis"][:]) if "basis" in g else None  # stores written before the basis have none
+    return Template(np.asarray(g["vertices"][:]), np.asarray(g["faces"][:]), g.attrs["kind"],
+                    basis if basis is not None and len(basis) else None, tuple(g.attrs.get("basis_names", ())))

@@ -1,0 +1,288 @@
+"""The shape basis (a rig's blendshapes) fitted to unordered samples, and the face kernel that
+measures its ARAP term from that fit (pipeline.geometry.shape_basis, DeformationKernel(basis=))."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from data_specs import SpecError, load_spec
+from pipeline.geometry.arap_cpu import CompiledArap
+from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+from pipeline.geometry.shape_basis import basis_deltas, bounded_least_squares, fit_basis, mean_chamfer
+from pipeline.geometry.topology import topology_from_faces
+
+
+def _grid(n=25):
+    """A flat open sheet z = 0 over [0, 1]^2: vertices (n*n, 3) float64, faces."""
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    vertices = np.stack([u.ravel(), v.ravel(), np.zeros(n * n)], 1)
+    i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None]
+    i = i.ravel()
+    faces = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    return vertices, faces
+
+
+def _sliding_bumps(t):
+    """Two basis shapes whose vertices move mostly along the sheet: each gathers the skin toward a
+    centre (a shift along the sheet of up to 0.12) while raising it there (a bump of 0.05)."""
+    shapes = []
+    for centre in ((0.35, 0.4), (0.65, 0.6)):
+        d = t[:, :2] - np.asarray(centre)
+        g = np.exp(-(d ** 2).sum(1) / (2 * 0.12 ** 2))[:, None]
+        s = t.copy()
+        s[:, :2] -= 0.6 * d * g
+        s[:, 2] += 0.05 * g[:, 0]
+        shapes.append(s)
+    return np.stack(shapes)
+
+
+def _samples(vertices, faces, n=6000, seed=0):
+    m = trimesh.Trimesh(vertices, faces, process=False)
+    points, index = trimesh.sample.sample_surface(m, n, seed=seed)
+    return np.asarray(points), np.asarray(m.face_normals[index])
+
+
+def test_bounded_least_squares_by_hand():
+    gram, rhs = np.diag([1.0, 4.0]), np.array([2.0, -4.0])  # unconstrained minimiser (2, -1)
+    assert np.allclose(bounded_least_squares(gram, rhs, -10.0, 10.0), [2.0, -1.0], atol=1e-7)
+    assert np.allclose(bounded_least_squares(gram, rhs, 0.0, 1.0), [1.0, 0.0], atol=1e-9)
+    # coupled: min (w1 - w2)^2 + w2^2 - 2 w1 ... G = [[1, -1], [-1, 2]], rhs = (1, 0): w = (2, 1)
+    gram, rhs = np.array([[1.0, -1.0], [-1.0, 2.0]]), np.array([1.0, 0.0])
+    assert np.allclose(bounded_least_squares(gram, rhs, -5.0, 5.0), [2.0, 1.0], atol=1e-7)
+    # within [0, 1.5]: w1 = 1.5 at its bound, then w2 minimises 2 w2^2 - 2 * 1.5 w2: w2 = 0.75
+    assert np.allclose(bounded_least_squares(gram, rhs, 0.0, 1.5), [1.5, 0.75], atol=1e-7)
+
+
+def test_basis_deltas_are_the_shapes_minus_the_template_by_vertex():
+    t = np.arange(6.0).reshape(2, 3)
+    shapes = np.stack([t + 1.0, t * 2.0])
+    d = basis_deltas(t, shapes)
+    assert d.shape == (6, 2)
+    assert np.array_equal(d[:, 0], np.ones(6)) and np.array_equal(d[:, 1], t.ravel())
+    with pytest.raises(ValueError, match=r"\(K, 2, 3\)"):
+        basis_deltas(t, np.zeros((2, 3, 3)))
+
+
+def test_fit_recovers_the_weights_of_a_combination_from_samples():
+    t, faces = _grid()
+    shapes = _sliding_bumps(t)
+    truth = t + 0.7 * (shapes[0] - t) + 0.4 * (shapes[1] - t)
+    points, normals = _samples(truth, faces)
+    arap = CompiledArap(topology_from_faces(faces, len(t)), t)
+    fit = fit_basis(arap, basis_deltas(t, shapes), points, normals, iterations=60, lower=0.0, upper=1.0,
+                    point_to_plane=0.8, reverse_weight=0.1, normal_weight=0.005, early_reverse_weight=1.0,
+                    early_fraction=0.5)
+    assert np.allclose(fit.weights, [0.7, 0.4], atol=0.08), fit.weights
+    floor = mean_chamfer(truth, points)  # the true vertices against their own samples
+    assert fit.chamfer < floor + 0.1 * (fit.template_chamfer - floor), (floor, fit.chamfer, fit.template_chamfer)
+    assert np.allclose(fit.vertices, t + (basis_deltas(t, shapes) @ fit.weights).reshape(-1, 3))
+    # the bounds hold: a target beyond the basis' range is fitted at the bound
+    points, normals = _samples(t + 1.6 * (shapes[0] - t), faces)
+    far = fit_basis(arap, basis_deltas(t, shapes), points, normals, iterations=60, lower=0.0, upper=1.0,
+                    point_to_plane=0.8, reverse_weight=0.1, normal_weight=0.005, early_reverse_weight=1.0,
+                    early_fraction=0.5)
+    assert far.weights[0] == pytest.approx(1.0) and 0.0 <= far.weights[1] <= 1.0
+
+
+def _face_kernel(t, faces, basis=None, compiled=None, steps=150):
+    cfg = DDKConfig(steps=steps, interval=steps // 3, eta=0.05, lambda_p=0.0, solver="arap", noise_std_start=0.0,
+                    arap_weight_start=100.0, arap_weight_end=10.0, point_to_plane=0.8, reverse_weight=0.1,
+                    basis_iterations=60)
+    tt = torch.tensor(t, dtype=torch.float32)
+    return DeformationKernel(cfg, tt, topology_from_faces(faces, len(t)), compiled=compiled,
+                             basis=None if basis is None else torch.tensor(basis, dtype=torch.float32))
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_the_basis_keeps_the_motion_along_the_skin_that_samples_do_not_show(compiled):
+    """The shape moves its vertices mostly along the sheet; without the basis the face kernel
+    moves them mostly across it (the samples do not show the sliding), with it the kernel follows
+    the true motion. Both the compiled (CPU) and the torch path."""
+    t, faces = _grid()
+    shapes = _sliding_bumps(t)
+    truth = t + 0.8 * (shapes[0] - t) + 0.5 * (shapes[1] - t)
+    points, normals = (torch.tensor(a, dtype=torch.float32)[None] for a in _samples(truth, faces))
+    motion = np.linalg.norm(truth - t, axis=1).mean()
+    errors = {}
+    for name, basis in (("plain", None), ("basis", shapes)):
+        out = _face_kernel(t, faces, basis, compiled).run(points, normals, seeds=[0])
+        errors[name] = np.linalg.norm(out.frames[0, 0].double().numpy() - truth, axis=1).mean() / motion
+        if basis is not None:
+            assert np.allclose(out.basis_weights[0].numpy(), [0.8, 0.5], atol=0.08)
+        else:
+            assert out.basis_weights is None
+    assert errors["plain"] > 0.5, errors  # the sliding is unseen without the basis
+    assert errors["basis"] < 0.25 * errors["plain"], errors
+
+
+def test_a_basis_that_does_not_describe_the_target_is_not_used():
+    """A target the basis cannot approach (its fit no nearer than the template) keeps the
+    template as the ARAP reference: the run equals the plain kernel's."""
+    t, faces = _grid()
+    shapes = _sliding_bumps(t)
+    target = t.copy()
+    target[:, 2] -= 0.05 * np.sin(np.pi * t[:, 0])  # a dent: the bumps only rise
+    points, normals = (torch.tensor(a, dtype=torch.float32)[None] for a in _samples(target, faces))
+    with_basis = _face_kernel(t, faces, shapes, steps=30).run(points, normals, seeds=[0])
+    plain = _face_kernel(t, faces, None, steps=30).run(points, normals, seeds=[0])
+    assert torch.equal(with_basis.basis_weights, torch.zeros(1, 2))
+    assert torch.equal(with_basis.frames, plain.frames)
+
+
+def test_kernel_refuses_a_basis_without_target_normals():
+    t, faces = _grid(8)
+    kernel = _face_kernel(t, faces, _sliding_bumps(t))
+    with pytest.raises(ValueError, match="normals"):
+        kernel.prepare(torch.zeros(1, 50, 3), None)
+
+
+def _spec(tmp_path, template: str, ddk: str = 'solver = "arap"\nlambda_p = 0.0\neta = 0.05'):
+    path = tmp_path / "s.toml"
+    path.write_text(f'[experiment]\nname = "x"\ntask = "face"\n[source]\npath = "x"\n'
+                    f'[template]\n{template}\n[ddk]\n{ddk}\n')
+    return path
+
+
+@pytest.mark.parametrize("template, ddk, match", [
+    ('kind = "sphere"\nbasis = ["b/*.obj"]', 'solver = "arap"\nlambda_p = 0.0\neta = 0.05', r"\[template\]\.basis"),
+    ('kind = "given"\npath = "n.obj"\nbasis_exclude = ["c*"]', 'solver = "arap"\nlambda_p = 0.0\neta = 0.05',
+     r"\[template\]\.basis_exclude"),
+    ('kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]', 'solver = "gradient"', r"\[template\]\.basis.*solver"),
+    ('kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
+     'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_weight_min = 1.0', r"\[ddk\]\.basis_weight_min"),
+    ('kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
+     'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_iterations = -1', r"\[ddk\]\.basis_iterations"),
+])
+def test_bad_basis_fields_are_named(tmp_path, template, ddk, match):
+    with pytest.raises(SpecError, match=match):
+        load_spec(_spec(tmp_path, template, ddk))
+
+
+def _write_rig(root, t, faces, shapes, targets):
+    """OBJ files: the neutral, the basis shapes (rig/) and the targets (data/, with the neutral)."""
+    from pipeline.io.meshes import write_obj
+
+    (root / "rig").mkdir()
+    (root / "data").mkdir()
+    write_obj(root / "data" / "neutral.obj", t, faces)
+    for k, s in enumerate(shapes):
+        write_obj(root / "rig" / f"shape_{k}.obj", s, faces)
+    for k, s in enumerate(targets):
+        write_obj(root / "data" / f"target_{k}.obj", s, faces)
+
+
+def _rig_spec(root, basis='["rig/*.obj"]', exclude="[]"):
+    path = root / "rig.toml"
+    path.write_text(f"""
+[experiment]
+name = "rig"
+task = "face"
+output = "out"
+[source]
+path = "data"
+split_fractions = [1.0, 0.0, 0.0]
+[normalize]
+convention = "unit_bbox"
+shared = true
+n_points = 4000
+[template]
+kind = "given"
+path = "data/neutral.obj"
+basis = {basis}
+basis_exclude = {exclude}
+[ddk]
+steps = 90
+interval = 30
+solver = "arap"
+eta = 0.05
+lambda_p = 0.0
+noise_std_start = 0.0
+arap_weight_start = 100.0
+arap_weight_end = 10.0
+point_to_plane = 0.8
+basis_iterations = 60
+batch_size = 2
+store_quantum_bits = 0
+""")
+    return path
+
+
+def test_stages_store_the_basis_and_the_kernel_follows_it(tmp_path, monkeypatch):
+    """template.zarr holds the basis in the template's frame; the trajectories' final frames
+    follow the true motion along the sheet."""
+    import zarr
+    from rich.console import Console
+
+    from pipeline.stages.deform import run_ddk
+    from pipeline.stages.normalize import read_normalized, run_normalize
+    from pipeline.stages.template import read_template, run_template
+
+    t, faces = _grid(15)
+    t = t * 10.0  # not the unit frame: the basis must be normalized with the template
+    shapes = _sliding_bumps(t / 10.0) * 10.0
+    truths = [t + 0.9 * (shapes[0] - t), t + 0.6 * (shapes[1] - t) + 0.3 * (shapes[0] - t)]
+    _write_rig(tmp_path, t, faces, shapes, truths)
+    monkeypatch.chdir(tmp_path)
+    spec = load_spec(_rig_spec(tmp_path))
+    quiet = Console(quiet=True)
+    run_normalize(spec, console=quiet)
+    run_template(spec, console=quiet, device="cpu")
+    tmpl = read_template(spec)
+    norm = read_normalized(spec)
+    center, scale = np.asarray(norm["center"][0]), float(norm["scale"][0])
+    assert tmpl.basis.shape == (2, len(t), 3) and tmpl.basis_names == ("shape_0.obj", "shape_1.obj")
+    assert np.allclose(tmpl.basis, (shapes - center) / scale, atol=1e-5)
+    run_ddk(spec, device="cpu", console=quiet)
+    store = zarr.open_group(str(spec.trajectory_store), mode="r")
+    names = [str(n) for n in store["shape_id"][:]]
+    final = np.asarray(store["frames"][:, 0]) * scale + center  # (N, V, 3) in the data's frame
+    for k, truth in enumerate(truths):
+        row = [i for i, n in enumerate(names) if "target_" + str(k) in n][0]
+        error = np.linalg.norm(final[row] - truth, axis=1).mean() / np.linalg.norm(truth - t, axis=1).mean()
+        assert error < 0.2, (k, error, names)
+
+
+def test_template_stage_names_a_basis_mesh_of_another_topology(tmp_path, monkeypatch):
+    from rich.console import Console
+
+    from pipeline.stages.interim import StageError
+    from pipeline.stages.normalize import run_normalize
+    from pipeline.stages.template import run_template
+    from pipeline.io.meshes import write_obj
+
+    t, faces = _grid(10)
+    shapes = _sliding_bumps(t)
+    _write_rig(tmp_path, t, faces, shapes, [shapes[0]])
+    other, other_faces = _grid(9)
+    write_obj(tmp_path / "rig" / "shape_9.obj", other, other_faces)
+    monkeypatch.chdir(tmp_path)
+    quiet = Console(quiet=True)
+    spec = load_spec(_rig_spec(tmp_path))
+    run_normalize(spec, console=quiet)
+    with pytest.raises(StageError, match=r"shape_9\.obj.*100 vertices.*basis_exclude"):
+        run_template(spec, console=quiet, device="cpu")
+    spec = load_spec(_rig_spec(tmp_path, exclude='["shape_9*"]'))  # left out: the stage runs
+    run_template(spec, console=quiet, device="cpu")
+    spec = load_spec(_rig_spec(tmp_path, basis='["nothing/*.obj"]'))
+    with pytest.raises(StageError, match=r"'nothing/\*\.obj' matches no file"):
+        run_template(spec, console=quiet, device="cpu")
+
+
+def test_the_shipped_face_spec_s_basis_is_the_rig_s_55_blendshapes():
+    """face_ict.toml's patterns, read against the shared faces: every blendshape, no combination,
+    not the neutral (the template's own file)."""
+    import dataclasses
+
+    from conftest import shared_path
+    from data_specs import SPECS_DIR
+    from pipeline.stages.template import basis_files
+
+    faces = shared_path("faces", "neutral.obj").parent
+    spec = load_spec(SPECS_DIR / "face_ict.toml")
+    pattern = spec.template.basis[0].replace("../shared/data/faces", str(faces))
+    spec = dataclasses.replace(spec, template=dataclasses.replace(
+        spec.template, path=str(faces / "neutral.obj"), basis=(pattern,)))
+    names = [p.name for p in basis_files(spec)]
+    assert len(names) == 55 and "jawOpen.obj" in names and "eyeBlink_L.obj" in names
+    assert not any(n.startswith("combo_") or n == "neutral.obj" for n in names)
