@@ -177,6 +177,9 @@ class DDKSection:
     # every vertex is also pulled toward its place in the basis' fit with this weight (the chamfer
     # anchors weigh at least 1): the fit says where along the skin a vertex goes, the samples do not
     basis_anchor_weight: float = 20.0
+    # a fit farther from the samples than this many times the sampling floor (the template against
+    # its own samples) is not used: the basis does not describe that target
+    basis_max_chamfer_to_floor: float = 1.25
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -216,6 +219,7 @@ class DDKSection:
         _at_least(where, "basis_restarts", self.basis_restarts, 0)
         _at_least(where, "basis_normal_weight", self.basis_normal_weight, 0.0)
         _at_least(where, "basis_anchor_weight", self.basis_anchor_weight, 0.0)
+        _at_least(where, "basis_max_chamfer_to_floor", self.basis_max_chamfer_to_floor, 1.0)
         if self.basis_weight_min >= self.basis_weight_max:
             raise SpecError(f"{where}.basis_weight_min: must be below basis_weight_max, got "
                             f"{self.basis_weight_min:g} >= {self.basis_weight_max:g}")
@@ -447,7 +451,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
-            "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight"),
+            "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor"),
     "template": ("basis", "basis_exclude"),
 }
 

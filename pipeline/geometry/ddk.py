@@ -99,7 +99,8 @@ from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
 from .arap_cpu import CompiledArap
 from .kd_lists import NearestInMoving, NearestOfMoving
-from .shape_basis import EARLY_FRACTION, EARLY_REVERSE_WEIGHT, FIT_POINT_TO_PLANE, basis_deltas, best_basis_fit
+from .rig_fit import EARLY_FRACTION, EARLY_REVERSE_WEIGHT, FIT_POINT_TO_PLANE, basis_deltas, best_basis_fit, mean_chamfer
+from .surface import sample_surface
 from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchors, border_edges,
                       mesh_border_outward, mesh_border_vertices, sample_borders, smooth_along_border)
 from .fused_cpu import FusedTerms
@@ -188,7 +189,7 @@ class Targets:
     # per shape, the previous step's border pulls (Vb, 3) and weights (Vb,), for their running mean
     border_memory: dict = dataclasses.field(default_factory=dict)
     # with a shape basis: per shape, the basis' fit to its samples (B, V, 3), the shape the ARAP
-    # term is measured from instead of the template, and its weights (B, K) (`shape_basis`)
+    # term is measured from instead of the template, and its weights (B, K) (`rig_fit`)
     reference: torch.Tensor | None = None
     basis_weights: torch.Tensor | None = None
     basis_used: list[bool] | None = None  # per shape: the fit is nearer the samples than the template
@@ -212,7 +213,7 @@ class DeformationKernel:
         Both compute the same step to float rounding.
 
         basis: (K, V, 3) shapes in the template's vertex order (a rig's blendshapes; solver
-        'arap'): `prepare` fits their combination to each target (:mod:`.shape_basis`,
+        'arap'): `prepare` fits their combination to each target (:mod:`.rig_fit`,
         ``basis_iterations`` > 0) and the ARAP term is measured from that fit instead of the
         template. None or K = 0: from the template."""
         if compiled and template.device.type != "cpu":
@@ -289,22 +290,37 @@ class DeformationKernel:
         return Targets(points, normals, index, borders=borders, reference=reference, basis_weights=basis_weights,
                        basis_used=used)
 
+    def _sampling_floor(self, n_points: int) -> float:
+        """The chamfer of the template against n_points of its own surface samples: what a
+        perfect fit scores against samples of that density (a fixed seed; cached per count)."""
+        cache = self.__dict__.setdefault("_floors", {})
+        if n_points not in cache:
+            t, faces = self._basis[1].template, self.topology.faces.cpu().numpy()
+            samples, _ = sample_surface(t, faces, n_points, seed=0)
+            cache[n_points] = mean_chamfer(t, samples)
+        return cache[n_points]
+
     def _fit_basis(self, points: torch.Tensor, normals: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, list[bool]]:
-        """Per target, the shape basis' fit to its samples (:func:`.shape_basis.fit_basis`, on
+        """Per target, the shape basis' fit to its samples (:func:`.rig_fit.fit_basis`, on
         the CPU in float64): the ARAP reference (B, V, 3) and the weights (B, K). A fit whose
-        chamfer is no better than the template's is not used (the template is the reference,
-        the weights 0, no anchors toward it): the basis does not describe that target."""
+        chamfer is no better than the template's, or above ``basis_max_chamfer_to_floor`` times
+        the sampling floor (:meth:`_sampling_floor`), is not used (the template is the
+        reference, the weights 0, no anchors toward it): the basis does not describe that target,
+        and a partial fit puts the skin in the wrong place (measured with each blendshape held
+        out of the rig: cheekPuff_L's fit reaches 2.3x the floor, 1.30 of its motion wrong,
+        where the kernel alone ends at 0.47; fits of expressions the rig holds end within 1.1x)."""
         if normals is None:
             raise ValueError("DDK: a shape basis needs target normals (its fit matches as the face kernel does)")
         c = self.config
         deltas, arap = self._basis
+        floor = self._sampling_floor(points.shape[1])
         references, weights, used = [], [], []
         for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
             fit = best_basis_fit(arap, deltas, y, n, restarts=c.basis_restarts, iterations=c.basis_iterations,
                                  lower=c.basis_weight_min, upper=c.basis_weight_max, point_to_plane=FIT_POINT_TO_PLANE,
                                  reverse_weight=c.reverse_weight, normal_weight=c.basis_normal_weight,
                                  early_reverse_weight=EARLY_REVERSE_WEIGHT, early_fraction=EARLY_FRACTION)
-            better = fit.chamfer < fit.template_chamfer
+            better = fit.chamfer < fit.template_chamfer and fit.chamfer <= c.basis_max_chamfer_to_floor * floor
             references.append(fit.vertices if better else arap.template)
             weights.append(fit.weights if better else np.zeros_like(fit.weights))
             used.append(bool(better))

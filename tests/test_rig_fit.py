@@ -1,5 +1,5 @@
 """The shape basis (a rig's blendshapes) fitted to unordered samples, and the face kernel that
-measures its ARAP term from that fit (pipeline.geometry.shape_basis, DeformationKernel(basis=))."""
+measures its ARAP term from that fit (pipeline.geometry.rig_fit, DeformationKernel(basis=))."""
 
 import numpy as np
 import pytest
@@ -9,7 +9,7 @@ import trimesh
 from data_specs import SpecError, load_spec
 from pipeline.geometry.arap_cpu import CompiledArap
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
-from pipeline.geometry.shape_basis import basis_deltas, bounded_least_squares, fit_basis, mean_chamfer
+from pipeline.geometry.rig_fit import basis_deltas, bounded_least_squares, fit_basis, mean_chamfer
 from pipeline.geometry.topology import topology_from_faces
 
 
@@ -286,3 +286,25 @@ def test_the_shipped_face_spec_s_basis_is_the_rig_s_55_blendshapes():
     names = [p.name for p in basis_files(spec)]
     assert len(names) == 55 and "jawOpen.obj" in names and "eyeBlink_L.obj" in names
     assert not any(n.startswith("combo_") or n == "neutral.obj" for n in names)
+
+
+def test_a_fit_far_above_the_sampling_floor_is_not_used():
+    """The target is a basis shape plus a dent the basis cannot express: the fit gets nearer the
+    samples than the template (its bump is right) but stays far above the sampling floor, so the
+    kernel runs as without a basis; within [template] basis_max_chamfer_to_floor it is used."""
+    import dataclasses
+
+    t, faces = _grid()
+    shapes = _sliding_bumps(t)
+    target = t + 0.9 * (shapes[0] - t)
+    target[:, 2] -= 0.02 * np.sin(np.pi * t[:, 0]) * np.sin(np.pi * t[:, 1])  # fit: 1.34x the floor
+    points, normals = (torch.tensor(a, dtype=torch.float32)[None] for a in _samples(target, faces))
+    kernel = _face_kernel(t, faces, shapes, steps=30)
+    fit_only = kernel.prepare(points, normals)
+    assert fit_only.basis_used == [False] and torch.equal(fit_only.basis_weights, torch.zeros(1, 2))
+    with_basis = kernel.run(points, normals, seeds=[0])
+    plain = _face_kernel(t, faces, None, steps=30).run(points, normals, seeds=[0])
+    assert torch.equal(with_basis.frames, plain.frames)
+    loose = DeformationKernel(dataclasses.replace(kernel.config, basis_max_chamfer_to_floor=1e6), kernel.template,
+                              kernel.topology, basis=torch.tensor(shapes, dtype=torch.float32))
+    assert loose.prepare(points, normals).basis_used == [True]
