@@ -13,14 +13,14 @@ The fit is iterative closest points restricted to the basis::
     x(w) = t + D w,    D = [s_1 - t, ..., s_K - t] (3V, K),    lo <= w_k <= hi
 
 Each iteration matches x(w) to the samples (nearest in (position, normal_weight * normal), both
-ways, as the face kernel's chamfer anchors: :func:`.arap.chamfer_anchors`), then solves the
-anchors' weighted least squares for w within the bounds (a K-dimensional box-constrained
-problem). The first ``early_fraction`` of the iterations give the reverse matches
+ways, as the face kernel does), then solves the matches' squared distances to the samples'
+tangent planes (`_match_equations`) for w within the bounds (a K-dimensional box-constrained
+least squares problem). The first ``early_fraction`` of the iterations give the reverse matches
 ``early_reverse_weight``: every sample pulls its nearest vertex, which is what moves the basis
 toward parts of the target the template does not cover (an open mouth); afterwards
-``reverse_weight``, the kernel's own. Without bounds a rig's shapes cancel each other into
-crumpled combinations that fit the samples no better (measured on the shared combinations:
-mean error / displacement 0.27 unbounded against 0.10 within [0, 1]).
+``reverse_weight``, the kernel's own. The bounds matter: without them the weights of a rig's
+shapes trade off against each other (measured in a first prototype on 12 of the shared
+combinations: mean error / displacement 0.252 unbounded against 0.166 within [0, 1]).
 
 Letters: V vertices, K basis shapes, M samples. Units: the template's (normalized) frame.
 """
