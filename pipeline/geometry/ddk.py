@@ -99,7 +99,7 @@ from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
 from .arap_cpu import CompiledArap
 from .kd_lists import NearestInMoving, NearestOfMoving
-from .rig_fit import EARLY_FRACTION, EARLY_REVERSE_WEIGHT, FIT_POINT_TO_PLANE, basis_deltas, best_basis_fit, mean_chamfer
+from .rig_fit import EARLY_FRACTION, EARLY_REVERSE_WEIGHT, FIT_POINT_TO_PLANE, RESTART_ABOVE, basis_deltas, best_basis_fit, mean_chamfer
 from .surface import sample_surface
 from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchors, border_edges,
                       mesh_border_outward, mesh_border_vertices, sample_borders, smooth_along_border)
@@ -316,7 +316,8 @@ class DeformationKernel:
         floor = self._sampling_floor(points.shape[1])
         references, weights, used = [], [], []
         for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
-            fit = best_basis_fit(arap, deltas, y, n, restarts=c.basis_restarts, iterations=c.basis_iterations,
+            fit = best_basis_fit(arap, deltas, y, n, restarts=c.basis_restarts, good_enough=RESTART_ABOVE * floor,
+                                 iterations=c.basis_iterations,
                                  lower=c.basis_weight_min, upper=c.basis_weight_max, point_to_plane=FIT_POINT_TO_PLANE,
                                  reverse_weight=c.reverse_weight, normal_weight=c.basis_normal_weight,
                                  early_reverse_weight=EARLY_REVERSE_WEIGHT, early_fraction=EARLY_FRACTION)

@@ -46,6 +46,9 @@ EARLY_FRACTION = 0.5
 # against 0.081 with a fifth of point-to-point (60 iterations) and 0.095 with the kernel's anchors
 # at the current positions (120).
 FIT_POINT_TO_PLANE = 1.0
+# A first fit within this many times the sampling floor needs no restarts: the true expressions
+# themselves score 1.02-1.10x against their samples; combo_003's stuck first fit scored 1.57x its truth's (a prototype).
+RESTART_ABOVE = 1.1
 SCREEN_STRIDE = 4  # the restarts' screening looks at every 4th vertex and sample
 RIDGE = 1e-9  # relative to the mean diagonal: keeps the normal equations of a repeated shape solvable
 
@@ -147,7 +150,7 @@ def _match_equations(t: np.ndarray, by_vertex: np.ndarray, points: np.ndarray, n
 
 
 def best_basis_fit(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normals: np.ndarray, *,
-                   restarts: int, **settings) -> BasisFit:
+                   restarts: int, good_enough: float = 0.0, **settings) -> BasisFit:
     """:func:`fit_basis` from the template and from `restarts` more starts, the fit nearest the
     samples (chamfer) kept. The starts are the single basis shapes at weights 1/2 and 1 (or the
     bounds' middle and upper end) that are themselves nearest the samples.
@@ -155,9 +158,10 @@ def best_basis_fit(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, n
     Why: the fit descends to the nearest minimum, and an open mouth fitted from a closed one can
     end in another mouth shape (on the shared combo_003, jawOpen + mouthLeft: error /
     displacement 0.71 from the template alone, 0.01 with 3 restarts; over the 40 combinations the
-    mean falls from 0.083 to 0.065)."""
+    mean falls from 0.083 to 0.065). good_enough: a chamfer at or under which the first fit is
+    kept without restarts (the kernel passes RESTART_ABOVE times the sampling floor)."""
     best = fit_basis(arap, deltas, points, normals, **settings)
-    if restarts <= 0:
+    if restarts <= 0 or best.chamfer <= good_enough:
         return best
     t, k = arap.template, deltas.shape[1]
     lower, upper = settings["lower"], settings["upper"]
