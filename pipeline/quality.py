@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry.surface import face_areas, vertex_normals
+from .geometry.surface import face_areas, point_chamfer as chamfer, vertex_normals
 from .io.meshes import mesh_topology, self_intersecting_faces
 
 
@@ -15,14 +15,6 @@ def face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
-
-
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean-reduced chamfer of point sets a (N, 3) and b (M, 3): mean squared distance to the
-    nearest point of the other set, both directions summed (squared length units)."""
-    d_ab, _ = cKDTree(b).query(a)
-    d_ba, _ = cKDTree(a).query(b)
-    return float((d_ab**2).mean() + (d_ba**2).mean())
 
 
 def _split_by_normal(d: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,8 @@ import trimesh
 from data_specs import SpecError, load_spec
 from pipeline.geometry.arap_cpu import CompiledArap
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
-from pipeline.geometry.rig_fit import basis_deltas, bounded_least_squares, fit_basis, mean_chamfer
+from pipeline.geometry.rig_fit import basis_deltas, bounded_least_squares, fit_basis
+from pipeline.geometry.surface import point_chamfer
 from pipeline.geometry.topology import topology_from_faces
 
 
@@ -74,7 +75,7 @@ def test_fit_recovers_the_weights_of_a_combination_from_samples():
                     point_to_plane=0.8, reverse_weight=0.1, normal_weight=0.005, early_reverse_weight=1.0,
                     early_fraction=0.5)
     assert np.allclose(fit.weights, [0.7, 0.4], atol=0.08), fit.weights
-    floor = mean_chamfer(truth, points)  # the true vertices against their own samples
+    floor = point_chamfer(truth, points)  # the true vertices against their own samples
     assert fit.chamfer < floor + 0.1 * (fit.template_chamfer - floor), (floor, fit.chamfer, fit.template_chamfer)
     assert np.allclose(fit.vertices, t + (basis_deltas(t, shapes) @ fit.weights).reshape(-1, 3))
     # the bounds hold: a target beyond the basis' range is fitted at the bound

@@ -99,8 +99,8 @@ from . import energies as E
 from .arap import adjacency_matrix, arap_rhs, chamfer_anchors, one_ring_rotations, solve_screened_laplacian
 from .arap_cpu import CompiledArap
 from .kd_lists import NearestInMoving, NearestOfMoving
-from .rig_fit import EARLY_FRACTION, EARLY_REVERSE_WEIGHT, FIT_POINT_TO_PLANE, RESTART_ABOVE, basis_deltas, best_basis_fit, mean_chamfer
-from .surface import sample_surface
+from .rig_fit import RESTART_ABOVE, basis_deltas, best_basis_fit
+from .surface import point_chamfer, sample_surface
 from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchors, border_edges,
                       mesh_border_outward, mesh_border_vertices, sample_borders, smooth_along_border)
 from .fused_cpu import FusedTerms
@@ -262,6 +262,7 @@ class DeformationKernel:
         self._compiled_arap = (CompiledArap(self.topology, template.detach().double().cpu().numpy())
                                if use_compiled and config.solver == "arap" else None)
         self._basis = None
+        self._floors: dict[int, float] = {}  # the sampling floor per sample count (`_sampling_floor`)
         if basis is not None and len(basis) and config.basis_iterations > 0:
             if config.solver != "arap":
                 raise ValueError("DDK: a shape basis is a part of solver 'arap' (its fit is the ARAP term's reference)")
@@ -293,12 +294,11 @@ class DeformationKernel:
     def _sampling_floor(self, n_points: int) -> float:
         """The chamfer of the template against n_points of its own surface samples: what a
         perfect fit scores against samples of that density (a fixed seed; cached per count)."""
-        cache = self.__dict__.setdefault("_floors", {})
-        if n_points not in cache:
+        if n_points not in self._floors:
             t, faces = self._basis[1].template, self.topology.faces.cpu().numpy()
             samples, _ = sample_surface(t, faces, n_points, seed=0)
-            cache[n_points] = mean_chamfer(t, samples)
-        return cache[n_points]
+            self._floors[n_points] = point_chamfer(t, samples)
+        return self._floors[n_points]
 
     def _fit_basis(self, points: torch.Tensor, normals: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, list[bool]]:
         """Per target, the shape basis' fit to its samples (:func:`.rig_fit.fit_basis`, on
@@ -317,10 +317,8 @@ class DeformationKernel:
         references, weights, used = [], [], []
         for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
             fit = best_basis_fit(arap, deltas, y, n, restarts=c.basis_restarts, good_enough=RESTART_ABOVE * floor,
-                                 iterations=c.basis_iterations,
-                                 lower=c.basis_weight_min, upper=c.basis_weight_max, point_to_plane=FIT_POINT_TO_PLANE,
-                                 reverse_weight=c.reverse_weight, normal_weight=c.basis_normal_weight,
-                                 early_reverse_weight=EARLY_REVERSE_WEIGHT, early_fraction=EARLY_FRACTION)
+                                 iterations=c.basis_iterations, lower=c.basis_weight_min, upper=c.basis_weight_max,
+                                 reverse_weight=c.reverse_weight, normal_weight=c.basis_normal_weight)
             better = fit.chamfer < fit.template_chamfer and fit.chamfer <= c.basis_max_chamfer_to_floor * floor
             references.append(fit.vertices if better else arap.template)
             weights.append(fit.weights if better else np.zeros_like(fit.weights))

@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 
 from .arap_cpu import CompiledArap
 from .kd_lists import NearestInMoving, NearestOfMoving
+from .surface import point_chamfer
 
 # The reverse matches' weight over the first iterations of a fit (see the module docstring).
 EARLY_REVERSE_WEIGHT = 1.0
@@ -70,12 +71,6 @@ def basis_deltas(template: np.ndarray, shapes: np.ndarray) -> np.ndarray:
     return (shapes - np.asarray(template, np.float64)[None]).reshape(len(shapes), -1).T.copy()
 
 
-def mean_chamfer(x: np.ndarray, points: np.ndarray, points_tree: cKDTree | None = None) -> float:
-    """Mean squared nearest distance from x (V, 3) to points (M, 3) plus from points to x."""
-    tree = points_tree if points_tree is not None else cKDTree(points)
-    return float((tree.query(x)[0] ** 2).mean() + (cKDTree(x).query(points)[0] ** 2).mean())
-
-
 def bounded_least_squares(gram: np.ndarray, rhs: np.ndarray, lower: float, upper: float) -> np.ndarray:
     """argmin over lower <= w <= upper of w^T G w - 2 rhs^T w, G (K, K) symmetric positive
     semi-definite: solved as min |R w - R^-T rhs|^2 with G + ridge = R^T R (K-dimensional, so
@@ -87,9 +82,9 @@ def bounded_least_squares(gram: np.ndarray, rhs: np.ndarray, lower: float, upper
 
 
 def fit_basis(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normals: np.ndarray, *,
-              iterations: int, lower: float, upper: float, point_to_plane: float, reverse_weight: float,
-              normal_weight: float, early_reverse_weight: float, early_fraction: float,
-              start: np.ndarray | None = None) -> BasisFit:
+              iterations: int, lower: float, upper: float, reverse_weight: float, normal_weight: float,
+              point_to_plane: float = FIT_POINT_TO_PLANE, early_reverse_weight: float = EARLY_REVERSE_WEIGHT,
+              early_fraction: float = EARLY_FRACTION, start: np.ndarray | None = None) -> BasisFit:
     """Fit the basis weights to one target's samples (see the module docstring), from the
     weights `start` (K,) (default 0: the template).
 
@@ -115,7 +110,7 @@ def fit_basis(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normal
         weights = bounded_least_squares(gram, rhs, lower, upper)
         x = t + (deltas @ weights).reshape(-1, 3)
     tree = cKDTree(points)
-    return BasisFit(weights, x, mean_chamfer(x, points, tree), mean_chamfer(t, points, tree))
+    return BasisFit(weights, x, point_chamfer(x, points, tree), point_chamfer(t, points, tree))
 
 
 def _match_equations(t: np.ndarray, by_vertex: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -176,7 +171,7 @@ def best_basis_fit(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, n
             start = np.clip(np.zeros(k), lower, upper)
             start[index] = weight
             x = few_t + (few_deltas @ start).reshape(-1, 3)
-            screened.append((mean_chamfer(x, few_points, tree), index, weight, start))
+            screened.append((point_chamfer(x, few_points, tree), index, weight, start))
     screened.sort(key=lambda item: item[:3])
     for _, _, _, start in screened[:restarts]:
         fit = fit_basis(arap, deltas, points, normals, start=start, **settings)

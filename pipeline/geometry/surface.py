@@ -138,3 +138,12 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) triangle areas, float64."""
     tri = np.asarray(vertices, dtype=np.float64)[faces]
     return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def point_chamfer(a: np.ndarray, b: np.ndarray, b_tree: cKDTree | None = None) -> float:
+    """Mean-reduced chamfer of point sets a (N, 3) and b (M, 3): mean squared distance to the
+    nearest point of the other set, both directions summed (squared length units). b_tree: a
+    KD-tree over b, when the caller scores many a against one b."""
+    d_ab, _ = (b_tree if b_tree is not None else cKDTree(b)).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    return float((d_ab**2).mean() + (d_ba**2).mean())

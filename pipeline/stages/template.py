@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 from dataclasses import dataclass
@@ -39,8 +40,7 @@ def basis_files(spec: Spec) -> list[Path]:
     t = spec.template
     files: dict[Path, None] = {}
     for pattern in t.basis:
-        matched = sorted(Path().glob(pattern)) if not Path(pattern).is_absolute() else sorted(
-            Path(pattern).parent.glob(Path(pattern).name))
+        matched = [Path(f) for f in sorted(glob.glob(pattern)) if Path(f).is_file()]
         if not matched:
             raise StageError(f"template: [template] basis pattern {pattern!r} matches no file (relative patterns "
                              f"are read from the run directory, {Path.cwd()}); fix the pattern or remove it")
