@@ -180,6 +180,10 @@ class DDKSection:
     # a fit farther from the samples than this many times the sampling floor (the template against
     # its own samples) is not used: the basis does not describe that target
     basis_max_chamfer_to_floor: float = 1.25
+    # a used fit's self-intersecting faces smoothed away, up to this many untangling passes
+    # (pipeline.geometry.untangle), before it becomes the reference (0 = off): a fit crosses
+    # itself where the rig's weights are slightly off near lips and eyelids that nearly touch
+    basis_untangle_passes: int = 0
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -220,6 +224,7 @@ class DDKSection:
         _at_least(where, "basis_normal_weight", self.basis_normal_weight, 0.0)
         _at_least(where, "basis_anchor_weight", self.basis_anchor_weight, 0.0)
         _at_least(where, "basis_max_chamfer_to_floor", self.basis_max_chamfer_to_floor, 1.0)
+        _at_least(where, "basis_untangle_passes", self.basis_untangle_passes, 0)
         if self.basis_weight_min >= self.basis_weight_max:
             raise SpecError(f"{where}.basis_weight_min: must be below basis_weight_max, got "
                             f"{self.basis_weight_min:g} >= {self.basis_weight_max:g}")
@@ -451,7 +456,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
-            "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor"),
+            "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
+            "basis_untangle_passes"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -179,7 +179,8 @@ def quality(
         rows = _guard(samples_quality, _load(spec), samples)
         title = f"mesh quality of {samples}"
     else:
-        rows = _guard(store_quality, _load(spec), console)
+        # with --json, stdout carries the JSON alone: notices go to stderr
+        rows = _guard(store_quality, _load(spec), Console(stderr=True, width=200) if as_json else console)
         title = "mesh quality of the DDK final frames (t = 0)"
     if as_json:
         sys.stdout.write(json.dumps(rows, indent=2) + "\n")

@@ -167,3 +167,25 @@ def test_a_vertex_no_face_uses_stays_out_of_the_split():
     assert q["error_across_to_displacement"] == pytest.approx(1.0)
     assert q["error_along_to_displacement"] == pytest.approx(0.0, abs=1e-12)
     assert q["normal_only_error_to_displacement"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_quality_json_is_stdout_alone_with_notices_on_stderr(monkeypatch):
+    """`quality --json`: a notice (no face regions here) goes to stderr, so stdout parses as JSON
+    (it used to start with the notice's line)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    import pipeline.quality_report as report
+    from data_specs import SPECS_DIR
+    from pipeline.cli import app
+
+    def fake(spec, console=None):
+        console.print("quality: no face-region columns: a notice")
+        return [{"shape_id": "a", "chamfer": 1.0}]
+
+    monkeypatch.setattr(report, "store_quality", fake)
+    result = CliRunner().invoke(app, ["quality", str(SPECS_DIR / "face_ict.toml"), "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == [{"shape_id": "a", "chamfer": 1.0}]
+    assert "a notice" in result.stderr

@@ -309,3 +309,49 @@ def test_a_fit_far_above_the_sampling_floor_is_not_used():
     loose = DeformationKernel(dataclasses.replace(kernel.config, basis_max_chamfer_to_floor=1e6), kernel.template,
                               kernel.topology, basis=torch.tensor(shapes, dtype=torch.float32))
     assert loose.prepare(points, normals).basis_used == [True]
+
+
+def _folded_sheet_rig():
+    """The sheet and a one-shape basis that folds its half u > 0.5 back under the other half, with
+    a bump along one line of the flap that pokes up through the half above (lips pressed past
+    each other)."""
+    t, faces = _grid()
+    folded = t.copy()
+    d = np.maximum(t[:, 0] - 0.5, 0.0)
+    flap = t[:, 0] > 0.5
+    folded[flap, 0] = 0.5 - d[flap] * np.cos(0.1)
+    folded[flap, 2] = -d[flap] * np.sin(0.1) + 0.06 * np.exp(-(((d[flap] - 0.25) / 0.04) ** 2))
+    return t, faces, folded[None]
+
+
+@pytest.mark.parametrize("passes", [0, 30])
+def test_a_self_intersecting_fit_is_untangled_before_it_becomes_the_reference(passes):
+    """basis_untangle_passes: the fit of a target that crosses itself is smoothed until nothing
+    crosses (a local repair: the hinge and the free ends, away from the two crossing strips at
+    u = 0.25 and 0.75, keep their fitted place); 0 keeps the fit as it is."""
+    from pipeline.geometry.untangle import self_intersection_mask
+
+    t, faces, basis = _folded_sheet_rig()
+    points, normals = (torch.tensor(a, dtype=torch.float32)[None] for a in _samples(basis[0], faces, n=8000))
+    cfg = DDKConfig(steps=30, interval=10, eta=0.05, lambda_p=0.0, solver="arap", noise_std_start=0.0,
+                    basis_iterations=30, basis_untangle_passes=passes)
+    kernel = DeformationKernel(cfg, torch.tensor(t, dtype=torch.float32), topology_from_faces(faces, len(t)),
+                               basis=torch.tensor(basis, dtype=torch.float32))
+    targets = kernel.prepare(points, normals)
+    assert targets.basis_used == [True] and float(targets.basis_weights[0, 0]) > 0.9
+    reference = targets.reference[0].double().numpy()
+    fit = t + float(targets.basis_weights[0, 0]) * (basis[0] - t)
+    crossing = self_intersection_mask(reference, faces).sum()
+    if passes == 0:
+        assert np.allclose(reference, fit, atol=1e-6) and crossing > 0
+    else:
+        assert crossing == 0 and self_intersection_mask(fit, faces).sum() > 0
+        moved = np.linalg.norm(reference - fit, axis=1) > 1e-6
+        far = (np.abs(t[:, 0] - 0.25) > 0.15) & (np.abs(t[:, 0] - 0.75) > 0.15)
+        assert moved.any() and not moved[far].any(), "a local repair"
+
+
+def test_basis_untangle_passes_is_validated_and_named(tmp_path):
+    with pytest.raises(SpecError, match=r"\[ddk\]\.basis_untangle_passes"):
+        load_spec(_spec(tmp_path, 'kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
+                        'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_untangle_passes = -1'))

@@ -269,6 +269,7 @@ class DeformationKernel:
             t = template.detach().double().cpu().numpy()
             self._basis = (basis_deltas(t, basis.detach().double().cpu().numpy()),
                            self._compiled_arap or CompiledArap(self.topology, t))
+            self._fit_untangler = Untangler(self.topology) if config.basis_untangle_passes > 0 else None
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
         points = points.to(self.template.device, self.template.dtype)
@@ -308,7 +309,9 @@ class DeformationKernel:
         reference, the weights 0, no anchors toward it): the basis does not describe that target,
         and a partial fit puts the skin in the wrong place (measured with each blendshape held
         out of the rig: cheekPuff_L's fit reaches 2.3x the floor, 1.30 of its motion wrong,
-        where the kernel alone ends at 0.47; fits of expressions the rig holds end within 1.1x)."""
+        where the kernel alone ends at 0.47; fits of expressions the rig holds end within 1.1x).
+        With ``basis_untangle_passes`` a used fit's self-intersecting faces are smoothed away
+        first (:mod:`.untangle`): the kernel follows the fit, crossings included."""
         if normals is None:
             raise ValueError("DDK: a shape basis needs target normals (its fit matches as the face kernel does)")
         c = self.config
@@ -320,7 +323,10 @@ class DeformationKernel:
                                  iterations=c.basis_iterations, lower=c.basis_weight_min, upper=c.basis_weight_max,
                                  reverse_weight=c.reverse_weight, normal_weight=c.basis_normal_weight)
             better = fit.chamfer < fit.template_chamfer and fit.chamfer <= c.basis_max_chamfer_to_floor * floor
-            references.append(fit.vertices if better else arap.template)
+            reference = fit.vertices
+            if better and self._fit_untangler is not None:
+                reference = self._fit_untangler.untangle(fit.vertices, c.basis_untangle_passes, count_left=False)[0]
+            references.append(reference if better else arap.template)
             weights.append(fit.weights if better else np.zeros_like(fit.weights))
             used.append(bool(better))
         to = lambda a: torch.from_numpy(np.stack(a)).to(self.template.device, self.template.dtype)  # noqa: E731
