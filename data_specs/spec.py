@@ -184,6 +184,10 @@ class DDKSection:
     # (pipeline.geometry.untangle), before it becomes the reference (0 = off): a fit crosses
     # itself where the rig's weights are slightly off near lips and eyelids that nearly touch
     basis_untangle_passes: int = 0
+    # the reference (and the pull toward it) moves from the template to the fit along the rig's
+    # own blend, t + s (fit - t), s rising linearly to 1 over this fraction of the steps (0 = the
+    # fit from the first step): the motion spread over the trajectory instead of front-loaded
+    basis_ramp_fraction: float = 0.0
     batch_size: int = 16
     # Stored coordinates are multiples of 2^-bits (max error 2^-(bits+1)); 0 = lossless float32
     store_quantum_bits: int = 13
@@ -225,6 +229,9 @@ class DDKSection:
         _at_least(where, "basis_anchor_weight", self.basis_anchor_weight, 0.0)
         _at_least(where, "basis_max_chamfer_to_floor", self.basis_max_chamfer_to_floor, 1.0)
         _at_least(where, "basis_untangle_passes", self.basis_untangle_passes, 0)
+        if not 0.0 <= self.basis_ramp_fraction <= 1.0:
+            raise SpecError(f"{where}.basis_ramp_fraction: must lie in [0, 1] (a fraction of the steps), "
+                            f"got {self.basis_ramp_fraction:g}")
         if self.basis_weight_min >= self.basis_weight_max:
             raise SpecError(f"{where}.basis_weight_min: must be below basis_weight_max, got "
                             f"{self.basis_weight_min:g} >= {self.basis_weight_max:g}")
@@ -457,7 +464,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
-            "basis_untangle_passes"),
+            "basis_untangle_passes", "basis_ramp_fraction"),
     "template": ("basis", "basis_exclude"),
 }
 

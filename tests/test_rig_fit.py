@@ -86,10 +86,10 @@ def test_fit_recovers_the_weights_of_a_combination_from_samples():
     assert far.weights[0] == pytest.approx(1.0) and 0.0 <= far.weights[1] <= 1.0
 
 
-def _face_kernel(t, faces, basis=None, compiled=None, steps=150):
+def _face_kernel(t, faces, basis=None, compiled=None, steps=150, **fields):
     cfg = DDKConfig(steps=steps, interval=steps // 3, eta=0.05, lambda_p=0.0, solver="arap", noise_std_start=0.0,
                     arap_weight_start=100.0, arap_weight_end=10.0, point_to_plane=0.8, reverse_weight=0.1,
-                    basis_iterations=60)
+                    basis_iterations=60, **fields)
     tt = torch.tensor(t, dtype=torch.float32)
     return DeformationKernel(cfg, tt, topology_from_faces(faces, len(t)), compiled=compiled,
                              basis=None if basis is None else torch.tensor(basis, dtype=torch.float32))
@@ -355,3 +355,36 @@ def test_basis_untangle_passes_is_validated_and_named(tmp_path):
     with pytest.raises(SpecError, match=r"\[ddk\]\.basis_untangle_passes"):
         load_spec(_spec(tmp_path, 'kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
                         'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_untangle_passes = -1'))
+
+
+def test_the_blend_toward_the_fit_by_hand():
+    cfg = DDKConfig(steps=10, solver="arap", lambda_p=0.0, basis_ramp_fraction=0.5)
+    assert [cfg.basis_blend(j) for j in (0, 1, 4, 9)] == pytest.approx([0.2, 0.4, 1.0, 1.0])
+    assert DDKConfig(steps=10, solver="arap", lambda_p=0.0).basis_blend(0) == 1.0  # no ramp: the fit at once
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_a_ramp_spreads_the_motion_over_the_steps_and_ends_at_the_same_fit(compiled):
+    """basis_ramp_fraction: the reference moves from the template to the fit along the rig's
+    blend. Without it the kernel relaxes toward the fit at once (most of the motion in the first
+    third of the steps); with a ramp over 80% of the steps it has done under half by then, and it
+    ends as near the truth. Both the compiled (CPU) and the torch path."""
+    t, faces = _grid()
+    shapes = _sliding_bumps(t)
+    truth = t + 0.8 * (shapes[0] - t) + 0.5 * (shapes[1] - t)
+    points, normals = (torch.tensor(a, dtype=torch.float32)[None] for a in _samples(truth, faces))
+    motion = np.linalg.norm(truth - t, axis=1).mean()
+    done, error = {}, {}
+    for ramp in (0.0, 0.8):
+        frames = _face_kernel(t, faces, shapes, compiled, basis_ramp_fraction=ramp).run(points, normals, seeds=[0]).frames[0].double().numpy()[::-1]  # kernel order
+        moved = np.linalg.norm(frames - t, axis=-1).mean(1)
+        done[ramp] = moved[1] / moved[-1]  # after the first third of the steps
+        error[ramp] = np.linalg.norm(frames[-1] - truth, axis=1).mean() / motion
+    assert done[0.0] > 0.8 and done[0.8] < 0.55, done
+    assert error[0.8] < 0.25 and abs(error[0.8] - error[0.0]) < 0.05, error
+
+
+def test_basis_ramp_fraction_is_validated_and_named(tmp_path):
+    with pytest.raises(SpecError, match=r"\[ddk\]\.basis_ramp_fraction"):
+        load_spec(_spec(tmp_path, 'kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
+                        'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_ramp_fraction = 1.5'))

@@ -155,6 +155,12 @@ class DDKConfig(DDKSection):
         normal_weight (j = 0) to normal_weight_end."""
         return self._linear(self.normal_weight, self.normal_weight_end, j)
 
+    def basis_blend(self, j: int) -> float:
+        """How far step j's reference lies along the blend from the template (0) to the basis'
+        fit (1): (j + 1) / (basis_ramp_fraction * steps), at most 1; 1 throughout without a ramp."""
+        ramp = self.basis_ramp_fraction * self.steps
+        return 1.0 if ramp <= 0 else min(1.0, (j + 1) / ramp)
+
     def tangential(self, j: int) -> float:
         """Tangential relaxation of step j: linear from tangential_smoothing (j = 0) to tangential_smoothing_end."""
         return self._linear(self.tangential_smoothing, self.tangential_smoothing_end, j)
@@ -424,14 +430,15 @@ class DeformationKernel:
                                c.point_to_plane, c.reverse_weight)
         if self._border is not None:
             q, w = self._with_border_anchors(x, targets, q, w)
-        if targets.reference is not None and c.basis_anchor_weight > 0:
+        reference = None if targets.reference is None else _blend(self.template, targets.reference, c.basis_blend(j))
+        if reference is not None and c.basis_anchor_weight > 0:
             q, w = q.clone(), w.clone()
             every = torch.arange(x.shape[1], device=x.device)
             for b in (b for b in range(len(q)) if targets.basis_used[b]):
-                _add_anchors(q[b], w[b], every, targets.reference[b], torch.full_like(w[b], c.basis_anchor_weight))
+                _add_anchors(q[b], w[b], every, reference[b], torch.full_like(w[b], c.basis_anchor_weight))
         w = c.lambda_c * w
         lam = c.arap_weight(j)
-        reference = self.template if targets.reference is None else targets.reference
+        reference = self.template if reference is None else reference
         rotations = one_ring_rotations(x, reference, topo, self._adjacency)
         rhs = w.unsqueeze(-1) * q + lam * arap_rhs(reference, topo, rotations, self._adjacency)
         return solve_screened_laplacian(w, lam, rhs, topo, x0=x if warm is None else warm, adjacency=self._adjacency)
@@ -481,9 +488,12 @@ class DeformationKernel:
         if len(state.get("rotations", ())) != len(xs):  # refined from any start, one set per shape
             state["rotations"] = [arap.identity_rotations() for _ in range(len(xs))]
         rotations = state["rotations"]
-        references = ([r if used else None for r, used in
-                       zip(targets.reference.detach().double().cpu().numpy(), targets.basis_used)]
-                      if targets.reference is not None else [None] * len(xs))
+        if state.get("fits", (None,))[0] is not targets:  # the fits in float64, once per targets
+            state["fits"] = (targets, [None] * len(xs) if targets.reference is None else
+                             [r if used else None for r, used in
+                              zip(targets.reference.detach().double().cpu().numpy(), targets.basis_used)])
+        blend = c.basis_blend(j)
+        references = [None if r is None else _blend(arap.template, r, blend) for r in state["fits"][1]]
         lam = c.arap_weight(j)
         solved = []
         for b, (forward, reverse) in enumerate(state["matches"]):
@@ -549,11 +559,19 @@ class DeformationKernel:
         """x_{j+1} = x_j - eta * grad L(x_j) + N(0, sigma_j^2 I); one generator per shape.
 
         With solver 'arap': x_{j+1} = x_j + eta (x*_j - x_j) + noise, x*_j from :meth:`arap_target`;
-        `state` (a dict kept across the steps of one run) carries x*_j to warm-start the next solve.
+        `state` (a dict kept across the steps of one run) carries x*_j and x*_{j-1}: the next solve
+        starts from 2 x*_j - x*_{j-1}.
         """
         if self.config.solver == "arap":
             state = {} if state is None else state
-            state["x_star"] = self.arap_target(x, targets, j, state.get("x_star"), state)
+            # the solve starts from the last two minimisers extrapolated: they move steadily from
+            # step to step (a ramp toward a rig's fit most of all), so it needs fewer iterations
+            # (CG's 1e-5 tolerance decides the result, not the start)
+            warm, before = state.get("x_star"), state.get("x_star_before")
+            state["x_star_before"] = warm
+            if warm is not None and before is not None:
+                warm = 2.0 * warm - before
+            state["x_star"] = self.arap_target(x, targets, j, warm, state)
             x = x + self.config.eta * (state["x_star"] - x)
         else:
             grad, _ = self.gradient(x, targets, chamfer=False, state=state)
@@ -630,6 +648,11 @@ def _add_anchors(q, w, rows, q_more, w_more) -> None:
     w_old = w[rows] * 1.0  # a copy: basic indexing (a slice) would give a view that the next line changes
     w[rows] = w_old + w_more
     q[rows] = (w_old[:, None] * q[rows] + w_more[:, None] * q_more) / w[rows][:, None]
+
+
+def _blend(template, reference, s: float):
+    """template + s (reference - template), or reference itself at s = 1 (numpy or torch)."""
+    return reference if s >= 1.0 else template + s * (reference - template)
 
 
 def _noise(x: torch.Tensor, generators: Sequence[torch.Generator]) -> torch.Tensor:
