@@ -388,3 +388,57 @@ def test_basis_ramp_fraction_is_validated_and_named(tmp_path):
     with pytest.raises(SpecError, match=r"\[ddk\]\.basis_ramp_fraction"):
         load_spec(_spec(tmp_path, 'kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
                         'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_ramp_fraction = 1.5'))
+
+
+def _fit_every_iteration(arap, deltas, points, normals, iterations, lower, upper, reverse_weight, normal_weight,
+                         start=None):
+    """fit_basis' loop run to the end, without its skip of repeated weights (the oracle)."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.geometry import rig_fit as R
+
+    t = arap.template
+    by_vertex = deltas.reshape(len(t), 3, -1)
+    queries = np.concatenate([points, normal_weight * normals], 1)
+    tree = cKDTree(queries)
+    weights = np.zeros(deltas.shape[1]) if start is None else np.asarray(start, np.float64)
+    x = t + (deltas @ weights).reshape(-1, 3)
+    early = int(round(R.EARLY_FRACTION * iterations))
+    for i in range(iterations):
+        xq = np.concatenate([x, normal_weight * arap.vertex_normals(x)], 1)
+        idx_xy = tree.query(xq)[1]
+        idx_yx = cKDTree(xq).query(queries)[1]
+        rw = R.EARLY_REVERSE_WEIGHT if i < early else reverse_weight
+        gram, rhs = R._match_equations(t, by_vertex, points, normals, idx_xy, idx_yx, R.FIT_POINT_TO_PLANE, rw)
+        weights = R.bounded_least_squares(gram, rhs, lower, upper)
+        x = t + (deltas @ weights).reshape(-1, 3)
+    return weights
+
+
+@pytest.mark.parametrize("case", ["bumps", "folded"])
+def test_the_fit_skips_repeated_iterations_with_the_same_result(case, monkeypatch):
+    """Within a phase an iteration depends only on the weights, so fit_basis stops a phase once
+    they repeat (a fixed point, or two sets alternating): the weights equal those of every
+    iteration run, with fewer iterations."""
+    from pipeline.geometry import rig_fit as R
+
+    if case == "bumps":
+        t, faces = _grid()
+        shapes = _sliding_bumps(t)
+        truth = t + 0.7 * (shapes[0] - t) + 0.4 * (shapes[1] - t)
+    else:
+        t, faces, shapes = _folded_sheet_rig()
+        truth = shapes[0]
+    points, normals = _samples(truth, faces)
+    arap = CompiledArap(topology_from_faces(faces, len(t)), t)
+    deltas = basis_deltas(t, shapes)
+    calls = []
+    real = R._match_equations
+    monkeypatch.setattr(R, "_match_equations", lambda *a: calls.append(1) or real(*a))
+    for start in (None, np.full(len(shapes), 0.5)):
+        calls.clear()
+        fit = fit_basis(arap, deltas, points, normals, iterations=40, lower=0.0, upper=1.0, reverse_weight=0.1,
+                        normal_weight=0.005, start=start)
+        assert len(calls) < 40, "repeated weights end a phase early"
+        every = _fit_every_iteration(arap, deltas, points, normals, 40, 0.0, 1.0, 0.1, 0.005, start)
+        assert np.array_equal(fit.weights, every), (fit.weights, every)

@@ -102,12 +102,24 @@ def fit_basis(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normal
     weights = np.zeros(k) if start is None else np.clip(np.asarray(start, np.float64), lower, upper)
     x = t + (deltas @ weights).reshape(-1, 3)
     early = int(round(early_fraction * iterations))
-    for i in range(iterations):
-        xq = np.concatenate([x, normal_weight * arap.vertex_normals(x)], 1) if normal_weight > 0 else x
-        idx_xy, idx_yx = forward.query(xq)[0], reverse.query(xq)[0]
-        rw = early_reverse_weight if i < early else reverse_weight
-        gram, rhs = _match_equations(t, by_vertex, points, normals, idx_xy, idx_yx, point_to_plane, rw)
-        weights = bounded_least_squares(gram, rhs, lower, upper)
+    for begin, end, rw in ((0, early, early_reverse_weight), (early, iterations, reverse_weight)):
+        # Within a phase an iteration is a fixed function of the weights, so once they repeat
+        # those of the last iteration (a fixed point) or of the one before (matches switching back
+        # and forth), the phase's last weights are known: the remaining iterations are skipped,
+        # with the same result
+        last: list[np.ndarray] = []  # the weights of the phase's last two iterations
+        for i in range(begin, end):
+            xq = np.concatenate([x, normal_weight * arap.vertex_normals(x)], 1) if normal_weight > 0 else x
+            idx_xy, idx_yx = forward.query(xq)[0], reverse.query(xq)[0]
+            gram, rhs = _match_equations(t, by_vertex, points, normals, idx_xy, idx_yx, point_to_plane, rw)
+            weights = bounded_least_squares(gram, rhs, lower, upper)
+            if last and np.array_equal(weights, last[-1]):
+                break
+            if len(last) == 2 and np.array_equal(weights, last[0]):
+                weights = weights if (end - 1 - i) % 2 == 0 else last[1]
+                break
+            last = [*last[-1:], weights]
+            x = t + (deltas @ weights).reshape(-1, 3)
         x = t + (deltas @ weights).reshape(-1, 3)
     tree = cKDTree(points)
     return BasisFit(weights, x, point_chamfer(x, points, tree), point_chamfer(t, points, tree))
