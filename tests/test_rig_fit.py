@@ -442,3 +442,38 @@ def test_the_fit_skips_repeated_iterations_with_the_same_result(case, monkeypatc
         assert len(calls) < 40, "repeated weights end a phase early"
         every = _fit_every_iteration(arap, deltas, points, normals, 40, 0.0, 1.0, 0.1, 0.005, start)
         assert np.array_equal(fit.weights, every), (fit.weights, every)
+
+
+def test_an_edited_basis_or_template_file_rebuilds_the_template_store(tmp_path, monkeypatch):
+    """template.zarr records a hash of the given template's file and of the basis files: after an
+    edit the ddk stage's read is refused with the fix, and the template stage rebuilds instead of
+    calling the store up to date."""
+    from rich.console import Console
+
+    from pipeline.io.meshes import write_obj
+    from pipeline.stages.interim import StageError
+    from pipeline.stages.normalize import run_normalize
+    from pipeline.stages.template import read_template, run_template
+
+    t, faces = _grid(10)
+    shapes = _sliding_bumps(t)
+    _write_rig(tmp_path, t, faces, shapes, [shapes[0]])
+    monkeypatch.chdir(tmp_path)
+    quiet = Console(record=True, width=200)
+    spec = load_spec(_rig_spec(tmp_path))
+    run_normalize(spec, console=Console(quiet=True))
+    run_template(spec, console=quiet, device="cpu")
+    before = read_template(spec).basis.copy()
+    run_template(spec, console=quiet, device="cpu")
+    assert "up to date" in quiet.export_text()
+    write_obj(tmp_path / "rig" / "shape_1.obj", t + 2.0 * (shapes[1] - t), faces)  # the user edits a blendshape
+    with pytest.raises(StageError, match=r"basis file changed.*rerun `ddm-pipeline template"):
+        read_template(spec)
+    quiet = Console(record=True, width=200)
+    run_template(spec, console=quiet, device="cpu")
+    assert "up to date" not in quiet.export_text()
+    after = read_template(spec).basis
+    assert np.array_equal(after[0], before[0]) and not np.allclose(after[1], before[1])
+    (tmp_path / "data" / "neutral.obj").write_text((tmp_path / "data" / "neutral.obj").read_text() + "\n# edited\n")
+    with pytest.raises(StageError, match="changed since"):
+        read_template(spec)

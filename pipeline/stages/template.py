@@ -74,6 +74,20 @@ def load_basis(spec: Spec, template_vertices: np.ndarray, template_faces: np.nda
     return np.asarray(shapes, np.float32).reshape(len(files), *template_vertices.shape), tuple(p.name for p in files)
 
 
+def given_files_sha256(spec: Spec) -> str:
+    """For a given template: a hash of its file's bytes and of every basis file's (name and
+    bytes), so that an edited mesh rebuilds template.zarr; "" for the other kinds (built from
+    the spec and the normalized store alone)."""
+    if spec.template.kind != "given":
+        return ""
+    digest = hashlib.sha256()
+    for path in [Path(spec.template.path), *(basis_files(spec) if spec.template.basis else [])]:
+        if not path.is_file():
+            raise StageError(f"template: {path} not found (the [template] path); fix the path in {spec.path}")
+        digest.update(path.name.encode() + b"\0" + hashlib.sha256(path.read_bytes()).digest())
+    return digest.hexdigest()
+
+
 def template_sha256(spec: Spec) -> str:
     d = spec.precompute_dict()
     key = {"template": d["template"], "normalize": normalize_sha256(spec),
@@ -125,7 +139,8 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     sha = template_sha256(spec)
     # the average and a given template are built from the normalized shapes: rebuilt when they change
     norm = read_normalized(spec) if spec.template.kind in ("average", "given") else None
-    upstream = content_sha256(norm) if norm is not None else ""
+    files = given_files_sha256(spec)
+    upstream = (content_sha256(norm) if norm is not None else "") + (f"|files:{files}" if files else "")
     if not force and is_up_to_date(store, sha, upstream):
         console.print(f"template: {store} is up to date; --force rebuilds it")
         return store
@@ -146,7 +161,7 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     fingerprint = (content_fingerprint(tmpl.vertices, faces) if not basis.size
                    else content_fingerprint(tmpl.vertices, faces, basis))
     g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True,
-                    "upstream_sha256": upstream, "content_sha256": fingerprint,
+                    "upstream_sha256": upstream, "content_sha256": fingerprint, "files_sha256": files,
                     "basis_names": list(tmpl.basis_names)})
     publish(partial, store)
     _export(spec, tmpl, console)
@@ -169,7 +184,14 @@ def _export(spec: Spec, tmpl: Template, console: Console) -> None:
 
 
 def read_template(spec: Spec) -> Template:
-    g = open_checked(spec.template_store, template_sha256(spec), f"ddm-pipeline template {spec.path}")
+    """template.zarr of `spec`, refused when it was built for another spec or (stores that record
+    it) from a given template or basis files that have changed since."""
+    rerun = f"ddm-pipeline template {spec.path}"
+    g = open_checked(spec.template_store, template_sha256(spec), rerun)
+    recorded = g.attrs.get("files_sha256")
+    if recorded and recorded != given_files_sha256(spec):
+        raise StageError(f"{spec.template_store}: {spec.template.path} or a [template] basis file changed since it "
+                         f"was built; rerun `{rerun}` (and the ddk stage after it)")
     basis = np.asarray(g["basis"][:]) if "basis" in g else None  # stores written before the basis have none
     return Template(np.asarray(g["vertices"][:]), np.asarray(g["faces"][:]), g.attrs["kind"],
                     basis if basis is not None and len(basis) else None, tuple(g.attrs.get("basis_names", ())))
