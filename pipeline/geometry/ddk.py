@@ -24,7 +24,10 @@ step on the same kind of loss; the noise is added as in the gradient kernel.  On
 (a face mask, ``border_weight`` > 0) the template's border vertices are also pulled onto the
 borders found in the target's samples (:mod:`pipeline.geometry.borders`): where the jaw opens the
 skin moves along itself, which no nearest-point match sees, but the lower lip's border and the
-chin's outline move with it.
+chin's outline move with it.  With a shape basis (a rig, ``basis=``) its combination is fitted to
+each target first (:mod:`pipeline.geometry.rig_fit`; optionally untangled,
+``basis_untangle_passes``), and the ARAP term and a pull on every vertex are measured from that
+fit, reached along the rig's own blend over the first ``basis_ramp_fraction`` of the steps.
 
 Gradient smoothing (``smoothing_passes`` > 0, point clouds and meshes alike): the chamfer pull
 is a per-point field, so neighbouring points pulled to different nearest targets move apart and
