@@ -13,6 +13,12 @@ Which pairs of faces count:
 - faces sharing an edge: never (neighbours meet along it);
 - a face listed twice (three shared vertices): always, as pymeshlab counts it.
 
+pymeshlab does not count a pair sharing a vertex, this test does (a fan folded over at its
+vertex): on the face kernel's final frames of the 40 shared combinations the two differ on 18, by
+1-3 faces each, and every such face found only here crosses a face of its own vertex's fan, its
+opposite edge well inside the other face (2026-12-18; on the shared meshes and the folded spheres
+of the tests they agree).
+
 Touching does not count (an edge ending on the other face, a vertex on a vertex with another
 index), nor do coplanar overlaps: an edge parallel to the other face's plane to within 1e-12 of
 its size is never crossing, so an exactly planar region, whose in-plane determinants are rounding
