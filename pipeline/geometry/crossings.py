@@ -15,9 +15,10 @@ Which pairs of faces count:
 
 pymeshlab does not count a pair sharing a vertex, this test does (a fan folded over at its
 vertex): on the face kernel's final frames of the 40 shared combinations the two differ on 18, by
-1-3 faces each, and every such face found only here crosses a face of its own vertex's fan, its
-opposite edge well inside the other face (2026-12-18; on the shared meshes and the folded spheres
-of the tests they agree).
+1-3 faces each (35 faces): each found only here crosses faces that share one vertex with it, and
+none is found only by pymeshlab (in the three looked at closely the opposite edge passes well
+inside the other face: a true fold). On the shared meshes and the tests' folded spheres the two
+agree (2026-12-18).
 
 Touching does not count (an edge ending on the other face, a vertex on a vertex with another
 index), nor do coplanar overlaps: an edge parallel to the other face's plane to within 1e-12 of
