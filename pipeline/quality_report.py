@@ -25,11 +25,13 @@ FACE_META = "face_meta.json"
 def find_face_meta(spec: Spec, source_paths: list[str]) -> Path | None:
     """The face_meta.json (landmark vertex ids of the template's topology) of a face spec: beside
     the given template (the neutral mesh whose vertex ids it indexes) first, then beside the
-    targets; None when there is none."""
+    targets, and for each beside the file a symbolic link points to (a folder of links to the
+    shared faces); None when there is none."""
     folders = []
-    if spec.template.kind == "given" and spec.template.path:
-        folders.append(Path(spec.template.path).parent)
-    folders += [Path(p).parent for p in source_paths]
+    files = [Path(spec.template.path)] if spec.template.kind == "given" and spec.template.path else []
+    files += [Path(p) for p in source_paths]
+    for path in files:
+        folders += [path.parent, path.resolve().parent]
     for folder in dict.fromkeys(folders):  # in order, once each
         if (folder / FACE_META).is_file():
             return folder / FACE_META

@@ -189,3 +189,25 @@ def test_quality_json_is_stdout_alone_with_notices_on_stderr(monkeypatch):
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout) == [{"shape_id": "a", "chamfer": 1.0}]
     assert "a notice" in result.stderr
+
+
+def test_face_meta_is_found_beside_the_file_a_link_points_to(tmp_path):
+    """A folder of symbolic links to the shared faces (a subset of them as the source) still finds
+    the face_meta.json beside the real neutral."""
+    import dataclasses
+
+    from data_specs import SPECS_DIR, load_spec
+    from pipeline.quality_report import find_face_meta
+
+    (tmp_path / "faces").mkdir()
+    (tmp_path / "subset").mkdir()
+    (tmp_path / "faces" / "neutral.obj").write_text("v 0 0 0\n")
+    (tmp_path / "faces" / "a.obj").write_text("v 0 0 0\n")
+    (tmp_path / "faces" / "face_meta.json").write_text("{}")
+    (tmp_path / "subset" / "neutral.obj").symlink_to(tmp_path / "faces" / "neutral.obj")
+    (tmp_path / "subset" / "a.obj").symlink_to(tmp_path / "faces" / "a.obj")
+    spec = load_spec(SPECS_DIR / "face_ict.toml")
+    spec = dataclasses.replace(spec, template=dataclasses.replace(spec.template, path=str(tmp_path / "subset" / "neutral.obj")))
+    assert find_face_meta(spec, [str(tmp_path / "subset" / "a.obj")]) == tmp_path / "faces" / "face_meta.json"
+    (tmp_path / "subset" / "face_meta.json").write_text("{}")  # one beside the link itself comes first
+    assert find_face_meta(spec, [str(tmp_path / "subset" / "a.obj")]) == tmp_path / "subset" / "face_meta.json"
