@@ -445,9 +445,9 @@ def test_the_fit_skips_repeated_iterations_with_the_same_result(case, monkeypatc
 
 
 def test_an_edited_basis_or_template_file_rebuilds_the_template_store(tmp_path, monkeypatch):
-    """template.zarr records a hash of the given template's file and of the basis files: after an
-    edit the ddk stage's read is refused with the fix, and the template stage rebuilds instead of
-    calling the store up to date."""
+    """template.zarr records a fingerprint (path, size, mtime) of the given template's file and
+    the basis files: after an edit the ddk stage's read is refused with the fix, and the template
+    stage rebuilds instead of calling the store up to date."""
     from rich.console import Console
 
     from pipeline.io.meshes import write_obj

@@ -20,7 +20,8 @@ from ..geometry.template import average_shape, gaussian_points, sphere_mesh
 from ..geometry.surface import vertex_normals
 from ..io.meshes import load_mesh, write_obj, write_ply_points
 from ..progress import progress_bar
-from .interim import StageError, content_fingerprint, content_sha256, is_up_to_date, open_checked, partial_path, publish
+from .interim import (StageError, content_fingerprint, content_sha256, files_fingerprint, is_up_to_date, open_checked,
+                      partial_path, publish)
 from .normalize import normalize_sha256, read_normalized
 
 
@@ -74,18 +75,13 @@ def load_basis(spec: Spec, template_vertices: np.ndarray, template_faces: np.nda
     return np.asarray(shapes, np.float32).reshape(len(files), *template_vertices.shape), tuple(p.name for p in files)
 
 
-def given_files_sha256(spec: Spec) -> str:
-    """For a given template: a hash of its file's bytes and of every basis file's (name and
-    bytes), so that an edited mesh rebuilds template.zarr; "" for the other kinds (built from
-    the spec and the normalized store alone)."""
+def given_files_fingerprint(spec: Spec) -> str:
+    """For a given template: the fingerprint (:func:`.interim.files_fingerprint`: path, size,
+    mtime) of its file and of every basis file, so that an edited mesh rebuilds template.zarr;
+    "" for the other kinds (built from the spec and the normalized store alone)."""
     if spec.template.kind != "given":
         return ""
-    digest = hashlib.sha256()
-    for path in [Path(spec.template.path), *(basis_files(spec) if spec.template.basis else [])]:
-        if not path.is_file():
-            raise StageError(f"template: {path} not found (the [template] path); fix the path in {spec.path}")
-        digest.update(path.name.encode() + b"\0" + hashlib.sha256(path.read_bytes()).digest())
-    return digest.hexdigest()
+    return files_fingerprint([spec.template.path, *(basis_files(spec) if spec.template.basis else [])])
 
 
 def template_sha256(spec: Spec) -> str:
@@ -139,7 +135,7 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     sha = template_sha256(spec)
     # the average and a given template are built from the normalized shapes: rebuilt when they change
     norm = read_normalized(spec) if spec.template.kind in ("average", "given") else None
-    files = given_files_sha256(spec)
+    files = given_files_fingerprint(spec)
     upstream = (content_sha256(norm) if norm is not None else "") + (f"|files:{files}" if files else "")
     if not force and is_up_to_date(store, sha, upstream):
         console.print(f"template: {store} is up to date; --force rebuilds it")
@@ -189,7 +185,7 @@ def read_template(spec: Spec) -> Template:
     rerun = f"ddm-pipeline template {spec.path}"
     g = open_checked(spec.template_store, template_sha256(spec), rerun)
     recorded = g.attrs.get("files_sha256")
-    if recorded and recorded != given_files_sha256(spec):
+    if recorded and recorded != given_files_fingerprint(spec):
         raise StageError(f"{spec.template_store}: {spec.template.path} or a [template] basis file changed since it "
                          f"was built; rerun `{rerun}` (and the ddk stage after it)")
     basis = np.asarray(g["basis"][:]) if "basis" in g else None  # stores written before the basis have none
