@@ -278,7 +278,8 @@ class DeformationKernel:
             t = template.detach().double().cpu().numpy()
             self._basis = (basis_deltas(t, basis.detach().double().cpu().numpy()),
                            self._compiled_arap or CompiledArap(self.topology, t))
-            self._fit_untangler = Untangler(self.topology) if config.basis_untangle_passes > 0 else None
+            self._fit_untangler = ((self._untangler or Untangler(self.topology)) if config.basis_untangle_passes > 0
+                                   else None)
 
     def prepare(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> Targets:
         points = points.to(self.template.device, self.template.dtype)
@@ -486,17 +487,16 @@ class DeformationKernel:
                                 for yb, tree in zip(y.detach().double().numpy(), y_index.trees)]
             state["targets_np"] = (targets.points.double().numpy(),
                                    targets.normals.double().numpy() if targets.normals is not None else None)
+            state["fits"] = ([None] * len(x) if targets.reference is None else  # the basis' fits, float64
+                             [r if used else None for r, used in
+                              zip(targets.reference.detach().double().cpu().numpy(), targets.basis_used)])
         xs, warms = x.detach().double().numpy(), warm.detach().double().numpy()
         ys, ns = state["targets_np"]
         if len(state.get("rotations", ())) != len(xs):  # refined from any start, one set per shape
             state["rotations"] = [arap.identity_rotations() for _ in range(len(xs))]
         rotations = state["rotations"]
-        if state.get("fits", (None,))[0] is not targets:  # the fits in float64, once per targets
-            state["fits"] = (targets, [None] * len(xs) if targets.reference is None else
-                             [r if used else None for r, used in
-                              zip(targets.reference.detach().double().cpu().numpy(), targets.basis_used)])
         blend = c.basis_blend(j)
-        references = [None if r is None else _blend(arap.template, r, blend) for r in state["fits"][1]]
+        references = [None if r is None else _blend(arap.template, r, blend) for r in state["fits"]]
         lam = c.arap_weight(j)
         solved = []
         for b, (forward, reverse) in enumerate(state["matches"]):

@@ -100,7 +100,6 @@ def fit_basis(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normal
     queries = np.concatenate([points, normal_weight * normals], 1) if normal_weight > 0 else points
     forward, reverse = NearestOfMoving(queries, cKDTree(queries)), NearestInMoving(queries)
     weights = np.zeros(k) if start is None else np.clip(np.asarray(start, np.float64), lower, upper)
-    x = t + (deltas @ weights).reshape(-1, 3)
     early = int(round(early_fraction * iterations))
     for begin, end, rw in ((0, early, early_reverse_weight), (early, iterations, reverse_weight)):
         # Within a phase an iteration is a fixed function of the weights, so once they repeat
@@ -109,6 +108,7 @@ def fit_basis(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normal
         # with the same result
         last: list[np.ndarray] = []  # the weights of the phase's last two iterations
         for i in range(begin, end):
+            x = t + (deltas @ weights).reshape(-1, 3)
             xq = np.concatenate([x, normal_weight * arap.vertex_normals(x)], 1) if normal_weight > 0 else x
             idx_xy, idx_yx = forward.query(xq)[0], reverse.query(xq)[0]
             gram, rhs = _match_equations(t, by_vertex, points, normals, idx_xy, idx_yx, point_to_plane, rw)
@@ -119,8 +119,7 @@ def fit_basis(arap: CompiledArap, deltas: np.ndarray, points: np.ndarray, normal
                 weights = weights if (end - 1 - i) % 2 == 0 else last[1]
                 break
             last = [*last[-1:], weights]
-            x = t + (deltas @ weights).reshape(-1, 3)
-        x = t + (deltas @ weights).reshape(-1, 3)
+    x = t + (deltas @ weights).reshape(-1, 3)
     tree = cKDTree(points)
     return BasisFit(weights, x, point_chamfer(x, points, tree), point_chamfer(t, points, tree))
 
