@@ -140,7 +140,7 @@ def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) 
                               basis=None if basis is None else torch.tensor(basis))
     points, normals = _rows(group["target_points"], [0]), _rows(group["target_normals"], [0])
     t0 = time.perf_counter()
-    levels = (coarse_to_fine_targets(spec, None, [0], [0], points.shape[1], torch.device("cpu"))
+    levels = (coarse_to_fine_targets(spec, None, [0], [0], points.shape[1], torch.device("cpu"), points, normals)
               if spec.ddk.coarse_to_fine_levels else None)
     level_s = time.perf_counter() - t0  # the target's flow levels, part of every shape's cost
     seconds, chamfer, final = {}, {}, {}

@@ -61,7 +61,8 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         t0 = time.perf_counter()
         # the store's own noise seed: the spec's kernel reproduces the stored trajectory
         seed = shape_seed(spec.experiment.seed, name)
-        levels = (coarse_to_fine_targets(spec, meshes, [s], [seed], len(points), torch.device("cpu"))
+        levels = (coarse_to_fine_targets(spec, meshes, [s], [seed], len(points), torch.device("cpu"),
+                                         torch.tensor(points)[None], torch.tensor(normals)[None])
                   if meshes is not None else None)
         result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed], levels=levels)
         seconds = time.perf_counter() - t0

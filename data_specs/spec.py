@@ -150,6 +150,11 @@ class DDKSection:
     coarse_to_fine_dt: float = 0.0025
     coarse_to_fine_growth: float = 1.0
     coarse_to_fine_fraction: float = 0.6
+    # Mesh targets: the first this many of those levels (roundest first) are cut to the part
+    # inside the target, and the first of them is a ball inside the target: the sphere shrinks
+    # into the target and grows out into each limb separately, so no curtain spans the gap
+    # between two legs (0 = off: every level is wrapped from outside)
+    coarse_to_fine_inside: int = 0
     # Mesh templates: every untangle_every steps, and after the last, the vertices of the faces
     # that intersect other faces (and their one-ring) move half way to their neighbours' mean, a
     # fold flattening within a few such passes (0 = off, the paper's kernel)
@@ -215,6 +220,9 @@ class DDKSection:
             raise SpecError(f"{where}.coarse_to_fine_levels: {self.coarse_to_fine_levels} levels need at least one step "
                             f"each, but coarse_to_fine_fraction * steps = {self.steps * self.coarse_to_fine_fraction:g}; "
                             f"use fewer levels or more steps")
+        if not 0 <= self.coarse_to_fine_inside <= self.coarse_to_fine_levels:
+            raise SpecError(f"{where}.coarse_to_fine_inside: the number of levels cut to the target's inside must lie "
+                            f"in [0, coarse_to_fine_levels = {self.coarse_to_fine_levels}], got {self.coarse_to_fine_inside}")
         _at_least(where, "untangle_every", self.untangle_every, 0)
         _at_least(where, "normal_weight", self.normal_weight, 0.0)
         _at_least(where, "normal_weight_end", self.normal_weight_end, 0.0)
@@ -464,7 +472,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
-            "basis_untangle_passes", "basis_ramp_fraction"),
+            "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -88,8 +88,9 @@ def conformal_flow(vertices: np.ndarray, faces: np.ndarray, steps: int, dt: floa
 
 
 def level_targets(vertices: np.ndarray, faces: np.ndarray, n_levels: int, dt: float, n_points: int,
-                  seed: int, growth: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                  seed: int, growth: float = 1.0, flow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Surface samples of the cMCF levels 1..n_levels of a mesh (`conformal_flow`), the roundest first.
+    `flow`: those levels (n_levels + 1, V, 3), when the caller has already computed them.
 
     Every level is sampled uniformly by its own area (i.i.d., from ``default_rng(seed)``), like a
     target.  Carrying one sample of the input through the levels instead keeps a limb's samples
@@ -104,7 +105,10 @@ def level_targets(vertices: np.ndarray, faces: np.ndarray, n_levels: int, dt: fl
     if n_levels < 1 or n_points < 1:
         raise ValueError(f"level_targets: n_levels and n_points must be >= 1, got {n_levels}, {n_points}")
     f = np.asarray(faces, np.int64)
-    levels = conformal_flow(vertices, f, n_levels, dt, growth)[:0:-1]  # levels n_levels .. 1
+    flow = conformal_flow(vertices, f, n_levels, dt, growth) if flow is None else flow
+    if flow.shape[0] != n_levels + 1:
+        raise ValueError(f"level_targets: got {flow.shape[0]} flow levels for n_levels = {n_levels}")
+    levels = flow[:0:-1]  # levels n_levels .. 1
     rng = np.random.default_rng(seed)
     points, normals = [], []
     for level in levels:

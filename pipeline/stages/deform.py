@@ -33,7 +33,8 @@ from rich.console import Console
 from data_specs import Spec, StoreError, create_store, snap_to_quantum, validate_store, write_shape
 
 from ..geometry.ddk import DDKConfig, DeformationKernel
-from ..geometry.scale_space import level_targets
+from ..geometry.inside_out import inside_out_levels
+from ..geometry.scale_space import conformal_flow, level_targets
 from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
 from ..sources import shape_seed
@@ -283,7 +284,9 @@ def run_ddk(
             # the normal term, and the ARAP solver's point-to-plane pull and normal-weighted matches
             normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 or spec.ddk.solver == "arap" else None
             seeds = [shape_seed(spec.experiment.seed, shape_ids[m]) for m in members]
-            levels = coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev) if meshes is not None else None
+            levels = (coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev, points,
+                                             _rows(group["target_normals"], members) if normals is None else normals)
+                      if meshes is not None else None)
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds, levels=levels)
             frames = result.frames.cpu().numpy()
             chamfer = result.final_chamfer.cpu().numpy()
@@ -338,14 +341,27 @@ def _rows(array: zarr.Array, members: list[int]) -> torch.Tensor:
 
 
 def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[int], seeds: list[int], n_points: int,
-                           dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+                           dev: torch.device, points: torch.Tensor | None = None,
+                           normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The `levels` argument of `DeformationKernel.run` for store rows `members` (their noise
     seeds seed the level samples): points and normals (B, coarse_to_fine_levels, n_points, 3).
-    meshes: `target_meshes(spec)`, or None to read it here."""
+    meshes: `target_meshes(spec)`, or None to read it here. With `[ddk] coarse_to_fine_inside`
+    the members' target points and normals (B, M, 3) are needed too: the first levels are cut to
+    the target's inside (`pipeline.geometry.inside_out`)."""
     meshes = target_meshes(spec) if meshes is None else meshes
     c = spec.ddk
-    drawn = [level_targets(*_mesh_of(meshes, m, spec), c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
-                           c.coarse_to_fine_growth) for m, seed in zip(members, seeds)]
+    if c.coarse_to_fine_inside and (points is None or normals is None):
+        raise ValueError("coarse_to_fine_targets: [ddk] coarse_to_fine_inside needs the target points and normals")
+    drawn = []
+    for row, (m, seed) in enumerate(zip(members, seeds)):
+        v, f = _mesh_of(meshes, m, spec)
+        flow = conformal_flow(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, c.coarse_to_fine_growth)
+        lp, ln = level_targets(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
+                               c.coarse_to_fine_growth, flow=flow)
+        if c.coarse_to_fine_inside:
+            lp, ln = inside_out_levels(lp, ln, flow[:0:-1], f, points[row].double().cpu().numpy(),
+                                       normals[row].double().cpu().numpy(), v, c.coarse_to_fine_inside, seed)
+        drawn.append((lp, ln))
     return tuple(torch.from_numpy(np.stack(a)).to(dev) for a in zip(*drawn))
 
 
