@@ -41,6 +41,13 @@ def test_inside_agrees_with_the_radius_of_a_ball_and_refuses_a_broken_mesh():
         SolidTest(v[:3], np.zeros((0, 3), int))
 
 
+def test_inscribed_ball_refuses_inward_normals():
+    slab = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
+    points, face = trimesh.sample.sample_surface(slab, 2000, seed=0)
+    with pytest.raises(ValueError, match="faces oriented outward"):
+        inscribed_ball(points, -slab.face_normals[face], SolidTest(slab.vertices, slab.faces))
+
+
 def test_inscribed_ball_of_a_slab_lies_in_its_middle():
     slab = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
     points, face = trimesh.sample.sample_surface(slab, 6000, seed=0)
@@ -149,9 +156,12 @@ def test_the_kernel_grows_out_from_inside_the_target():
     assert quality[8]["chamfer"] < 1.05 * quality[0]["chamfer"]  # measured 1.43e-3 against 1.50e-3
 
 
-def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path):
+def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path, monkeypatch):
     """mesh_demo.toml with 6 levels, the first 3 cut to the target's inside: the stage reads the
-    targets' samples for the cut, writes valid meshes, and recomputes a shape bit for bit."""
+    targets' samples for the cut, writes valid meshes, and recomputes a shape bit for bit; a
+    target whose levels cannot be cut is named, with the field that turns the cut off."""
+    import pipeline.stages.deform as deform
+    from pipeline.stages.interim import StageError
     import zarr
     from rich.console import Console
 
@@ -178,4 +188,12 @@ def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path):
                          np.asarray(g["target_normals"][s]))
         assert q["watertight"] and q["euler_unchanged"] and q["chamfer"] < 0.01, (s, q)
     run_ddk(spec, device="cpu", console=quiet, redo=("0",))
+    assert np.array_equal(np.asarray(zarr.open_group(str(spec.trajectory_store), mode="r")["frames"][0]), first)
+
+    def refuse(*args, **kwargs):
+        raise ValueError("inscribed_ball: no point moved inward from the samples lies inside the mesh")
+
+    monkeypatch.setattr(deform, "inside_out_levels", refuse)
+    with pytest.raises(StageError, match=r"shape 0 of .*normalized.zarr.*outward faces.*coarse_to_fine_inside = 0"):
+        run_ddk(spec, device="cpu", console=quiet, redo=("0",))
     assert np.array_equal(np.asarray(zarr.open_group(str(spec.trajectory_store), mode="r")["frames"][0]), first)

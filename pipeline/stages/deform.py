@@ -359,8 +359,13 @@ def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[
         lp, ln = level_targets(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
                                c.coarse_to_fine_growth, flow=flow)
         if c.coarse_to_fine_inside:
-            lp, ln = inside_out_levels(lp, ln, flow[:0:-1], f, points[row].double().cpu().numpy(),
-                                       normals[row].double().cpu().numpy(), v, c.coarse_to_fine_inside, seed)
+            try:
+                lp, ln = inside_out_levels(lp, ln, flow[:0:-1], f, points[row].double().cpu().numpy(),
+                                           normals[row].double().cpu().numpy(), v, c.coarse_to_fine_inside, seed)
+            except ValueError as exc:
+                raise StageError(f"ddk: shape {m} of {spec.normalized_store}: its levels cannot be cut to its inside "
+                                 f"({exc}); check that its mesh is closed with outward faces, or set "
+                                 f"[ddk] coarse_to_fine_inside = 0 in {spec.path or 'the spec'}") from exc
         drawn.append((lp, ln))
     return tuple(torch.from_numpy(np.stack(a)).to(dev) for a in zip(*drawn))
 
