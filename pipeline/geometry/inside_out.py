@@ -23,9 +23,9 @@ The inside test counts the crossings of a ray with the faces, signed by the face
 the winding number of a closed, outward-oriented mesh about the ray's start, 1 inside, 0
 outside, 2 where two parts of the mesh overlap (ogre's hands pressed into its hips), which
 counts as inside (the nonzero rule; plain parity would call it outside). Compiled, over the faces
-binned on a grid across the ray: exact, about a millisecond per 10k points. The rays run along a fixed oblique direction, so that no
-ray runs along an axis-aligned edge or face of a CAD part. Letters: N query points, V vertices,
-F faces, M samples. Units: the mesh's own.
+binned on a grid across the ray: exact, about a millisecond per 10k points. The rays run along a
+fixed oblique direction, so that no ray runs along an axis-aligned edge or face of a CAD part.
+Letters: N query points, V vertices, F faces, M samples. Units: the mesh's own.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ _CELLS_PER_SIDE = 64  # the face grid across the rays; a face is listed in every
 
 def _ray_frame() -> np.ndarray:
     """(3, 3) rotation whose third row is the rays' direction: oblique to every axis, with no simple
-    ratio between its components (a ray along (1, 2, 3) would run through the diagonals of a box's
-    faces, where both of a diagonal's faces count it)."""
+    ratio between its components (a ray along (1, 2, 3) runs through the diagonals of a box's
+    faces, where both faces beside a diagonal count it)."""
     d = np.array([0.3141592653, 0.5772156649, 0.7536313742])
     d /= np.linalg.norm(d)
     a = np.cross(d, [1.0, 0.0, 0.0])
