@@ -158,7 +158,7 @@ def test_the_kernel_grows_out_from_inside_the_target():
 
 def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path, monkeypatch):
     """mesh_demo.toml with 6 levels, the first 3 cut to the target's inside: the stage reads the
-    targets' samples for the cut, writes valid meshes, and recomputes a shape bit for bit; a
+    targets' samples and normals for the cut (also without the normal term), writes valid meshes, and recomputes a shape bit for bit; a
     target whose levels cannot be cut is named, with the field that turns the cut off."""
     import pipeline.stages.deform as deform
     from pipeline.stages.interim import StageError
@@ -174,8 +174,9 @@ def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path, monkeypatc
     quiet = Console(quiet=True)
     spec = load_spec(SPECS_DIR / "mesh_demo.toml").replace("experiment", output=str(tmp_path / "out"))
     spec = spec.replace("source", count=2).replace("normalize", n_points=1500)
+    # lambda_n = 0: the kernel itself needs no normals, the cut still does
     spec = spec.replace("ddk", steps=120, interval=20, batch_size=2, coarse_to_fine_levels=6, relaxation_steps=20,
-                        coarse_to_fine_inside=3)
+                        coarse_to_fine_inside=3, lambda_n=0.0)
     run_normalize(spec, console=quiet)
     run_template(spec, console=quiet, device="cpu")
     run_ddk(spec, device="cpu", console=quiet)

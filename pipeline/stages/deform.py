@@ -284,8 +284,9 @@ def run_ddk(
             # the normal term, and the ARAP solver's point-to-plane pull and normal-weighted matches
             normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 or spec.ddk.solver == "arap" else None
             seeds = [shape_seed(spec.experiment.seed, shape_ids[m]) for m in members]
-            levels = (coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev, points,
-                                             _rows(group["target_normals"], members) if normals is None else normals)
+            cut_normals = (_rows(group["target_normals"], members) if normals is None and spec.ddk.coarse_to_fine_inside
+                           else normals)  # the cut to the target's inside needs them
+            levels = (coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev, points, cut_normals)
                       if meshes is not None else None)
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds, levels=levels)
             frames = result.frames.cpu().numpy()
