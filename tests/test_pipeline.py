@@ -332,6 +332,41 @@ def test_leftovers_of_killed_store_creations_are_removed(tmp_path):
     assert "removed 1 leftover folder" in result.output
 
 
+def test_new_times_on_the_same_bytes_cost_no_rebuild(tmp_path):
+    """A copied or re-mounted dataset: every source gets a new modification time, its bytes stay.
+    The later stages run alone accept the stores, normalize says up to date and records the new
+    times; a source whose bytes then change is still refused."""
+    import os
+
+    import trimesh
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for i, r in enumerate((0.3, 0.4, 0.5)):
+        trimesh.creation.icosphere(subdivisions=2, radius=r).export(meshes / f"m{i}.obj")
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "out", n_points=64, steps=20, interval=10, batch=1)
+    spec.write_text(spec.read_text().replace('path = "synthetic:blobs"\ncount = 6',
+                                             f'path = "{meshes}"\nsplit_fractions = [1.0, 0.0, 0.0]'))
+    assert invoke("precompute", spec, "--device", "cpu").exit_code == 0
+    store = load_spec(spec).normalized_store
+    fingerprint = zarr.open_group(str(store), mode="r").attrs["upstream_sha256"]
+    for f in meshes.iterdir():
+        os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**11))
+    ddk = invoke("ddk", spec, "--device", "cpu")
+    assert ddk.exit_code == 0 and "changed since" not in ddk.output, ddk.output
+    # the ddk stage recorded the new times: normalize needs no second look at the bytes
+    assert zarr.open_group(str(store), mode="r").attrs["upstream_sha256"] != fingerprint
+    for f in meshes.iterdir():
+        os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**11))
+    again = invoke("normalize", spec)
+    text = " ".join(again.output.split())
+    assert again.exit_code == 0 and "up to date" in text and "times changed, not their bytes" in text, text
+    # new bytes are still new inputs
+    trimesh.creation.box(extents=(0.2, 0.9, 0.4)).export(meshes / "m1.obj")
+    stale = invoke("ddk", spec, "--device", "cpu")
+    assert stale.exit_code != 0 and "changed since it was written" in " ".join(stale.output.split())
+
+
 def test_changed_inputs_are_seen_and_force_means_rebuild(tmp_path):
     """Edit a source mesh or add one: normalize rebuilds (not "up to date"), the template follows,
     the DDK refuses a store of the old inputs with the fix, and `precompute --force` rebuilds all."""

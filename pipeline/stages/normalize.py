@@ -23,7 +23,7 @@ from data_specs import SPLITS, Spec
 
 from ..geometry.normalize import normalize_vertices
 from ..geometry.surface import sample_surface
-from ..io.meshes import InputError, clean_mesh, decimate, load_mesh
+from ..io.meshes import InputError, clean_mesh, decimate, file_sha256, load_mesh
 from ..progress import progress_bar
 from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
 from .interim import StageError, content_fingerprint, files_fingerprint, is_up_to_date, open_checked, partial_path, publish
@@ -58,6 +58,13 @@ def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console
         console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes); --force rebuilds it")
         return report
     if store.exists() and not force and is_up_to_date(store, sha):
+        if _same_bytes(zarr.open_group(str(store), mode="r"), spec, sources):
+            _record_inputs(store, inputs)
+            report.up_to_date = True
+            report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
+            console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes): the input files' times "
+                          f"changed, not their bytes; --force rebuilds it")
+            return report
         console.print(f"normalize: the input files changed since {store} was written (edited, added or removed); "
                       f"rebuilding it")
     reference = _shared_frame(spec, sources) if spec.normalize.shared else None
@@ -158,6 +165,32 @@ def inputs_sha256(spec: Spec, sources) -> str:
     return files_fingerprint(paths)
 
 
+def _same_bytes(g: zarr.Group, spec: Spec, sources) -> bool:
+    """Whether the sources differ from those the store `g` was built from in their sizes or times
+    only, not their bytes: the same paths, in order, each with the sha256 recorded for it. A copied
+    or re-mounted dataset keeps its bytes but not its modification times, and must not cost a
+    rebuild. False when that cannot be told: a given template (its bytes are not recorded), or a
+    source that was skipped (it has no row)."""
+    if spec.template.kind == "given" or "source_path" not in g or "source_sha256" not in g:
+        return False
+    paths = [str(p) for p in g["source_path"][:]]
+    if paths != [s.path for s in sources]:
+        return False
+    try:
+        return all(file_sha256(p) == str(h) for p, h in zip(paths, g["source_sha256"][:]))
+    except OSError:
+        return False
+
+
+def _record_inputs(store: Path, inputs: str) -> None:
+    """Record the inputs' new fingerprint in the store (same bytes, new times), so the next check is
+    cheap again; a read-only store is left as it is (the bytes are checked each time then)."""
+    try:
+        zarr.open_group(str(store), mode="r+").attrs["upstream_sha256"] = inputs
+    except (OSError, PermissionError, ValueError):
+        pass
+
+
 def _write(store: Path, spec: Spec, sha: str, rows: list[dict], inputs: str = "") -> None:
     partial = partial_path(store)
     g = zarr.open_group(str(partial), mode="w")
@@ -192,7 +225,14 @@ def read_normalized(spec: Spec) -> zarr.Group:
     g = open_checked(spec.normalized_store, normalize_sha256(spec), f"ddm-pipeline normalize {spec.path}")
     recorded = g.attrs.get("upstream_sha256")
     # synthetic sources are made from the spec, which the spec hash already covers
-    if recorded and not spec.source.is_synthetic and recorded != inputs_sha256(spec, discover_sources(spec)):
+    if recorded and not spec.source.is_synthetic:
+        sources = discover_sources(spec)
+        inputs = inputs_sha256(spec, sources)
+        if recorded == inputs:
+            return g
+        if _same_bytes(g, spec, sources):
+            _record_inputs(spec.normalized_store, inputs)
+            return g
         raise StageError(f"{spec.normalized_store}: the source files under {spec.source.path} changed since it was "
                          f"written (edited, added or removed); rebuild it first with `ddm-pipeline normalize "
                          f"{spec.path}` (or run `ddm-pipeline precompute {spec.path}`)")
