@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .grid_nn import median_spacing
 from .surface import face_areas
 
 INSCRIBED_FRACTION = 0.8  # the first cut level is a ball this fraction of the largest ball found inside the target
@@ -224,13 +225,13 @@ def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level
         return out_p.astype(np.float32), out_n.astype(np.float32)
     p, nrm = np.asarray(points, np.float64), np.asarray(normals, np.float64)
     target_solid = SolidTest(target_vertices, faces)
-    spacing = float(np.median(cKDTree(p).query(p, 2)[0][:, 1]))
+    spacing = median_spacing(p)
     rng = np.random.default_rng(seed)
     centre, radius = inscribed_ball(p, nrm, target_solid)
     first = INSCRIBED_FRACTION * radius
     out_p[0], out_n[0] = ball_samples(centre, first, out_p.shape[1], rng)
-    # the ball grows geometrically to hold the whole target at the last cut row: the surface grows
-    # out of it a little per level, as it grows a limb out of the flow's stubs
+    # the ball grows geometrically until it holds the whole target, after BALL_ROWS_FRACTION of the
+    # cut rows: the surface grows out of it a little per level, as it grows a limb out of the flow's stubs
     last = float(np.linalg.norm(p - centre, axis=1).max()) * (1 + 1e-6)
     area = float(face_areas(target_vertices, faces).sum())
     for row in range(1, rows):

@@ -52,18 +52,17 @@ def run_normalize(spec: Spec, strict: bool = False, force: bool = False, console
     sha = normalize_sha256(spec)
     sources = discover_sources(spec)
     inputs = inputs_sha256(spec, sources)
-    if not force and is_up_to_date(store, sha, inputs):
-        report.up_to_date = True
-        report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
-        console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes); --force rebuilds it")
-        return report
-    if store.exists() and not force and is_up_to_date(store, sha):
-        if _same_bytes(zarr.open_group(str(store), mode="r"), spec, sources):
-            _record_inputs(store, inputs)
+    if not force and is_up_to_date(store, sha):
+        g = zarr.open_group(str(store), mode="r")
+        # a new (path, size, mtime) fingerprint: new times only, or new bytes (_same_bytes tells)
+        new_fingerprint = g.attrs.get("upstream_sha256") != inputs
+        if not new_fingerprint or _same_bytes(g, spec, sources):
+            if new_fingerprint:
+                _record_inputs(store, inputs)
             report.up_to_date = True
-            report.kept = list(zarr.open_group(str(store), mode="r")["shape_id"][:])
-            console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes): the input files' times "
-                          f"changed, not their bytes; --force rebuilds it")
+            report.kept = list(g["shape_id"][:])
+            why = ": the input files' times changed, not their bytes" if new_fingerprint else ""
+            console.print(f"normalize: {store} is up to date ({len(report.kept)} shapes){why}; --force rebuilds it")
             return report
         console.print(f"normalize: the input files changed since {store} was written (edited, added or removed); "
                       f"rebuilding it")
@@ -169,9 +168,10 @@ def _same_bytes(g: zarr.Group, spec: Spec, sources) -> bool:
     """Whether the sources differ from those the store `g` was built from in their sizes or times
     only, not their bytes: the same paths, in order, each with the sha256 recorded for it. A copied
     or re-mounted dataset keeps its bytes but not its modification times, and must not cost a
-    rebuild. False when that cannot be told: a given template (its bytes are not recorded), or a
-    source that was skipped (it has no row)."""
-    if spec.template.kind == "given" or "source_path" not in g or "source_sha256" not in g:
+    rebuild. False when that cannot be told: a given template (its bytes are not recorded), a
+    source that was skipped (it has no row), or a store from before the fingerprint (rebuilt)."""
+    if (spec.template.kind == "given" or not g.attrs.get("upstream_sha256") or "source_path" not in g
+            or "source_sha256" not in g):
         return False
     paths = [str(p) for p in g["source_path"][:]]
     if paths != [s.path for s in sources]:
