@@ -158,35 +158,21 @@ def test_the_kernel_grows_out_from_inside_the_target():
 
 def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path, monkeypatch):
     """mesh_demo.toml with 6 levels, the first 3 cut to the target's inside: the stage reads the
-    targets' samples and normals for the cut (also without the normal term), writes valid meshes, and recomputes a shape bit for bit; a
-    target whose levels cannot be cut is named, with the field that turns the cut off."""
-    import pipeline.stages.deform as deform
-    from pipeline.stages.interim import StageError
+    targets' samples and normals for the cut (also without the normal term), writes valid meshes,
+    and recomputes a shape bit for bit; a target whose levels cannot be cut is named, with the
+    field that turns the cut off."""
     import zarr
-    from rich.console import Console
 
-    from data_specs import SPECS_DIR, load_spec, validate_store
-    from pipeline.quality import mesh_quality
+    import pipeline.stages.deform as deform
     from pipeline.stages.deform import run_ddk
-    from pipeline.stages.normalize import run_normalize
-    from pipeline.stages.template import run_template
+    from pipeline.stages.interim import StageError
+    from test_scale_space import demo_mesh_store, final_frame_quality
 
-    quiet = Console(quiet=True)
-    spec = load_spec(SPECS_DIR / "mesh_demo.toml").replace("experiment", output=str(tmp_path / "out"))
-    spec = spec.replace("source", count=2).replace("normalize", n_points=1500)
     # lambda_n = 0: the kernel itself needs no normals, the cut still does
-    spec = spec.replace("ddk", steps=120, interval=20, batch_size=2, coarse_to_fine_levels=6, relaxation_steps=20,
-                        coarse_to_fine_inside=3, lambda_n=0.0)
-    run_normalize(spec, console=quiet)
-    run_template(spec, console=quiet, device="cpu")
-    run_ddk(spec, device="cpu", console=quiet)
-    info = validate_store(spec.trajectory_store, require_complete=True)
+    spec, quiet = demo_mesh_store(tmp_path, coarse_to_fine_inside=3, lambda_n=0.0)
     g = zarr.open_group(str(spec.trajectory_store), mode="r")
-    faces, template = np.asarray(g["template_faces"][:]), np.asarray(g["template_vertices"][:])
     first = np.asarray(g["frames"][0])
-    for s in range(info.n_shapes):
-        q = mesh_quality(np.asarray(g["frames"][s, 0]), faces, template, np.asarray(g["target_points"][s]),
-                         np.asarray(g["target_normals"][s]))
+    for s, q in enumerate(final_frame_quality(g)):
         assert q["watertight"] and q["euler_unchanged"] and q["chamfer"] < 0.01, (s, q)
     run_ddk(spec, device="cpu", console=quiet, redo=("0",))
     assert np.array_equal(np.asarray(zarr.open_group(str(spec.trajectory_store), mode="r")["frames"][0]), first)

@@ -332,12 +332,8 @@ def test_leftovers_of_killed_store_creations_are_removed(tmp_path):
     assert "removed 1 leftover folder" in result.output
 
 
-def test_new_times_on_the_same_bytes_cost_no_rebuild(tmp_path):
-    """A copied or re-mounted dataset: every source gets a new modification time, its bytes stay.
-    The later stages run alone accept the stores, normalize says up to date and records the new
-    times; a source whose bytes then change is still refused."""
-    import os
-
+def _three_spheres_spec(tmp_path):
+    """A folder of three sphere meshes (m0-m2.obj) and a small spec reading it: (folder, spec path)."""
     import trimesh
 
     meshes = tmp_path / "meshes"
@@ -347,6 +343,18 @@ def test_new_times_on_the_same_bytes_cost_no_rebuild(tmp_path):
     spec = write_spec(tmp_path / "s.toml", tmp_path / "out", n_points=64, steps=20, interval=10, batch=1)
     spec.write_text(spec.read_text().replace('path = "synthetic:blobs"\ncount = 6',
                                              f'path = "{meshes}"\nsplit_fractions = [1.0, 0.0, 0.0]'))
+    return meshes, spec
+
+
+def test_new_times_on_the_same_bytes_cost_no_rebuild(tmp_path):
+    """A copied or re-mounted dataset: every source gets a new modification time, its bytes stay.
+    The later stages run alone accept the stores, normalize says up to date and records the new
+    times; a source whose bytes then change is still refused."""
+    import os
+
+    import trimesh
+
+    meshes, spec = _three_spheres_spec(tmp_path)
     assert invoke("precompute", spec, "--device", "cpu").exit_code == 0
     store = load_spec(spec).normalized_store
     fingerprint = zarr.open_group(str(store), mode="r").attrs["upstream_sha256"]
@@ -372,13 +380,7 @@ def test_changed_inputs_are_seen_and_force_means_rebuild(tmp_path):
     the DDK refuses a store of the old inputs with the fix, and `precompute --force` rebuilds all."""
     import trimesh
 
-    meshes = tmp_path / "meshes"
-    meshes.mkdir()
-    for i, r in enumerate((0.3, 0.4, 0.5)):
-        trimesh.creation.icosphere(subdivisions=2, radius=r).export(meshes / f"m{i}.obj")
-    spec = write_spec(tmp_path / "s.toml", tmp_path / "out", n_points=64, steps=20, interval=10, batch=1)
-    spec.write_text(spec.read_text().replace('path = "synthetic:blobs"\ncount = 6',
-                                             f'path = "{meshes}"\nsplit_fractions = [1.0, 0.0, 0.0]'))
+    meshes, spec = _three_spheres_spec(tmp_path)
     first = invoke("precompute", spec, "--device", "cpu")
     assert first.exit_code == 0, first.output
     again = invoke("normalize", spec)

@@ -184,6 +184,36 @@ def test_coarse_to_fine_grows_spikes_instead_of_wrapping_them():
     assert c2f["chamfer"] <= plain["chamfer"]
 
 
+def demo_mesh_store(tmp_path, **ddk):
+    """mesh_demo.toml cut small (2 shapes, 1500 target points, 120 steps, 6 coarse-to-fine levels,
+    `ddk` overrides on top), through normalize, template and ddk into tmp_path/out: (the spec, the
+    quiet console), the trajectory store validated complete."""
+    from rich.console import Console
+
+    from data_specs import SPECS_DIR, load_spec, validate_store
+    from pipeline.stages.deform import run_ddk
+    from pipeline.stages.normalize import run_normalize
+    from pipeline.stages.template import run_template
+
+    quiet = Console(quiet=True)
+    spec = load_spec(SPECS_DIR / "mesh_demo.toml").replace("experiment", output=str(tmp_path / "out"))
+    spec = spec.replace("source", count=2).replace("normalize", n_points=1500)
+    spec = spec.replace("ddk", **{**dict(steps=120, interval=20, batch_size=2, coarse_to_fine_levels=6,
+                                         relaxation_steps=20), **ddk})
+    run_normalize(spec, console=quiet)
+    run_template(spec, console=quiet, device="cpu")
+    run_ddk(spec, device="cpu", console=quiet)
+    validate_store(spec.trajectory_store, require_complete=True)
+    return spec, quiet
+
+
+def final_frame_quality(g) -> list[dict]:
+    """`mesh_quality` of every shape's final frame in the trajectory store group g, against its targets."""
+    faces, template = np.asarray(g["template_faces"][:]), np.asarray(g["template_vertices"][:])
+    return [mesh_quality(np.asarray(g["frames"][s, 0]), faces, template, np.asarray(g["target_points"][s]),
+                         np.asarray(g["target_normals"][s])) for s in range(g["frames"].shape[0])]
+
+
 def test_ddk_stage_deforms_through_the_levels_and_says_what_it_needs(tmp_path):
     """mesh_demo.toml with coarse-to-fine levels: the stage reads the normalised target meshes,
     writes valid meshes, reproduces a shape bit for bit when asked to redo it, and names a
@@ -192,27 +222,14 @@ def test_ddk_stage_deforms_through_the_levels_and_says_what_it_needs(tmp_path):
 
     import zarr
 
-    from data_specs import SPECS_DIR, load_spec, validate_store
     from pipeline.stages.deform import run_ddk
     from pipeline.stages.interim import StageError
     from pipeline.stages.normalize import run_normalize
-    from pipeline.stages.template import run_template
-    from rich.console import Console
 
-    quiet = Console(quiet=True)
-    spec = load_spec(SPECS_DIR / "mesh_demo.toml").replace("experiment", output=str(tmp_path / "out"))
-    spec = spec.replace("source", count=2).replace("normalize", n_points=1500)
-    spec = spec.replace("ddk", steps=120, interval=20, batch_size=2, coarse_to_fine_levels=6, relaxation_steps=20)
-    run_normalize(spec, console=quiet)
-    run_template(spec, console=quiet, device="cpu")
-    run_ddk(spec, device="cpu", console=quiet)
-    info = validate_store(spec.trajectory_store, require_complete=True)
+    spec, quiet = demo_mesh_store(tmp_path)
     g = zarr.open_group(str(spec.trajectory_store), mode="r")
-    faces, template = np.asarray(g["template_faces"][:]), np.asarray(g["template_vertices"][:])
     first = np.asarray(g["frames"][0])
-    for s in range(info.n_shapes):
-        q = mesh_quality(np.asarray(g["frames"][s, 0]), faces, template, np.asarray(g["target_points"][s]),
-                         np.asarray(g["target_normals"][s]))
+    for s, q in enumerate(final_frame_quality(g)):
         assert q["watertight"] and q["euler_unchanged"] and q["inverted_fraction"] < 0.01, (s, q)
         assert q["chamfer"] < 0.01
     run_ddk(spec, device="cpu", console=quiet, redo=("0",))
