@@ -5,8 +5,8 @@
 Runs the DDK of SPEC's [ddk] section (with each --set override, e.g. tangential_smoothing=0.1)
 on the named shapes of SPEC's trajectory store (its template and target samples, so run
 `ddm-pipeline precompute SPEC` first) and prints one quality row per shape: the columns of
-`ddm-pipeline quality` (flipped and inverted faces in %, self-intersecting faces next to the
-target's own, chamfer next to its sampling floor) and the seconds of DDK. Nothing is written to
+`ddm-pipeline quality` (flipped and inverted faces and the off-target area in %, self-intersecting
+faces next to the target's own, chamfer next to its sampling floor) and the seconds of DDK. Nothing is written to
 the store: it is for comparing kernel settings on the same targets. --save writes each final mesh
 as DIR/SHAPE.obj (MeshLab, Blender).
 """
@@ -77,6 +77,7 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         rows.append({"shape": name, "ddk_s": round(seconds, 1),
                      "flipped_%": round(100 * q["flipped_fraction"], 2),
                      "inverted_%": round(100 * q["inverted_fraction"], 2),
+                     "off_target_area_%": round(100 * q["off_target_area_fraction"], 2),
                      "self_intersecting": q["self_intersecting_faces"],
                      "target_self_intersecting": q["target_self_intersecting_faces"],
                      "chamfer_e4": round(1e4 * q["chamfer"], 2), "floor_e4": round(1e4 * q["chamfer_floor"], 2),

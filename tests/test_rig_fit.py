@@ -244,6 +244,57 @@ def test_stages_store_the_basis_and_the_kernel_follows_it(tmp_path, monkeypatch)
         assert error < 0.2, (k, error, names)
 
 
+def test_new_times_on_a_given_template_and_its_basis_cost_no_rebuild(tmp_path, monkeypatch):
+    """A copied or re-mounted face dataset: the neutral, the basis and the sources get new times and
+    keep their bytes. normalize and the template stage say up to date and keep their stores, a
+    stage reading template.zarr accepts it; new bytes in one basis mesh are still refused."""
+    import os
+
+    import zarr
+    from rich.console import Console
+
+    from pipeline.io.meshes import write_obj
+    from pipeline.stages.interim import StageError
+    from pipeline.stages.normalize import run_normalize
+    from pipeline.stages.template import read_template, run_template
+
+    t, faces = _grid(10)
+    shapes = _sliding_bumps(t)
+    _write_rig(tmp_path, t, faces, shapes, [shapes[0]])
+    monkeypatch.chdir(tmp_path)
+    spec = load_spec(_rig_spec(tmp_path))
+    quiet = Console(quiet=True)
+    run_normalize(spec, console=quiet)
+    run_template(spec, console=quiet, device="cpu")
+    built = dict(zarr.open_group(str(spec.template_store), mode="r").attrs)
+    # a rebuild writes the same bytes again: the arrays' files' times tell whether it ran
+    written = {p: p.stat().st_mtime_ns for p in (spec.template_store / "basis").rglob("*") if p.is_file()}
+
+    def touch_all():
+        for f in [*(tmp_path / "data").iterdir(), *(tmp_path / "rig").iterdir()]:
+            os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**11))
+
+    touch_all()
+    read_template(spec)  # a stage run alone accepts it, and records the new times
+    attrs = dict(zarr.open_group(str(spec.template_store), mode="r").attrs)
+    assert attrs["files_sha256"] != built["files_sha256"] and attrs["content_sha256"] == built["content_sha256"]
+    touch_all()
+    said = Console(record=True, width=200)
+    assert run_normalize(spec, console=said).up_to_date
+    run_template(spec, console=said, device="cpu")
+    text = said.export_text()
+    assert text.count("times changed, not their bytes") == 2 and "rebuilding" not in text, text
+    assert {p: p.stat().st_mtime_ns for p in written} == written
+    # new bytes in one basis mesh: refused by a reader, rebuilt by the stage
+    write_obj(tmp_path / "rig" / "shape_1.obj", shapes[1] * 1.01, faces)
+    with pytest.raises(StageError, match=r"basis file changed since it was built"):
+        read_template(spec)
+    rebuilt = Console(record=True, width=200)
+    run_template(spec, console=rebuilt, device="cpu")
+    assert "up to date" not in rebuilt.export_text()
+    read_template(spec)
+
+
 def test_template_stage_names_a_basis_mesh_of_another_topology(tmp_path, monkeypatch):
     from rich.console import Console
 

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from ..io.meshes import file_sha256
+
 
 class StageError(RuntimeError):
     """A stage cannot run; the message says why and what to do."""
@@ -44,6 +46,26 @@ def files_fingerprint(paths) -> str:
         else:
             items.append([str(p)])
     return hashlib.sha256(json.dumps(items).encode()).hexdigest()
+
+
+def files_bytes(paths) -> dict[str, str]:
+    """{path: sha256 of its bytes} of each existing file in `paths`: recorded beside a
+    `files_fingerprint`, so that new times on the same bytes (a copied or re-mounted dataset) can
+    be told from an edit by `same_bytes`."""
+    return {str(p): file_sha256(p) for p in paths if Path(p).is_file()}
+
+
+def same_bytes(recorded: dict | None, paths) -> bool:
+    """Whether `paths` are the files that `recorded` (a `files_bytes` dict) was taken of, byte for
+    byte: the same paths, each with the recorded sha256. False when nothing was recorded (a store
+    from before the bytes were kept) or a file cannot be read."""
+    paths = [str(p) for p in paths]
+    if not recorded or sorted(paths) != sorted(recorded):
+        return False
+    try:
+        return all(file_sha256(p) == recorded[p] for p in paths)
+    except OSError:
+        return False
 
 
 def content_fingerprint(*parts) -> str:

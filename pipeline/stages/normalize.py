@@ -26,7 +26,8 @@ from ..geometry.surface import sample_surface
 from ..io.meshes import InputError, clean_mesh, decimate, file_sha256, load_mesh
 from ..progress import progress_bar
 from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
-from .interim import StageError, content_fingerprint, files_fingerprint, is_up_to_date, open_checked, partial_path, publish
+from .interim import (StageError, content_fingerprint, files_bytes, files_fingerprint, is_up_to_date, open_checked,
+                      partial_path, publish, same_bytes)
 
 
 @dataclass
@@ -166,12 +167,14 @@ def inputs_sha256(spec: Spec, sources) -> str:
 
 def _same_bytes(g: zarr.Group, spec: Spec, sources) -> bool:
     """Whether the sources differ from those the store `g` was built from in their sizes or times
-    only, not their bytes: the same paths, in order, each with the sha256 recorded for it. A copied
-    or re-mounted dataset keeps its bytes but not its modification times, and must not cost a
-    rebuild. False when that cannot be told: a given template (its bytes are not recorded), a
-    source that was skipped (it has no row), or a store from before the fingerprint (rebuilt)."""
-    if (spec.template.kind == "given" or not g.attrs.get("upstream_sha256") or "source_path" not in g
-            or "source_sha256" not in g):
+    only, not their bytes: the same paths, in order, each with the sha256 recorded for it, and a
+    given template with the bytes recorded for it. A copied or re-mounted dataset keeps its bytes
+    but not its modification times, and must not cost a rebuild. False when that cannot be told: a
+    source that was skipped (it has no row), a given template of a store from before its bytes were
+    recorded, or a store from before the fingerprint (rebuilt)."""
+    if not g.attrs.get("upstream_sha256") or "source_path" not in g or "source_sha256" not in g:
+        return False
+    if spec.template.kind == "given" and not same_bytes(g.attrs.get("template_bytes"), [spec.template.path]):
         return False
     paths = [str(p) for p in g["source_path"][:]]
     if paths != [s.path for s in sources]:
@@ -214,7 +217,9 @@ def _write(store: Path, spec: Spec, sha: str, rows: list[dict], inputs: str = ""
                                   np.stack([r["points"] for r in rows]))
     g.attrs.update({"stage": "normalize", "spec_sha256": sha, "task": spec.experiment.task,
                     "convention": spec.normalize.convention, "shared": spec.normalize.shared, "complete": True,
-                    "upstream_sha256": inputs, "content_sha256": content})
+                    "upstream_sha256": inputs, "content_sha256": content,
+                    # a given template's bytes, so that new times on them alone cost no rebuild (_same_bytes)
+                    "template_bytes": files_bytes([spec.template.path]) if spec.template.kind == "given" else {}})
     publish(partial, store)
 
 

@@ -20,8 +20,8 @@ from ..geometry.template import average_shape, gaussian_points, sphere_mesh
 from ..geometry.surface import vertex_normals
 from ..io.meshes import load_mesh, write_obj, write_ply_points
 from ..progress import progress_bar
-from .interim import (StageError, content_fingerprint, content_sha256, files_fingerprint, is_up_to_date, open_checked,
-                      partial_path, publish)
+from .interim import (StageError, content_fingerprint, content_sha256, files_bytes, files_fingerprint, is_up_to_date,
+                      open_checked, partial_path, publish, same_bytes)
 from .normalize import normalize_sha256, read_normalized
 
 
@@ -75,13 +75,40 @@ def load_basis(spec: Spec, template_vertices: np.ndarray, template_faces: np.nda
     return np.asarray(shapes, np.float32).reshape(len(files), *template_vertices.shape), tuple(p.name for p in files)
 
 
+def given_files(spec: Spec) -> list:
+    """The files a given template is built from: its mesh and every basis mesh ([] for the other
+    kinds, built from the spec and the normalized store alone)."""
+    if spec.template.kind != "given":
+        return []
+    return [spec.template.path, *(basis_files(spec) if spec.template.basis else [])]
+
+
 def given_files_fingerprint(spec: Spec) -> str:
     """For a given template: the fingerprint (:func:`.interim.files_fingerprint`: path, size,
-    mtime) of its file and of every basis file, so that an edited mesh rebuilds template.zarr;
-    "" for the other kinds (built from the spec and the normalized store alone)."""
-    if spec.template.kind != "given":
-        return ""
-    return files_fingerprint([spec.template.path, *(basis_files(spec) if spec.template.basis else [])])
+    mtime) of `given_files`, so that an edited mesh rebuilds template.zarr; "" for the other kinds."""
+    files = given_files(spec)
+    return files_fingerprint(files) if files else ""
+
+
+def _new_times_only(store: Path, spec: Spec, sha: str, norm_part: str, files: str) -> bool:
+    """Whether template.zarr is out of date only because the given files got new times, not new
+    bytes (a copied or re-mounted dataset): built for this spec and normalized store, with the
+    given files' recorded sha256 (`files_bytes`) matching them. Then their new fingerprint `files`
+    is recorded (a read-only store is left as it is and checked by bytes each time)."""
+    if not files or not store.exists():
+        return False
+    g = zarr.open_group(str(store), mode="r")
+    attrs = g.attrs
+    if (attrs.get("spec_sha256") != sha or not attrs.get("complete")
+            or attrs.get("upstream_sha256") != f"{norm_part}|files:{attrs.get('files_sha256', '')}"
+            or not same_bytes(attrs.get("files_bytes"), given_files(spec))):
+        return False
+    try:
+        zarr.open_group(str(store), mode="r+").attrs.update(
+            {"files_sha256": files, "upstream_sha256": f"{norm_part}|files:{files}"})
+    except (OSError, PermissionError, ValueError):
+        pass
+    return True
 
 
 def template_sha256(spec: Spec) -> str:
@@ -136,9 +163,14 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     # the average and a given template are built from the normalized shapes: rebuilt when they change
     norm = read_normalized(spec) if spec.template.kind in ("average", "given") else None
     files = given_files_fingerprint(spec)
-    upstream = (content_sha256(norm) if norm is not None else "") + (f"|files:{files}" if files else "")
+    norm_part = content_sha256(norm) if norm is not None else ""
+    upstream = norm_part + (f"|files:{files}" if files else "")
     if not force and is_up_to_date(store, sha, upstream):
         console.print(f"template: {store} is up to date; --force rebuilds it")
+        return store
+    if not force and _new_times_only(store, spec, sha, norm_part, files):
+        console.print(f"template: {store} is up to date: the given files' times changed, not their bytes; "
+                      "--force rebuilds it")
         return store
     tmpl = build_template(spec, norm, console, device, workers)
     if not np.isfinite(tmpl.vertices).all():
@@ -158,6 +190,7 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
                    else content_fingerprint(tmpl.vertices, faces, basis))
     g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True,
                     "upstream_sha256": upstream, "content_sha256": fingerprint, "files_sha256": files,
+                    "files_bytes": files_bytes(given_files(spec)),
                     "basis_names": list(tmpl.basis_names)})
     publish(partial, store)
     _export(spec, tmpl, console)
@@ -185,7 +218,10 @@ def read_template(spec: Spec) -> Template:
     rerun = f"ddm-pipeline template {spec.path}"
     g = open_checked(spec.template_store, template_sha256(spec), rerun)
     recorded = g.attrs.get("files_sha256")
-    if recorded and recorded != given_files_fingerprint(spec):
+    files = given_files_fingerprint(spec)
+    norm_part = str(g.attrs.get("upstream_sha256", "")).split("|files:")[0]
+    if recorded and recorded != files and not _new_times_only(spec.template_store, spec, template_sha256(spec),
+                                                              norm_part, files):
         raise StageError(f"{spec.template_store}: {spec.template.path} or a [template] basis file changed since it "
                          f"was built; rerun `{rerun}` (and the ddk stage after it)")
     basis = np.asarray(g["basis"][:]) if "basis" in g else None  # stores written before the basis have none
