@@ -8,6 +8,8 @@ NORMALIZATIONS = ("unit_bbox", "unit_sphere", "none")
 SAMPLINGS = ("montecarlo", "poisson")
 TEMPLATE_KINDS = ("average", "sphere", "given", "gaussian")
 LAPLACIAN_REFERENCES = ("previous", "template")
+# How the tangential relaxation weighs a vertex's neighbours: equally, or by their vertex areas
+TANGENTIAL_WEIGHTS = ("uniform", "area")
 DDK_SOLVERS = ("gradient", "arap")
 MODEL_SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")

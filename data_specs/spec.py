@@ -24,7 +24,7 @@ from .store import MAX_QUANTUM_BITS
 
 # re-exported: callers name them data_specs.spec.X
 from .choices import (  # noqa: F401
-    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, DDK_SOLVERS,
+    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, TANGENTIAL_WEIGHTS, DDK_SOLVERS,
     MODEL_SIZES, CONDITIONINGS, PRIORS, KERNELS, STEP_SAMPLINGS, TARGETS, DATA_END_INPUTS,
     LATENT_PATHWAYS, LATENT_CODES, POINT_ENCODINGS, LATENT_SCHEDULES, DEVICES, METRIC_NORMALIZATIONS, JSD_MODES,
     EMD_MODES, device_kind,
@@ -142,6 +142,10 @@ class DDKSection:
     # linear from the first value at the template to the second at the last step
     tangential_smoothing: float = 0.0
     tangential_smoothing_end: float = 0.0
+    # the umbrella's neighbours weighted equally ("uniform": even edge lengths) or by their vertex
+    # areas ("area": vertices drawn toward sparse parts, even area per vertex; a closer fit to thin
+    # parts and detail, more folds: data_specs/README.md, "Sphere to mesh, area-weighted relaxation")
+    tangential_weights: str = "uniform"
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -254,6 +258,7 @@ class DDKSection:
             _at_least(where, name, getattr(self, name), 0.0)
         _at_least(where, "potential_k", self.potential_k, 1)
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
+        _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
         _choice(where, "solver", self.solver, DDK_SOLVERS)
         _positive(where, "arap_weight_start", self.arap_weight_start)
         _positive(where, "arap_weight_end", self.arap_weight_end)
@@ -472,7 +477,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
-            "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside"),
+            "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -93,6 +93,7 @@ def test_unknown_spec_field_names_file_section_and_field(tmp_path):
 @pytest.mark.parametrize("body, match", [
     ('[ddk]\nsteps = 100\ninterval = 30\n', r"\[ddk\]\.interval: must divide steps"),
     ('[experiment]\ntask = "volume"\n', r"\[experiment\]\.task: 'volume' is not one of"),
+    ('[ddk]\ntangential_weights = "cotangent"\n', r"\[ddk\]\.tangential_weights: 'cotangent' is not one of"),
     ('[ddk]\neta = "fast"\n', r"\[ddk\]\.eta: expected a number"),
     ('[cooking]\nx = 1\n', r"unknown section \[cooking\]"),
     ('[template]\nkind = "given"\n', r"\[template\]\.path: required when kind = 'given'"),

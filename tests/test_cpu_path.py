@@ -254,6 +254,8 @@ def test_fused_gradient_equals_the_torch_terms(mesh_case):
         assert np.abs(expected).max() > 0
         np.testing.assert_allclose(g, expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max(), err_msg=name)
     np.testing.assert_allclose(fused.tangential(xs), E.tangential_relaxation(x, topo)[0].double().numpy(), atol=1e-6)
+    np.testing.assert_allclose(fused.tangential(xs, "area"), E.tangential_relaxation(x, topo, "area")[0].double().numpy(),
+                               atol=1e-6)
 
 
 def test_compiled_kernel_steps_like_the_torch_kernel(mesh_case):

@@ -277,3 +277,44 @@ def test_tangential_relaxation_hand_values():
     move = E.tangential_relaxation(s, topo)
     assert (move * E.vertex_normals(s, topo)).sum(-1).abs().max() < 1e-12
     assert move.norm(dim=-1).max() > 1e-3  # and not zero: an ellipsoid's spacing is uneven
+
+
+def test_area_weighted_relaxation_hand_values():
+    """The centre of a flat hexagon fan moved by (0.3, 0, 0): each ring vertex k (at angle k pi / 3)
+    weighs a third of its two triangles' areas, 0.5 (sin 60 deg - 0.3 (sin a_k+1 - sin a_k))."""
+    v, topo = _hexagon_fan([0.3, 0.0, 0.0])
+    angles = np.arange(6) * np.pi / 3
+    triangle = 0.5 * (np.sin(np.pi / 3) - 0.3 * (np.sin(np.roll(angles, -1)) - np.sin(angles)))  # (k, k + 1)
+    weight = (triangle + np.roll(triangle, 1)) / 3.0
+    ring = np.stack([np.cos(angles), np.sin(angles), np.zeros(6)], 1)
+    expected = (weight[:, None] * ring).sum(0) / weight.sum() - np.array([0.3, 0.0, 0.0])
+    assert np.allclose(E.vertex_areas(v, topo)[0, 1:].numpy(), weight, atol=1e-12)
+    move = E.tangential_relaxation(v, topo, "area")[0, 0].numpy()
+    assert np.allclose(move, expected, atol=1e-12)
+    assert abs(move[0] + 0.3) > 0.01  # not the uniform move (-0.3, 0, 0)
+
+
+def test_area_weighted_relaxation_evens_out_the_area_per_vertex():
+    """A sphere's vertices bunched toward one pole, on an ellipsoid with a long thin axis: relaxed
+    300 times and put back on the ellipsoid, the area-weighted umbrella evens out the area per vertex
+    (its spread falls below half the start's), where the uniform one makes it uneven."""
+    v, f = sphere_mesh(800)
+    topo = topology_from_faces(f, len(v)).to("cpu", torch.float64)
+    bunched = torch.tensor(v)[None] + torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64)
+    bunched = bunched / bunched.norm(dim=-1, keepdim=True)
+    axes = torch.tensor([0.3, 0.3, 1.5], dtype=torch.float64)
+
+    def spread(x):
+        a = E.vertex_areas(x * axes, topo)[0]
+        return float(a.std() / a.mean())
+
+    relaxed = {}
+    for weights in ("uniform", "area"):
+        x = bunched.clone()
+        for _ in range(300):
+            y = x * axes
+            y = y + 0.3 * E.tangential_relaxation(y, topo, weights)
+            x = y / axes
+            x = x / x.norm(dim=-1, keepdim=True)  # back on the ellipsoid
+        relaxed[weights] = spread(x)
+    assert relaxed["area"] < 0.5 * spread(bunched) and relaxed["area"] < 0.5 * relaxed["uniform"], relaxed

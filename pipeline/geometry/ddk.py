@@ -46,7 +46,10 @@ minus itself, its component along the vertex normal removed): the vertex spacing
 along the surface while the shape stays, to first order, where the step put it.  Not a gradient
 of the loss: a redistribution of the vertices over the surface, as shrink-wrapping remeshers
 do, with the topology kept.  ``mu_j`` falls linearly from ``tangential_smoothing`` to
-``tangential_smoothing_end``.
+``tangential_smoothing_end``.  With ``tangential_weights = "area"`` the neighbours' mean is
+weighted by their vertex areas (isotropic remeshing's relaxation): vertices drift toward sparse
+parts, the area per vertex evens out, thin parts and detail get more vertices (a closer fit, and
+more folds).
 
 Coarse to fine (``coarse_to_fine_levels`` = L > 0, mesh targets): deformed straight toward a
 shape with limbs, the shrinking sphere reaches the limbs' convex hull first and the chamfer's
@@ -585,10 +588,11 @@ class DeformationKernel:
         mu = self.config.tangential(j)
         if mu > 0:
             if self._fused is not None:
-                moves = np.stack([self._fused.tangential(xb) for xb in x.detach().double().numpy()])
+                moves = np.stack([self._fused.tangential(xb, self.config.tangential_weights)
+                                  for xb in x.detach().double().numpy()])
                 x = x + mu * torch.from_numpy(moves).to(x.dtype)
             else:
-                x = x + mu * E.tangential_relaxation(x, self.topology)
+                x = x + mu * E.tangential_relaxation(x, self.topology, self.config.tangential_weights)
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)

@@ -159,11 +159,28 @@ def vertex_normals(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
-def tangential_relaxation(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+def vertex_areas(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+    """A third of the area of every face around each vertex of x (B, V, 3): (B, V), in squared units."""
+    f = topo.faces
+    a, b, c = x[:, f[:, 0]], x[:, f[:, 1]], x[:, f[:, 2]]
+    third = torch.cross(b - a, c - a, dim=-1).norm(dim=-1, keepdim=True) / 6.0  # (B, F, 1)
+    return add_rows(torch.cat([third, third, third], 1), torch.cat([f[:, 0], f[:, 1], f[:, 2]]), x.shape[1])[..., 0]
+
+
+def tangential_relaxation(x: torch.Tensor, topo: MeshTopology, weights: str = "uniform") -> torch.Tensor:
     """The tangential part of the umbrella vector (mean of the neighbours minus p) at every vertex of
     x (B, V, 3): the move that evens out the vertex spacing along the surface without changing its
-    shape to first order (the normal part, which would shrink the mesh, is removed). (B, V, 3)."""
-    umbrella = -laplacian_coordinates(x, topo)
+    shape to first order (the normal part, which would shrink the mesh, is removed). (B, V, 3).
+    weights "area": the neighbours' mean weighted by their `vertex_areas`, so that a vertex moves
+    toward sparse neighbours and the area per vertex evens out (the tangential relaxation of
+    isotropic remeshing, Botsch and Kobbelt 2004); "uniform": equal weights."""
+    if weights == "area":
+        p, k = topo.pairs[:, 0], topo.pairs[:, 1]
+        w = vertex_areas(x, topo)[:, k, None]  # (B, 2E, 1)
+        total = add_rows(w, p, x.shape[1]).clamp_min(1e-300)
+        umbrella = add_rows(w * x[:, k], p, x.shape[1]) / total - x
+    else:
+        umbrella = -laplacian_coordinates(x, topo)
     n = vertex_normals(x, topo)
     return umbrella - (umbrella * n).sum(-1, keepdim=True) * n
 

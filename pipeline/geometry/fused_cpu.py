@@ -158,6 +158,44 @@ def _tangential(x, faces, nbr_off, nbr, out):
         out[p, 2] = uz - dot * nz
 
 
+@numba.njit(nogil=True, cache=True)
+def _tangential_area(x, faces, nbr_off, nbr, out):
+    """out = the tangential part of the area-weighted umbrella vector of every vertex (each
+    neighbour weighted by its vertex area; energies.tangential_relaxation with weights "area")."""
+    V = x.shape[0]
+    nrm = np.empty((V, 3))
+    vertex_normals_into(x, faces, nrm)
+    area = np.zeros(V)
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        e1x, e1y, e1z = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+        e2x, e2y, e2z = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
+        cx = e1y * e2z - e1z * e2y
+        cy = e1z * e2x - e1x * e2z
+        cz = e1x * e2y - e1y * e2x
+        third = np.sqrt(cx * cx + cy * cy + cz * cz) / 6.0
+        area[a] += third
+        area[b] += third
+        area[c] += third
+    for p in range(V):
+        sx, sy, sz, total = 0.0, 0.0, 0.0, 0.0
+        for i in range(nbr_off[p], nbr_off[p + 1]):
+            q = nbr[i]
+            sx += area[q] * x[q, 0]
+            sy += area[q] * x[q, 1]
+            sz += area[q] * x[q, 2]
+            total += area[q]
+        total = max(total, 1e-300)
+        ux = sx / total - x[p, 0]
+        uy = sy / total - x[p, 1]
+        uz = sz / total - x[p, 2]
+        nx, ny, nz = nrm[p, 0], nrm[p, 1], nrm[p, 2]
+        dot = ux * nx + uy * ny + uz * nz
+        out[p, 0] = ux - dot * nx
+        out[p, 1] = uy - dot * ny
+        out[p, 2] = uz - dot * nz
+
+
 class FusedTerms:
     """The compiled per-shape gradient of a DDK configuration on one template topology (or none)."""
 
@@ -184,7 +222,8 @@ class FusedTerms:
                         lam_n if normals_at is not None else 0.0, bool(lam_l > 0 and template_laplacian), g)
         return g
 
-    def tangential(self, x: np.ndarray) -> np.ndarray:
+    def tangential(self, x: np.ndarray, weights: str = "uniform") -> np.ndarray:
+        """The tangential relaxation (V, 3) of x (V, 3) float64 (energies.tangential_relaxation)."""
         out = np.empty(x.shape)
-        _tangential(x, self.faces, self.nbr_off, self.nbr, out)
+        (_tangential_area if weights == "area" else _tangential)(x, self.faces, self.nbr_off, self.nbr, out)
         return out
