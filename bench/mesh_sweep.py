@@ -1,6 +1,6 @@
 """Sphere-to-mesh kernel settings, tried on the targets of an existing mesh store.
 
-    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...] [--save DIR]
+    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...] [--save DIR] [--seed N]
 
 Runs the DDK of SPEC's [ddk] section (with each --set override, e.g. tangential_smoothing=0.1)
 on the named shapes of SPEC's trajectory store (its template and target samples, so run
@@ -39,9 +39,11 @@ def _override(text: str) -> tuple[str, object]:
     return name, tomllib.loads(f"v = {value}")["v"]
 
 
-def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path | None = None) -> list[dict]:
+def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path | None = None,
+               base_seed: int | None = None) -> list[dict]:
     """Quality rows (dicts) of the DDK final frames of `shapes` with `overrides` on the spec's [ddk]
-    (a path or a loaded Spec)."""
+    (a path or a loaded Spec); `base_seed` replaces its [experiment] seed in the shapes' noise and
+    level seeds (other noise and samples, the same targets)."""
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
     spec = spec.replace("ddk", **overrides)  # validated again
     ddk = spec.ddk
@@ -60,7 +62,7 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         points, normals = store.target_points(s), store.target_normals(s)
         t0 = time.perf_counter()
         # the store's own noise seed: the spec's kernel reproduces the stored trajectory
-        seed = shape_seed(spec.experiment.seed, name)
+        seed = shape_seed(spec.experiment.seed if base_seed is None else base_seed, name)
         levels = (coarse_to_fine_targets(spec, meshes, [s], [seed], len(points), torch.device("cpu"),
                                          torch.tensor(points)[None], torch.tensor(normals)[None])
                   if meshes is not None else None)
@@ -94,11 +96,14 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
                     help="FIELD=VALUE override of the [ddk] section (TOML value), repeatable")
     ap.add_argument("--save", type=Path, default=None, help="write each final mesh as SAVE/SHAPE.obj")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="the seed the shapes' DDK noise and level samples are drawn from, in place of the spec's "
+                         "[experiment] seed (which reproduces the store's trajectories); another tells a setting from luck")
     args = ap.parse_args()
     torch.set_num_threads(1)
     overrides = dict(args.overrides)
     print(f"[ddk] overrides: {overrides or 'none'}")
-    for row in sweep_rows(args.spec, args.shapes.split(","), overrides, args.save):
+    for row in sweep_rows(args.spec, args.shapes.split(","), overrides, args.save, args.seed):
         print(json.dumps(row))
 
 

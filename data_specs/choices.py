@@ -10,6 +10,9 @@ TEMPLATE_KINDS = ("average", "sphere", "given", "gaussian")
 LAPLACIAN_REFERENCES = ("previous", "template")
 # How the tangential relaxation weighs a vertex's neighbours: equally, or by their vertex areas
 TANGENTIAL_WEIGHTS = ("uniform", "area")
+# What the levels cut to the target's inside are: the flow's levels cut to it, or its inside grown
+# from a deep point by distance inside it
+INSIDE_KINDS = ("flow", "grown")
 DDK_SOLVERS = ("gradient", "arap")
 MODEL_SIZES = ("tiny", "small", "paper")
 CONDITIONINGS = ("none", "latent")

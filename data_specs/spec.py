@@ -24,7 +24,7 @@ from .store import MAX_QUANTUM_BITS
 
 # re-exported: callers name them data_specs.spec.X
 from .choices import (  # noqa: F401
-    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, TANGENTIAL_WEIGHTS, DDK_SOLVERS,
+    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, TANGENTIAL_WEIGHTS, INSIDE_KINDS, DDK_SOLVERS,
     MODEL_SIZES, CONDITIONINGS, PRIORS, KERNELS, STEP_SAMPLINGS, TARGETS, DATA_END_INPUTS,
     LATENT_PATHWAYS, LATENT_CODES, POINT_ENCODINGS, LATENT_SCHEDULES, DEVICES, METRIC_NORMALIZATIONS, JSD_MODES,
     EMD_MODES, device_kind,
@@ -159,6 +159,10 @@ class DDKSection:
     # into the target and grows out into each limb separately, so no curtain spans the gap
     # between two legs (0 = off: every level is wrapped from outside)
     coarse_to_fine_inside: int = 0
+    # what those rows are: "flow" (the flow's levels cut to the target's inside and to a growing
+    # ball) or "grown" (the target's inside grown from a point deep in it by distance inside it,
+    # the last row the whole target; the flow is not computed when every level is grown)
+    coarse_to_fine_inside_kind: str = "flow"
     # Mesh templates: every untangle_every steps, and after the last, the vertices of the faces
     # that intersect other faces (and their one-ring) move half way to their neighbours' mean, a
     # fold flattening within a few such passes (0 = off, the paper's kernel)
@@ -259,6 +263,7 @@ class DDKSection:
         _at_least(where, "potential_k", self.potential_k, 1)
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
         _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
+        _choice(where, "coarse_to_fine_inside_kind", self.coarse_to_fine_inside_kind, INSIDE_KINDS)
         _choice(where, "solver", self.solver, DDK_SOLVERS)
         _positive(where, "arap_weight_start", self.arap_weight_start)
         _positive(where, "arap_weight_end", self.arap_weight_end)
@@ -477,7 +482,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "tangential_smoothing_end", "coarse_to_fine_levels", "coarse_to_fine_dt", "coarse_to_fine_growth",
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
-            "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights"),
+            "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
+            "coarse_to_fine_inside_kind"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -4,11 +4,13 @@ the target, and the levels cut to the target's inside."""
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from data_specs import SpecError
 from data_specs.spec import DDKSection
 from pipeline.geometry.inside_out import (INSCRIBED_FRACTION, SolidTest, ball_samples, cut_to_inside,
-                                          inscribed_ball, inside_out_levels, largest_piece)
+                                          grown_levels, inscribed_ball, inside_distance, inside_out_levels,
+                                          largest_piece)
 
 
 def test_winding_of_a_box_by_hand_and_of_two_overlapping_balls():
@@ -116,6 +118,8 @@ def test_spec_refuses_more_inside_levels_than_levels():
     with pytest.raises(SpecError, match=r"ddk\.coarse_to_fine_inside"):
         DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=-1).check("ddk")
     DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=4).check("ddk")
+    with pytest.raises(SpecError, match=r"ddk\.coarse_to_fine_inside_kind: 'outside' is not one of"):
+        DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=4, coarse_to_fine_inside_kind="outside").check("ddk")
 
 
 def test_the_kernel_grows_out_from_inside_the_target():
@@ -154,6 +158,110 @@ def test_the_kernel_grows_out_from_inside_the_target():
     assert share_inside[0] < 0.2 and share_inside[8] > 0.95  # measured 0.08 and 1.00
     assert quality[8]["watertight"] and quality[8]["euler_unchanged"]
     assert quality[8]["chamfer"] < 1.05 * quality[0]["chamfer"]  # measured 1.43e-3 against 1.50e-3
+
+
+def _u_shape() -> trimesh.Trimesh:
+    """Two prongs (x in [-1, -0.6] and [0.6, 1], y in [0, 2]) on a bar (y in [0, 0.4]), z in [-0.2, 0.2]:
+    three overlapping boxes, inside where any is (the winding number's nonzero rule)."""
+    boxes = [trimesh.creation.box(bounds=[[x0, y0, -0.2], [x1, y1, 0.2]])
+             for x0, x1, y0, y1 in ((-1, -0.6, 0, 2), (0.6, 1, 0, 2), (-1, 1, 0, 0.4))]
+    return trimesh.util.concatenate(boxes)
+
+
+def test_inside_distance_runs_inside_the_solid():
+    """In a ball the inside distance is the straight one, up to the 26-neighbour grid's 13% (along
+    the axes and diagonals exact); across a U it runs down one
+    prong, along the bar and up the other: from the top of one prong to the top of the other 1.6
+    apart, at least 1.4 + 1.2 + 1.4 (each prong's top to the bar, centre to centre, less the corners)."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    voxels, d = inside_distance(SolidTest(ball.vertices, ball.faces), np.full(3, -1.1), np.full(3, 1.1), 0.05,
+                                np.zeros(3))
+    far = np.linalg.norm(voxels, axis=1) > 0.3
+    ratio = d[far] / np.linalg.norm(voxels[far], axis=1)
+    assert ratio.min() > 0.99 and ratio.max() < 1.14 and np.median(ratio) < 1.1, (ratio.min(), ratio.max())
+    u = _u_shape()
+    voxels, d = inside_distance(SolidTest(u.vertices, u.faces), np.array([-1.1, -0.1, -0.3]),
+                                np.array([1.1, 2.1, 0.3]), 0.04, np.array([-0.8, 1.8, 0.0]))
+    other = d[np.argmin(np.linalg.norm(voxels - [0.8, 1.8, 0.0], axis=1))]
+    same = d[np.argmin(np.linalg.norm(voxels - [-0.8, 1.0, 0.0], axis=1))]
+    assert other > 1.4 + 1.2 + 1.4 and abs(same - 0.8) < 0.05, (other, same)
+
+
+def test_grown_levels_start_from_a_ball_hold_each_other_and_end_at_the_target():
+    """The ball with six spikes grown from inside over 8 rows: row 0 a ball inside the target, every
+    row inside the target (its samples within a sample spacing of it or inside), the share of the
+    target's samples each row reaches never falling, and the last row the whole target."""
+    from test_scale_space import _spiky
+
+    target_v, target_f = _spiky(3000)
+    target = trimesh.Trimesh(target_v, target_f, process=False)
+    points, face_index = trimesh.sample.sample_surface(target, 4000, seed=0)
+    normals = target.face_normals[face_index]
+    p, n = grown_levels(points, normals, target_v, target_f, 8, 3000, seed=0)
+    assert p.shape == n.shape == (8, 3000, 3) and np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-6)
+    solid = SolidTest(target_v, target_f)
+    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+    centre, largest = inscribed_ball(points, normals, solid)
+    assert np.allclose(np.linalg.norm(p[0] - centre, axis=1), INSCRIBED_FRACTION * largest) and solid.inside(p[0]).all()
+    reached = []
+    for row in range(8):
+        gap, _ = cKDTree(points).query(p[row])
+        assert (solid.inside(p[row]) | (gap < spacing)).all(), row
+        reached.append(float((cKDTree(p[row]).query(points)[0] < 3 * spacing).mean()))
+    assert all(b >= a - 0.01 for a, b in zip(reached, reached[1:])), reached
+    assert reached[1] < 0.5 and reached[-1] > 0.99, reached  # the spikes' tips come last
+
+
+def test_the_kernel_grows_out_through_grown_rows():
+    """Sphere (642 vertices) to the ball with six spikes through 12 grown rows (no flow): inside the
+    target after the first row's steps, and a valid mesh that fits the spikes about as well as through
+    the flow's levels."""
+    import torch
+
+    from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+    from pipeline.geometry.scale_space import conformal_flow, level_targets
+    from pipeline.geometry.template import sphere_mesh
+    from pipeline.geometry.topology import topology_from_faces
+    from pipeline.quality import mesh_quality
+    from test_scale_space import MESH, _spiky
+
+    v, f = sphere_mesh(642)
+    target_v, target_f = _spiky(3000)
+    target = trimesh.Trimesh(target_v, target_f, process=False)
+    points, face_index = trimesh.sample.sample_surface(target, 4000, seed=0)
+    normals = target.face_normals[face_index]
+    flow = conformal_flow(target_v, target_f, 12, 0.0025, 1.0)
+    lp, ln = level_targets(target_v, target_f, 12, 0.0025, 4000, seed=0, flow=flow)
+    template = torch.tensor(v, dtype=torch.float32)
+    out = {}
+    for kind, rows in (("flow", 0), ("grown", 12)):
+        p, n = inside_out_levels(lp, ln, flow[:0:-1], target_f, points, normals, target_v, rows, seed=0, kind=kind)
+        cfg = DDKConfig(steps=600, interval=10, relaxation_steps=40, coarse_to_fine_levels=12, **MESH)
+        out[kind] = DeformationKernel(cfg, template, topology_from_faces(f, len(v))).run(
+            torch.tensor(points, dtype=torch.float32)[None], torch.tensor(normals, dtype=torch.float32)[None], [0],
+            levels=(torch.from_numpy(p)[None], torch.from_numpy(n)[None])).frames[0]
+    assert SolidTest(target_v, target_f).inside(out["grown"][-4].double().numpy()).mean() > 0.95  # step 30
+    quality = {k: mesh_quality(x[0].double().numpy(), f, v, points, normals) for k, x in out.items()}
+    assert quality["grown"]["watertight"] and quality["grown"]["euler_unchanged"]
+    assert quality["grown"]["chamfer"] < 1.1 * quality["flow"]["chamfer"], quality  # measured 1.58e-3 against 1.50e-3
+
+
+def test_ddk_stage_grows_every_level_without_the_flow(tmp_path, monkeypatch):
+    """mesh_demo.toml with all 6 levels grown inside the target and area-weighted relaxation: the
+    conformal flow is not computed (it would not be read), and the meshes are valid and fit."""
+    import zarr
+
+    import pipeline.stages.deform as deform
+    from test_scale_space import demo_mesh_store, final_frame_quality
+
+    def no_flow(*args, **kwargs):
+        raise AssertionError("the flow was computed although every level is grown")
+
+    monkeypatch.setattr(deform, "conformal_flow", no_flow)
+    spec, _ = demo_mesh_store(tmp_path, coarse_to_fine_inside=6, coarse_to_fine_inside_kind="grown",
+                              tangential_weights="area")
+    for s, q in enumerate(final_frame_quality(zarr.open_group(str(spec.trajectory_store), mode="r"))):
+        assert q["watertight"] and q["euler_unchanged"] and q["chamfer"] < 0.01, (s, q)
 
 
 def test_ddk_stage_cuts_the_levels_and_redoes_a_shape_alike(tmp_path, monkeypatch):

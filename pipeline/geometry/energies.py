@@ -159,6 +159,13 @@ def vertex_normals(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
+# the area-weighted relaxation's weights are clipped to within this factor of the shape's median
+# vertex area: a sphere shrunk into a small ball inside the target and grown out again (the
+# inside-out levels) has vertex areas apart by orders of magnitude, and unclipped weights crumple it
+# (ogre: 41% of its faces inverted; 0.78% clipped at 4)
+AREA_WEIGHT_RATIO = 4.0
+
+
 def vertex_areas(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     """A third of the area of every face around each vertex of x (B, V, 3): (B, V), in squared units."""
     f = topo.faces
@@ -171,12 +178,16 @@ def tangential_relaxation(x: torch.Tensor, topo: MeshTopology, weights: str = "u
     """The tangential part of the umbrella vector (mean of the neighbours minus p) at every vertex of
     x (B, V, 3): the move that evens out the vertex spacing along the surface without changing its
     shape to first order (the normal part, which would shrink the mesh, is removed). (B, V, 3).
-    weights "area": the neighbours' mean weighted by their `vertex_areas`, so that a vertex moves
-    toward sparse neighbours and the area per vertex evens out (the tangential relaxation of
-    isotropic remeshing, Botsch and Kobbelt 2004); "uniform": equal weights."""
+    weights "area": the neighbours' mean weighted by their `vertex_areas` (clipped to within
+    AREA_WEIGHT_RATIO of the median), so that a vertex moves toward sparse neighbours and the area
+    per vertex evens out (the tangential relaxation of isotropic remeshing, Botsch and Kobbelt
+    2004); "uniform": equal weights."""
     if weights == "area":
         p, k = topo.pairs[:, 0], topo.pairs[:, 1]
-        w = vertex_areas(x, topo)[:, k, None]  # (B, 2E, 1)
+        area = vertex_areas(x, topo)
+        median = area.median(dim=1, keepdim=True).values
+        area = torch.minimum(torch.maximum(area, median / AREA_WEIGHT_RATIO), median * AREA_WEIGHT_RATIO)
+        w = area[:, k, None]  # (B, 2E, 1)
         total = add_rows(w, p, x.shape[1]).clamp_min(1e-300)
         umbrella = add_rows(w * x[:, k], p, x.shape[1]) / total - x
     else:

@@ -15,6 +15,7 @@ import numba
 import numpy as np
 import torch
 
+from .energies import AREA_WEIGHT_RATIO
 from .topology import MeshTopology
 
 
@@ -159,9 +160,10 @@ def _tangential(x, faces, nbr_off, nbr, out):
 
 
 @numba.njit(nogil=True, cache=True)
-def _tangential_area(x, faces, nbr_off, nbr, out):
+def _tangential_area(x, faces, nbr_off, nbr, ratio, out):
     """out = the tangential part of the area-weighted umbrella vector of every vertex (each
-    neighbour weighted by its vertex area; energies.tangential_relaxation with weights "area")."""
+    neighbour weighted by its vertex area, clipped to within `ratio` of the median;
+    energies.tangential_relaxation with weights "area")."""
     V = x.shape[0]
     nrm = np.empty((V, 3))
     vertex_normals_into(x, faces, nrm)
@@ -177,6 +179,8 @@ def _tangential_area(x, faces, nbr_off, nbr, out):
         area[a] += third
         area[b] += third
         area[c] += third
+    median = np.median(area)
+    area = np.minimum(np.maximum(area, median / ratio), median * ratio)
     for p in range(V):
         sx, sy, sz, total = 0.0, 0.0, 0.0, 0.0
         for i in range(nbr_off[p], nbr_off[p + 1]):
@@ -225,5 +229,8 @@ class FusedTerms:
     def tangential(self, x: np.ndarray, weights: str = "uniform") -> np.ndarray:
         """The tangential relaxation (V, 3) of x (V, 3) float64 (energies.tangential_relaxation)."""
         out = np.empty(x.shape)
-        (_tangential_area if weights == "area" else _tangential)(x, self.faces, self.nbr_off, self.nbr, out)
+        if weights == "area":
+            _tangential_area(x, self.faces, self.nbr_off, self.nbr, AREA_WEIGHT_RATIO, out)
+        else:
+            _tangential(x, self.faces, self.nbr_off, self.nbr, out)
         return out

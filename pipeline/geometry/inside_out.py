@@ -19,6 +19,16 @@ BALL_ROWS_FRACTION of the cut levels. The sphere shrinks into the ball and grows
 limb on its own, a little per level (without the ball, spot's head, far from its body's centre,
 was reached in one level's steps and crumpled).
 
+Grown rows (``[ddk] coarse_to_fine_inside_kind = "grown"``): the flow's levels cut to the inside
+drop pieces at the far ends of limbs and retract them in the last cut rows (beast's feet), and the
+first uncut level is far from the last cut one. Grown rows do without the flow: row k is the part
+of the target's solid within inside distance r_k of the ball's centre (shortest paths through the
+solid, over a voxel grid), r_k growing linearly from the ball's radius to the farthest sample's
+distance, so each row holds the one before and the last is the whole target. A row is sampled as
+the target's samples within r_k and the front, the voxels where the distance crosses r_k moved
+onto it along its gradient, as dense as the target's samples. Limbs grow along their length, at
+their own thickness.
+
 The inside test counts the crossings of a ray with the faces, signed by the faces' orientation:
 the winding number of a closed, outward-oriented mesh about the ray's start, 1 inside, 0
 outside, 2 where two parts of the mesh overlap (ogre's hands pressed into its hips), which
@@ -33,7 +43,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .grid_nn import median_spacing
@@ -42,6 +52,10 @@ from .surface import face_areas
 INSCRIBED_FRACTION = 0.8  # the first cut level is a ball this fraction of the largest ball found inside the target
 BALL_ROWS_FRACTION = 0.25  # the cut levels' ball holds the whole target after this share of the cut rows
 COMPONENT_SPACINGS = 4.0  # samples this many median spacings apart belong to the same piece of a cut level
+VOXEL_SPACINGS = 1.5  # the grown rows' voxel side, in median sample spacings
+# the 13 neighbour offsets of a voxel with a positive first nonzero coordinate: the 26 counted once
+_HALF_OFFSETS = np.array([o for o in np.ndindex(3, 3, 3) if (np.array(o) - 1).any()]) - 1
+_HALF_OFFSETS = _HALF_OFFSETS[[next(c for c in o if c) > 0 for o in _HALF_OFFSETS]]
 _CELLS_PER_SIDE = 64  # the face grid across the rays; a face is listed in every cell its shadow's box touches
 
 
@@ -200,9 +214,86 @@ def cut_to_inside(level_points: np.ndarray, level_normals: np.ndarray, level_sol
     return pts[pick], nrm[pick]
 
 
+def inside_distance(solid: SolidTest, lo: np.ndarray, hi: np.ndarray, h: float,
+                    start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance inside the solid from `start` (3,): the centres (N, 3) of the voxels of side h
+    between corners lo and hi (3,) that lie inside, and their shortest-path lengths (N,) over the
+    inside voxels' 26 neighbours (steps h, sqrt(2) h, sqrt(3) h: exact along the axes and
+    diagonals, at most about 13% longer than a straight line in other directions), from the voxel nearest `start`; inf where the solid does not connect."""
+    shape = np.ceil((hi - lo) / h).astype(np.int64) + 1
+    grid = np.stack(np.meshgrid(*[lo[i] + h * np.arange(shape[i]) for i in range(3)], indexing="ij"), -1)
+    inside = solid.inside(grid.reshape(-1, 3)).reshape(tuple(shape))
+    cells = np.argwhere(inside)
+    index = np.full(tuple(shape), -1, np.int64)
+    index[tuple(cells.T)] = np.arange(len(cells))
+    rows, cols, lengths = [], [], []
+    for offset in _HALF_OFFSETS:
+        other = cells + offset
+        ok = ((other >= 0) & (other < shape)).all(1)
+        a, b = index[tuple(cells[ok].T)], index[tuple(other[ok].T)]
+        rows.append(a[b >= 0])
+        cols.append(b[b >= 0])
+        lengths.append(np.full(int((b >= 0).sum()), h * np.linalg.norm(offset)))
+    n = len(cells)
+    graph = sp.coo_matrix((np.concatenate(lengths), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    centres = lo + h * cells
+    source = int(np.argmin(np.linalg.norm(centres - start, axis=1)))
+    return centres, dijkstra(graph, directed=False, indices=source)
+
+
+def grown_levels(points: np.ndarray, normals: np.ndarray, target_vertices: np.ndarray, faces: np.ndarray,
+                 rows: int, n_points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (rows, n_points, 3) of points and unit normals, float64: row 0 the ball of
+    `inside_out_levels`, row k the part of the target's solid within inside distance r_k of the
+    ball's centre, r_k linear from the ball's radius to the farthest sample's distance (the last row
+    is the whole target), the largest piece kept. points, normals (M, 3): the target's samples;
+    target_vertices (V, 3), faces (F, 3): its closed, outward-oriented mesh."""
+    p, nrm = np.asarray(points, np.float64), np.asarray(normals, np.float64)
+    solid = SolidTest(target_vertices, faces)
+    spacing = median_spacing(p)
+    h = VOXEL_SPACINGS * spacing
+    rng = np.random.default_rng(seed)
+    centre, radius = inscribed_ball(p, nrm, solid)
+    voxels, distance = inside_distance(solid, p.min(0) - 2 * h, p.max(0) + 2 * h, h, centre)
+    reached = np.isfinite(distance)
+    voxels, distance = voxels[reached], distance[reached]
+    tree = cKDTree(voxels)
+    gap, nearest = tree.query(p)
+    sample_distance = distance[nearest] + gap
+    # the distance's gradient at each voxel (least squares over its neighbours): the front's normal
+    near_gap, near = tree.query(voxels, k=27, distance_upper_bound=1.8 * h)
+    valid = np.isfinite(near_gap)
+    near = np.where(valid, near, 0)
+    dx = np.where(valid[..., None], voxels[near] - voxels[:, None], 0.0)
+    dd = np.where(valid, distance[near] - distance[:, None], 0.0)
+    gradient = np.linalg.solve(np.einsum("vki,vkj->vij", dx, dx) + 1e-12 * np.eye(3),
+                               np.einsum("vki,vk->vi", dx, dd)[..., None])[..., 0]
+    gradient /= np.maximum(np.linalg.norm(gradient, axis=1, keepdims=True), 1e-12)
+    area = float(face_areas(target_vertices, faces).sum())
+    front_share = min(1.0, len(p) / area * h * h)  # one voxel per h^2 of front: as dense as the samples
+    first = INSCRIBED_FRACTION * radius
+    last = float(sample_distance.max()) * (1 + 1e-6)
+    out_p = np.empty((rows, n_points, 3))
+    out_n = np.empty((rows, n_points, 3))
+    out_p[0], out_n[0] = ball_samples(centre, first, n_points, rng)
+    for row in range(1, rows):
+        r = first + (last - first) * row / max(rows - 1, 1)
+        shell = (np.abs(distance - r) < 0.5 * h) & (rng.random(len(distance)) < front_share)
+        front = voxels[shell] - (distance[shell] - r)[:, None] * gradient[shell]
+        front_n = gradient[shell]
+        kept = solid.inside(front) if len(front) else np.zeros(0, bool)
+        within = sample_distance < r
+        pts = np.concatenate([p[within], front[kept]])
+        nn = np.concatenate([nrm[within], front_n[kept]])
+        keep = largest_piece(pts, spacing)
+        pick = rng.choice(int(keep.sum()), n_points, replace=int(keep.sum()) < n_points)
+        out_p[row], out_n[row] = pts[keep][pick], nn[keep][pick]
+    return out_p, out_n
+
+
 def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level_vertices: np.ndarray,
                       faces: np.ndarray, points: np.ndarray, normals: np.ndarray, target_vertices: np.ndarray,
-                      rows: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+                      rows: int, seed: int, kind: str = "flow") -> tuple[np.ndarray, np.ndarray]:
     """The first `rows` coarse-to-fine levels cut to the target's inside; the rest unchanged.
 
     Args:
@@ -212,6 +303,8 @@ def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level
         points, normals: (M, 3) the target's samples; target_vertices (V, 3) its mesh on `faces`.
         rows: how many levels to cut (0 <= rows <= L); row 0 becomes a ball inside the target.
         seed: the draws' generator seed.
+        kind: "flow" (the levels cut to the target's inside and a growing ball) or "grown" (the
+            first `rows` rows replaced by `grown_levels`; their level meshes are not read).
 
     Returns:
         points and unit normals (L, M', 3) float32.
@@ -222,6 +315,9 @@ def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level
     out_p = np.array(level_points, np.float64)
     out_n = np.array(level_normals, np.float64)
     if rows == 0:
+        return out_p.astype(np.float32), out_n.astype(np.float32)
+    if kind == "grown":
+        out_p[:rows], out_n[:rows] = grown_levels(points, normals, target_vertices, faces, rows, out_p.shape[1], seed)
         return out_p.astype(np.float32), out_n.astype(np.float32)
     p, nrm = np.asarray(points, np.float64), np.asarray(normals, np.float64)
     target_solid = SolidTest(target_vertices, faces)

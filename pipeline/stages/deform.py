@@ -356,13 +356,19 @@ def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[
     drawn = []
     for row, (m, seed) in enumerate(zip(members, seeds)):
         v, f = _mesh_of(meshes, m, spec)
-        flow = conformal_flow(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, c.coarse_to_fine_growth)
-        lp, ln = level_targets(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
-                               c.coarse_to_fine_growth, flow=flow)
+        if c.coarse_to_fine_inside_kind == "grown" and c.coarse_to_fine_inside == c.coarse_to_fine_levels:
+            # every row is grown inside the target: the flow's levels would not be read
+            flow = np.zeros((c.coarse_to_fine_levels + 1, 0, 3))
+            lp = ln = np.zeros((c.coarse_to_fine_levels, n_points, 3), np.float32)
+        else:
+            flow = conformal_flow(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, c.coarse_to_fine_growth)
+            lp, ln = level_targets(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
+                                   c.coarse_to_fine_growth, flow=flow)
         if c.coarse_to_fine_inside:
             try:
                 lp, ln = inside_out_levels(lp, ln, flow[:0:-1], f, points[row].double().cpu().numpy(),
-                                           normals[row].double().cpu().numpy(), v, c.coarse_to_fine_inside, seed)
+                                           normals[row].double().cpu().numpy(), v, c.coarse_to_fine_inside, seed,
+                                           kind=c.coarse_to_fine_inside_kind)
             except ValueError as exc:
                 raise StageError(f"ddk: shape {m} of {spec.normalized_store}: its levels cannot be cut to its inside "
                                  f"({exc}); check that its mesh is closed with outward faces, or set "
