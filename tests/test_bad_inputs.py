@@ -286,3 +286,15 @@ def test_run_reporting_turns_expected_and_os_errors_into_one_line():
     with pytest.raises(KeyError):
         run_reporting(boom, (ValueError,), fail, KeyError("a bug"))
     assert run_reporting(lambda a, b=0: a + b, (ValueError,), fail, 2, b=3) == 5
+
+
+def test_every_shipped_spec_loads():
+    """Each spec in data_specs/specs passes validation (a field renamed or removed in the code would
+    otherwise break a shipped spec only when a user runs it)."""
+    from data_specs import SPECS_DIR
+
+    specs = sorted(SPECS_DIR.glob("*.toml"))
+    assert len(specs) >= 12
+    for path in specs:
+        spec = load_spec(path)
+        assert spec.experiment.name == path.stem, path
