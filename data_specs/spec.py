@@ -161,7 +161,7 @@ class DDKSection:
     coarse_to_fine_inside: int = 0
     # what those rows are: "flow" (the flow's levels cut to the target's inside and to a growing
     # ball) or "grown" (the target's inside grown from a point deep in it by distance inside it,
-    # the last row the whole target; the flow is not computed when every level is grown)
+    # the last row the whole target: every level is grown, and the flow is not computed)
     coarse_to_fine_inside_kind: str = "flow"
     # Mesh templates: every untangle_every steps, and after the last, the vertices of the faces
     # that intersect other faces (and their one-ring) move half way to their neighbours' mean, a
@@ -264,6 +264,11 @@ class DDKSection:
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
         _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
         _choice(where, "coarse_to_fine_inside_kind", self.coarse_to_fine_inside_kind, INSIDE_KINDS)
+        if self.coarse_to_fine_inside_kind == "grown" and self.coarse_to_fine_inside != self.coarse_to_fine_levels:
+            raise SpecError(f"{where}.coarse_to_fine_inside_kind: 'grown' rows end at the whole target, and the flow's "
+                            f"levels after them would wrap it from outside again; set coarse_to_fine_inside = "
+                            f"coarse_to_fine_levels = {self.coarse_to_fine_levels} (got {self.coarse_to_fine_inside}), "
+                            f"or use 'flow'")
         _choice(where, "solver", self.solver, DDK_SOLVERS)
         _positive(where, "arap_weight_start", self.arap_weight_start)
         _positive(where, "arap_weight_end", self.arap_weight_end)

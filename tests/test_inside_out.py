@@ -120,6 +120,9 @@ def test_spec_refuses_more_inside_levels_than_levels():
     DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=4).check("ddk")
     with pytest.raises(SpecError, match=r"ddk\.coarse_to_fine_inside_kind: 'outside' is not one of"):
         DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=4, coarse_to_fine_inside_kind="outside").check("ddk")
+    with pytest.raises(SpecError, match=r"ddk\.coarse_to_fine_inside_kind: 'grown' rows end at the whole target.*= 4 \(got 2\)"):
+        DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=2, coarse_to_fine_inside_kind="grown").check("ddk")
+    DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=4, coarse_to_fine_inside_kind="grown").check("ddk")
 
 
 def test_the_kernel_grows_out_from_inside_the_target():

@@ -356,8 +356,8 @@ def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[
     drawn = []
     for row, (m, seed) in enumerate(zip(members, seeds)):
         v, f = _mesh_of(meshes, m, spec)
-        if c.coarse_to_fine_inside_kind == "grown" and c.coarse_to_fine_inside == c.coarse_to_fine_levels:
-            # every row is grown inside the target: the flow's levels would not be read
+        if c.coarse_to_fine_inside_kind == "grown":
+            # every row is grown inside the target (the spec's check): the flow's levels would not be read
             flow = np.zeros((c.coarse_to_fine_levels + 1, 0, 3))
             lp = ln = np.zeros((c.coarse_to_fine_levels, n_points, 3), np.float32)
         else:
