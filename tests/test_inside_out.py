@@ -125,6 +125,17 @@ def test_spec_refuses_more_inside_levels_than_levels():
     DDKSection(coarse_to_fine_levels=4, coarse_to_fine_inside=4, coarse_to_fine_inside_kind="grown").check("ddk")
 
 
+def _spiky_target():
+    """The ball with six spikes of test_scale_space (3000 vertices) and 4000 samples of it:
+    (vertices, faces, points, normals)."""
+    from test_scale_space import _spiky
+
+    target_v, target_f = _spiky(3000)
+    target = trimesh.Trimesh(target_v, target_f, process=False)
+    points, face_index = trimesh.sample.sample_surface(target, 4000, seed=0)
+    return target_v, target_f, points, target.face_normals[face_index]
+
+
 def test_the_kernel_grows_out_from_inside_the_target():
     """Sphere (642 vertices) to the ball with six spikes of test_scale_space, 12 flow levels: with the
     first 8 cut to the target's inside, the sphere is inside the target after the first level's 30
@@ -137,13 +148,10 @@ def test_the_kernel_grows_out_from_inside_the_target():
     from pipeline.geometry.template import sphere_mesh
     from pipeline.geometry.topology import topology_from_faces
     from pipeline.quality import mesh_quality
-    from test_scale_space import MESH, _spiky
+    from test_scale_space import MESH
 
     v, f = sphere_mesh(642)
-    target_v, target_f = _spiky(3000)
-    target = trimesh.Trimesh(target_v, target_f, process=False)
-    points, face_index = trimesh.sample.sample_surface(target, 4000, seed=0)
-    normals = target.face_normals[face_index]
+    target_v, target_f, points, normals = _spiky_target()
     flow = conformal_flow(target_v, target_f, 12, 0.0025, 1.0)
     lp, ln = level_targets(target_v, target_f, 12, 0.0025, 4000, seed=0, flow=flow)
     solid = SolidTest(target_v, target_f)
@@ -194,12 +202,7 @@ def test_grown_levels_start_from_a_ball_hold_each_other_and_end_at_the_target():
     """The ball with six spikes grown from inside over 8 rows: row 0 a ball inside the target, every
     row inside the target (its samples within a sample spacing of it or inside), the share of the
     target's samples each row reaches never falling, and the last row the whole target."""
-    from test_scale_space import _spiky
-
-    target_v, target_f = _spiky(3000)
-    target = trimesh.Trimesh(target_v, target_f, process=False)
-    points, face_index = trimesh.sample.sample_surface(target, 4000, seed=0)
-    normals = target.face_normals[face_index]
+    target_v, target_f, points, normals = _spiky_target()
     p, n = grown_levels(points, normals, target_v, target_f, 8, 3000, seed=0)
     assert p.shape == n.shape == (8, 3000, 3) and np.allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-6)
     solid = SolidTest(target_v, target_f)
@@ -226,13 +229,10 @@ def test_the_kernel_grows_out_through_grown_rows():
     from pipeline.geometry.template import sphere_mesh
     from pipeline.geometry.topology import topology_from_faces
     from pipeline.quality import mesh_quality
-    from test_scale_space import MESH, _spiky
+    from test_scale_space import MESH
 
     v, f = sphere_mesh(642)
-    target_v, target_f = _spiky(3000)
-    target = trimesh.Trimesh(target_v, target_f, process=False)
-    points, face_index = trimesh.sample.sample_surface(target, 4000, seed=0)
-    normals = target.face_normals[face_index]
+    target_v, target_f, points, normals = _spiky_target()
     flow = conformal_flow(target_v, target_f, 12, 0.0025, 1.0)
     lp, ln = level_targets(target_v, target_f, 12, 0.0025, 4000, seed=0, flow=flow)
     template = torch.tensor(v, dtype=torch.float32)
