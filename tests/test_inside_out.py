@@ -237,8 +237,9 @@ def test_the_kernel_grows_out_through_grown_rows():
     lp, ln = level_targets(target_v, target_f, 12, 0.0025, 4000, seed=0, flow=flow)
     template = torch.tensor(v, dtype=torch.float32)
     out = {}
-    for kind, rows in (("flow", 0), ("grown", 12)):
-        p, n = inside_out_levels(lp, ln, flow[:0:-1], target_f, points, normals, target_v, rows, seed=0, kind=kind)
+    rows = {"flow": inside_out_levels(lp, ln, flow[:0:-1], target_f, points, normals, target_v, 0, seed=0),
+            "grown": [a.astype(np.float32) for a in grown_levels(points, normals, target_v, target_f, 12, 4000, 0)]}
+    for kind, (p, n) in rows.items():
         cfg = DDKConfig(steps=600, interval=10, relaxation_steps=40, coarse_to_fine_levels=12, **MESH)
         out[kind] = DeformationKernel(cfg, template, topology_from_faces(f, len(v))).run(
             torch.tensor(points, dtype=torch.float32)[None], torch.tensor(normals, dtype=torch.float32)[None], [0],

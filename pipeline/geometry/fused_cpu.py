@@ -140,18 +140,25 @@ def vertex_normals_into(x, faces, out):
 
 
 @numba.njit(nogil=True, cache=True)
-def _tangential(x, faces, nbr_off, nbr, out):
-    """out = the tangential part of the umbrella vector of every vertex (energies.tangential_relaxation)."""
+def _tangential(x, faces, nbr_off, nbr, weight, out):
+    """out = the tangential part of the umbrella vector of every vertex, its neighbours' mean weighted
+    by `weight` (V,) (energies.tangential_relaxation: all ones for "uniform", the clipped vertex
+    areas for "area"; with ones the sums and the mean are exactly the unweighted ones)."""
     V = x.shape[0]
     nrm = np.empty((V, 3))
     vertex_normals_into(x, faces, nrm)
     for p in range(V):
-        n = nbr_off[p + 1] - nbr_off[p]
-        ux, uy, uz = _ring_sum(x, nbr_off, nbr, p)
-        d = max(n, 1)
-        ux = ux / d - x[p, 0]
-        uy = uy / d - x[p, 1]
-        uz = uz / d - x[p, 2]
+        sx, sy, sz, total = 0.0, 0.0, 0.0, 0.0
+        for i in range(nbr_off[p], nbr_off[p + 1]):
+            q = nbr[i]
+            sx += weight[q] * x[q, 0]
+            sy += weight[q] * x[q, 1]
+            sz += weight[q] * x[q, 2]
+            total += weight[q]
+        total = max(total, 1e-300)
+        ux = sx / total - x[p, 0]
+        uy = sy / total - x[p, 1]
+        uz = sz / total - x[p, 2]
         nx, ny, nz = nrm[p, 0], nrm[p, 1], nrm[p, 2]
         dot = ux * nx + uy * ny + uz * nz
         out[p, 0] = ux - dot * nx
@@ -160,14 +167,10 @@ def _tangential(x, faces, nbr_off, nbr, out):
 
 
 @numba.njit(nogil=True, cache=True)
-def _tangential_area(x, faces, nbr_off, nbr, ratio, out):
-    """out = the tangential part of the area-weighted umbrella vector of every vertex (each
-    neighbour weighted by its vertex area, clipped to within `ratio` of the median;
-    energies.tangential_relaxation with weights "area")."""
-    V = x.shape[0]
-    nrm = np.empty((V, 3))
-    vertex_normals_into(x, faces, nrm)
-    area = np.zeros(V)
+def _clipped_vertex_areas(x, faces, ratio):
+    """(V,) a third of the area of the faces around each vertex (energies.vertex_areas), clipped to
+    within `ratio` of their median."""
+    area = np.zeros(x.shape[0])
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         e1x, e1y, e1z = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
@@ -180,24 +183,7 @@ def _tangential_area(x, faces, nbr_off, nbr, ratio, out):
         area[b] += third
         area[c] += third
     median = np.median(area)
-    area = np.minimum(np.maximum(area, median / ratio), median * ratio)
-    for p in range(V):
-        sx, sy, sz, total = 0.0, 0.0, 0.0, 0.0
-        for i in range(nbr_off[p], nbr_off[p + 1]):
-            q = nbr[i]
-            sx += area[q] * x[q, 0]
-            sy += area[q] * x[q, 1]
-            sz += area[q] * x[q, 2]
-            total += area[q]
-        total = max(total, 1e-300)
-        ux = sx / total - x[p, 0]
-        uy = sy / total - x[p, 1]
-        uz = sz / total - x[p, 2]
-        nx, ny, nz = nrm[p, 0], nrm[p, 1], nrm[p, 2]
-        dot = ux * nx + uy * ny + uz * nz
-        out[p, 0] = ux - dot * nx
-        out[p, 1] = uy - dot * ny
-        out[p, 2] = uz - dot * nz
+    return np.minimum(np.maximum(area, median / ratio), median * ratio)
 
 
 class FusedTerms:
@@ -229,8 +215,7 @@ class FusedTerms:
     def tangential(self, x: np.ndarray, weights: str = "uniform") -> np.ndarray:
         """The tangential relaxation (V, 3) of x (V, 3) float64 (energies.tangential_relaxation)."""
         out = np.empty(x.shape)
-        if weights == "area":
-            _tangential_area(x, self.faces, self.nbr_off, self.nbr, AREA_WEIGHT_RATIO, out)
-        else:
-            _tangential(x, self.faces, self.nbr_off, self.nbr, out)
+        weight = (_clipped_vertex_areas(x, self.faces, AREA_WEIGHT_RATIO) if weights == "area"
+                  else np.ones(x.shape[0]))
+        _tangential(x, self.faces, self.nbr_off, self.nbr, weight, out)
         return out

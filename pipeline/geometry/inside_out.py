@@ -293,7 +293,7 @@ def grown_levels(points: np.ndarray, normals: np.ndarray, target_vertices: np.nd
 
 def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level_vertices: np.ndarray,
                       faces: np.ndarray, points: np.ndarray, normals: np.ndarray, target_vertices: np.ndarray,
-                      rows: int, seed: int, kind: str = "flow") -> tuple[np.ndarray, np.ndarray]:
+                      rows: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """The first `rows` coarse-to-fine levels cut to the target's inside; the rest unchanged.
 
     Args:
@@ -303,8 +303,6 @@ def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level
         points, normals: (M, 3) the target's samples; target_vertices (V, 3) its mesh on `faces`.
         rows: how many levels to cut (0 <= rows <= L); row 0 becomes a ball inside the target.
         seed: the draws' generator seed.
-        kind: "flow" (the levels cut to the target's inside and a growing ball) or "grown" (the
-            first `rows` rows replaced by `grown_levels`; their level meshes are not read).
 
     Returns:
         points and unit normals (L, M', 3) float32.
@@ -315,9 +313,6 @@ def inside_out_levels(level_points: np.ndarray, level_normals: np.ndarray, level
     out_p = np.array(level_points, np.float64)
     out_n = np.array(level_normals, np.float64)
     if rows == 0:
-        return out_p.astype(np.float32), out_n.astype(np.float32)
-    if kind == "grown":
-        out_p[:rows], out_n[:rows] = grown_levels(points, normals, target_vertices, faces, rows, out_p.shape[1], seed)
         return out_p.astype(np.float32), out_n.astype(np.float32)
     p, nrm = np.asarray(points, np.float64), np.asarray(normals, np.float64)
     target_solid = SolidTest(target_vertices, faces)

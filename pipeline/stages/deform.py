@@ -33,7 +33,7 @@ from rich.console import Console
 from data_specs import Spec, StoreError, create_store, snap_to_quantum, validate_store, write_shape
 
 from ..geometry.ddk import DDKConfig, DeformationKernel
-from ..geometry.inside_out import inside_out_levels
+from ..geometry.inside_out import grown_levels, inside_out_levels
 from ..geometry.scale_space import conformal_flow, level_targets
 from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
@@ -356,19 +356,19 @@ def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[
     drawn = []
     for row, (m, seed) in enumerate(zip(members, seeds)):
         v, f = _mesh_of(meshes, m, spec)
-        if c.coarse_to_fine_inside_kind == "grown":
-            # every row is grown inside the target (the spec's check): the flow's levels would not be read
-            flow = np.zeros((c.coarse_to_fine_levels + 1, 0, 3))
-            lp = ln = np.zeros((c.coarse_to_fine_levels, n_points, 3), np.float32)
-        else:
+        grown = c.coarse_to_fine_inside_kind == "grown"  # every level grown (the spec's check): no flow
+        if not grown:
             flow = conformal_flow(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, c.coarse_to_fine_growth)
             lp, ln = level_targets(v, f, c.coarse_to_fine_levels, c.coarse_to_fine_dt, n_points, seed,
                                    c.coarse_to_fine_growth, flow=flow)
         if c.coarse_to_fine_inside:
+            p, n = points[row].double().cpu().numpy(), normals[row].double().cpu().numpy()
             try:
-                lp, ln = inside_out_levels(lp, ln, flow[:0:-1], f, points[row].double().cpu().numpy(),
-                                           normals[row].double().cpu().numpy(), v, c.coarse_to_fine_inside, seed,
-                                           kind=c.coarse_to_fine_inside_kind)
+                if grown:
+                    lp, ln = (a.astype(np.float32) for a in grown_levels(p, n, v, f, c.coarse_to_fine_levels,
+                                                                         n_points, seed))
+                else:
+                    lp, ln = inside_out_levels(lp, ln, flow[:0:-1], f, p, n, v, c.coarse_to_fine_inside, seed)
             except ValueError as exc:
                 raise StageError(f"ddk: shape {m} of {spec.normalized_store}: its levels cannot be cut to its inside "
                                  f"({exc}); check that its mesh is closed with outward faces, or set "

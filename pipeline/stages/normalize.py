@@ -23,7 +23,7 @@ from data_specs import SPLITS, Spec
 
 from ..geometry.normalize import normalize_vertices
 from ..geometry.surface import sample_surface
-from ..io.meshes import InputError, clean_mesh, decimate, file_sha256, load_mesh
+from ..io.meshes import InputError, clean_mesh, decimate, load_mesh
 from ..progress import progress_bar
 from ..sources import Loaded, Source, discover_sources, hashed_split, shape_seed
 from .interim import (StageError, content_fingerprint, files_bytes, files_fingerprint, is_up_to_date, open_checked,
@@ -177,12 +177,7 @@ def _same_bytes(g: zarr.Group, spec: Spec, sources) -> bool:
     if spec.template.kind == "given" and not same_bytes(g.attrs.get("template_bytes"), [spec.template.path]):
         return False
     paths = [str(p) for p in g["source_path"][:]]
-    if paths != [s.path for s in sources]:
-        return False
-    try:
-        return all(file_sha256(p) == str(h) for p, h in zip(paths, g["source_sha256"][:]))
-    except OSError:
-        return False
+    return paths == [s.path for s in sources] and same_bytes(dict(zip(paths, map(str, g["source_sha256"][:]))), paths)
 
 
 def _record_inputs(store: Path, inputs: str) -> None:

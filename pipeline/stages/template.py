@@ -83,25 +83,25 @@ def given_files(spec: Spec) -> list:
     return [spec.template.path, *(basis_files(spec) if spec.template.basis else [])]
 
 
-def given_files_fingerprint(spec: Spec) -> str:
+def given_files_fingerprint(paths: list) -> str:
     """For a given template: the fingerprint (:func:`.interim.files_fingerprint`: path, size,
-    mtime) of `given_files`, so that an edited mesh rebuilds template.zarr; "" for the other kinds."""
-    files = given_files(spec)
-    return files_fingerprint(files) if files else ""
+    mtime) of its files (`given_files`), so that an edited mesh rebuilds template.zarr; "" for the
+    other kinds (no files)."""
+    return files_fingerprint(paths) if paths else ""
 
 
-def _new_times_only(store: Path, spec: Spec, sha: str, norm_part: str, files: str) -> bool:
-    """Whether template.zarr is out of date only because the given files got new times, not new
-    bytes (a copied or re-mounted dataset): built for this spec and normalized store, with the
-    given files' recorded sha256 (`files_bytes`) matching them. Then their new fingerprint `files`
-    is recorded (a read-only store is left as it is and checked by bytes each time)."""
+def _new_times_only(store: Path, paths: list, sha: str, norm_part: str, files: str) -> bool:
+    """Whether template.zarr is out of date only because the given files `paths` got new times, not
+    new bytes (a copied or re-mounted dataset): built for this spec and normalized store, with the
+    files' recorded sha256 (`files_bytes`) matching them. Then their new fingerprint `files` is
+    recorded (a read-only store is left as it is and checked by bytes each time)."""
     if not files or not store.exists():
         return False
     g = zarr.open_group(str(store), mode="r")
     attrs = g.attrs
     if (attrs.get("spec_sha256") != sha or not attrs.get("complete")
             or attrs.get("upstream_sha256") != f"{norm_part}|files:{attrs.get('files_sha256', '')}"
-            or not same_bytes(attrs.get("files_bytes"), given_files(spec))):
+            or not same_bytes(attrs.get("files_bytes"), paths)):
         return False
     try:
         zarr.open_group(str(store), mode="r+").attrs.update(
@@ -162,13 +162,14 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
     sha = template_sha256(spec)
     # the average and a given template are built from the normalized shapes: rebuilt when they change
     norm = read_normalized(spec) if spec.template.kind in ("average", "given") else None
-    files = given_files_fingerprint(spec)
+    paths = given_files(spec)
+    files = given_files_fingerprint(paths)
     norm_part = content_sha256(norm) if norm is not None else ""
     upstream = norm_part + (f"|files:{files}" if files else "")
     if not force and is_up_to_date(store, sha, upstream):
         console.print(f"template: {store} is up to date; --force rebuilds it")
         return store
-    if not force and _new_times_only(store, spec, sha, norm_part, files):
+    if not force and _new_times_only(store, paths, sha, norm_part, files):
         console.print(f"template: {store} is up to date: the given files' times changed, not their bytes; "
                       "--force rebuilds it")
         return store
@@ -190,7 +191,7 @@ def run_template(spec: Spec, force: bool = False, console: Console | None = None
                    else content_fingerprint(tmpl.vertices, faces, basis))
     g.attrs.update({"stage": "template", "kind": tmpl.kind, "spec_sha256": sha, "complete": True,
                     "upstream_sha256": upstream, "content_sha256": fingerprint, "files_sha256": files,
-                    "files_bytes": files_bytes(given_files(spec)),
+                    "files_bytes": files_bytes(paths),
                     "basis_names": list(tmpl.basis_names)})
     publish(partial, store)
     _export(spec, tmpl, console)
@@ -216,12 +217,13 @@ def read_template(spec: Spec) -> Template:
     """template.zarr of `spec`, refused when it was built for another spec or (stores that record
     it) from a given template or basis files that have changed since."""
     rerun = f"ddm-pipeline template {spec.path}"
-    g = open_checked(spec.template_store, template_sha256(spec), rerun)
+    sha = template_sha256(spec)
+    g = open_checked(spec.template_store, sha, rerun)
     recorded = g.attrs.get("files_sha256")
-    files = given_files_fingerprint(spec)
+    paths = given_files(spec)
+    files = given_files_fingerprint(paths)
     norm_part = str(g.attrs.get("upstream_sha256", "")).split("|files:")[0]
-    if recorded and recorded != files and not _new_times_only(spec.template_store, spec, template_sha256(spec),
-                                                              norm_part, files):
+    if recorded and recorded != files and not _new_times_only(spec.template_store, paths, sha, norm_part, files):
         raise StageError(f"{spec.template_store}: {spec.template.path} or a [template] basis file changed since it "
                          f"was built; rerun `{rerun}` (and the ddk stage after it)")
     basis = np.asarray(g["basis"][:]) if "basis" in g else None  # stores written before the basis have none
