@@ -429,6 +429,17 @@ class Spec:
             out[f.name] = _jsonable(dataclasses.asdict(getattr(self, f.name)))
         return out
 
+    def to_toml(self) -> str:
+        """The spec as a TOML file's text, every field written out: `load_spec` of it gives an
+        equal spec (a spec changed with `replace` can be saved and run by path, e.g. by the
+        shards of `ddm-pipeline precompute --jobs`)."""
+        lines = []
+        for section, table in self.to_dict().items():
+            lines.append(f"[{section}]")
+            lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+            lines.append("")
+        return "\n".join(lines)
+
     def precompute_dict(self) -> dict[str, Any]:
         """The sections that determine the trajectories (train/sample excluded)."""
         d = self.to_dict()
@@ -576,6 +587,19 @@ def _jsonable(d: Any) -> Any:
     if isinstance(d, list | tuple):
         return [_jsonable(v) for v in d]
     return d
+
+
+def _toml_value(value: Any) -> str:
+    """One spec value (str, bool, int, finite float or a list of them) as TOML."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string: the same escapes
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"a spec value of type {type(value).__name__} has no TOML form: {value!r}")
 
 
 def _choice(where: str, name: str, value: str, allowed: tuple[str, ...]) -> None:

@@ -288,6 +288,33 @@ def test_run_reporting_turns_expected_and_os_errors_into_one_line():
     assert run_reporting(lambda a, b=0: a + b, (ValueError,), fail, 2, b=3) == 5
 
 
+def test_every_shipped_spec_saves_as_toml_and_loads_back_equal(tmp_path):
+    """Spec.to_toml writes every field; the file loads to an equal spec (and one changed with
+    `replace` saves its change)."""
+    from data_specs import SPECS_DIR
+
+    for path in sorted(SPECS_DIR.glob("*.toml")):
+        spec = load_spec(path)
+        out = tmp_path / path.name
+        out.write_text(spec.to_toml())
+        assert load_spec(out) == spec, path
+        assert load_spec(out).precompute_sha256() == spec.precompute_sha256(), path
+    changed = load_spec(SPECS_DIR / "mesh_shared.toml").replace("source", path="/elsewhere/*.obj")
+    out.write_text(changed.to_toml())
+    assert load_spec(out).source.path == "/elsewhere/*.obj"
+
+
+def test_jobs_refuse_a_spec_that_differs_from_its_file(tmp_path):
+    """The shards of `--jobs` reload the spec's file: a spec changed after loading would have them
+    run the file's settings into the same store. Refused, with the fix."""
+    from data_specs import SPECS_DIR
+    from pipeline.stages.deform import run_ddk_jobs
+
+    spec = load_spec(SPECS_DIR / "mesh_demo.toml").replace("experiment", output=str(tmp_path / "run"))
+    with pytest.raises(ValueError, match=r"mesh_demo\.toml.*to_toml"):
+        run_ddk_jobs(spec, 2, device="cpu")
+
+
 def test_every_shipped_spec_loads():
     """Each spec in data_specs/specs passes validation (a field renamed or removed in the code would
     otherwise break a shipped spec only when a user runs it)."""

@@ -30,7 +30,7 @@ import torch
 import zarr
 from rich.console import Console
 
-from data_specs import Spec, StoreError, create_store, snap_to_quantum, validate_store, write_shape
+from data_specs import Spec, StoreError, create_store, load_spec, snap_to_quantum, validate_store, write_shape
 
 from ..geometry.ddk import DDKConfig, DeformationKernel
 from ..geometry.inside_out import grown_levels, inside_out_levels
@@ -422,9 +422,12 @@ def run_ddk_jobs(spec: Spec, jobs: int, device: str = "auto", workers: int = 1, 
     console = console or Console()
     if jobs <= 1:
         return run_ddk(spec, Shard(), device=device, workers=workers, force=force, console=console)
-    open_or_create_store(spec, force, console)
     if not spec.path:
         raise ValueError("--jobs needs a spec loaded from a file (the shards reload it)")
+    if load_spec(spec.path) != spec:  # a spec changed in code (Spec.replace): the shards would run the file's
+        raise ValueError(f"--jobs: the shards reload {spec.path}, and the spec to run differs from it (changed after "
+                         f"loading); write it to a file first (Path(...).write_text(spec.to_toml())) or run one job")
+    open_or_create_store(spec, force, console)
     logs, children = [], []
     for i in range(1, jobs):
         log = spec.output_dir / f"ddk_shard_{i}.log"
