@@ -8,7 +8,8 @@ of capsules and ellipsoids (a signed-distance expression), meshed by pymeshlab's
 (marching cubes) and decimated to 20,000 faces, then checked to be closed, edge-manifold and of
 genus 0 (a sphere can only become a genus-0 shape). Then, for every spec (by default
 `mesh_shared.toml` and `mesh_shared_grown.toml`), the spec's three stages run on the quadrupeds in
-DIR/<spec name>/ (its `[source] path` and `[experiment] output` replaced; nothing else changed) and
+DIR/<spec name>/ (its `[source] path` and `[experiment] output` replaced, and `[ddk] batch_size` 1 so
+that the processes share the two shapes; nothing else changed) and
 `ddm-pipeline quality`'s columns are printed per shape: inverted faces and the off-target area in
 %, self-intersecting faces, the chamfer over its sampling floor, and whether the mesh stayed
 edge-manifold and watertight with its Euler characteristic. Issue #14's goals: under 1% inverted,
@@ -153,10 +154,11 @@ def run_spec(spec_path: Path, meshes: Path, out: Path, jobs: int) -> tuple[list[
     from pipeline.quality_report import store_quality
 
     spec = (load_spec(spec_path).replace("source", path=str(meshes / "*.obj"), split_fractions=(1.0, 0.0, 0.0))
-            .replace("experiment", output=str(out)))
+            .replace("experiment", output=str(out))
+            .replace("ddk", batch_size=1))  # one shape per batch: --jobs shares the few shapes between processes
     out.mkdir(parents=True, exist_ok=True)
     written = out / spec_path.name  # the shards of --jobs reload the spec from its file
-    written.write_text(f"# {spec_path} with [source] path and [experiment] output replaced by bench.thin_parts\n"
+    written.write_text(f"# {spec_path} with [source] path, [experiment] output and [ddk] batch_size replaced by bench.thin_parts\n"
                        + spec.to_toml())
     spec = load_spec(written)
     t0 = time.perf_counter()
