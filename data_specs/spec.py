@@ -146,6 +146,11 @@ class DDKSection:
     # areas ("area": vertices drawn toward sparse parts, even area per vertex; a closer fit to thin
     # parts and detail, more folds: data_specs/README.md, "Sphere to mesh, area-weighted relaxation")
     tangential_weights: str = "uniform"
+    # Mesh templates: the edge term's weight on an edge with an end off the current target (farther
+    # than 2 sample spacings from its nearest target point, fully off beyond 4, linear between) is
+    # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
+    # point holds is under less tension (data_specs/README.md, "Sphere to mesh on thin parts")
+    lambda_e_off_target: float = 1.0
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -218,6 +223,9 @@ class DDKSection:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise SpecError(f"{where}.{name}: the fraction of the umbrella vector's tangential part a "
                                 f"vertex moves per step must lie in [0, 1] (0 = off), got {getattr(self, name)}")
+        if not 0.0 <= self.lambda_e_off_target <= 1.0:
+            raise SpecError(f"{where}.lambda_e_off_target: the factor on lambda_e where an edge leaves the target "
+                            f"must lie in [0, 1] (1 = off), got {self.lambda_e_off_target}")
         _at_least(where, "coarse_to_fine_levels", self.coarse_to_fine_levels, 0)
         _positive(where, "coarse_to_fine_dt", self.coarse_to_fine_dt)
         _positive(where, "coarse_to_fine_growth", self.coarse_to_fine_growth)
@@ -499,7 +507,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
             "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
-            "coarse_to_fine_inside_kind"),
+            "coarse_to_fine_inside_kind", "lambda_e_off_target"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -135,6 +135,8 @@ def _face_spec(tmp_path, ddk: str):
     ('tangential_smoothing = 1.5', "ddk.tangential_smoothing"),
     ('tangential_smoothing = -0.1', "ddk.tangential_smoothing"),
     ('tangential_smoothing_end = 2.0', "ddk.tangential_smoothing_end"),
+    ('lambda_e_off_target = 1.5', "ddk.lambda_e_off_target"),
+    ('lambda_e_off_target = -0.5', "ddk.lambda_e_off_target"),
 ])
 def test_bad_arap_fields_are_named(tmp_path, ddk, field):
     section, name = field.split(".")

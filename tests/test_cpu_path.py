@@ -293,3 +293,43 @@ def test_compiled_kernel_on_point_clouds_matches_torch():
         g_ref, _ = plain.gradient(x, prepared, False)
         assert float((g_fast - g_ref).abs().max()) <= 1e-4 * float(g_ref.abs().max())
         x = compiled.step(x, prepared, j, gens, state)
+
+
+def test_edges_off_the_target_are_slackened_on_both_paths(mesh_case):
+    """lambda_e_off_target < 1: the gradient changes by lambda_e (f_e - 1) on the edges whose ends
+    lie off the target (f_e from `slack_edge_factors`), not at all where every edge of a vertex
+    lies on it; the compiled and the torch path agree."""
+    template, topo, _, _, _ = mesh_case
+    # the target: the upper half of the template's surface; x: the template, slightly moved
+    pts, face = trimesh.sample.sample_surface(trimesh.Trimesh(template.numpy(), topo.faces.numpy(), process=False),
+                                              4000, seed=1)
+    upper = pts[:, 2] > 0
+    y = torch.tensor(pts[upper], dtype=torch.float32)[None]
+    normals = torch.nn.functional.normalize(y, dim=-1)
+    x = template[None] + 0.005 * torch.randn(template[None].shape, generator=torch.Generator().manual_seed(2))
+    base = DDKConfig(steps=10, interval=5, relaxation_steps=50.0, **MESH)
+    slack = DDKConfig(steps=10, interval=5, relaxation_steps=50.0, lambda_e_off_target=0.25, **MESH)
+    plain = DeformationKernel(base, template, topo, compiled=False)
+    grads = {}
+    for name, kernel in (("torch", DeformationKernel(slack, template, topo, compiled=False)),
+                         ("compiled", DeformationKernel(slack, template, topo))):
+        targets = kernel.prepare(y, normals)
+        grads[name] = kernel.gradient(x, targets, True, {} if name == "compiled" else None)[0]
+    targets = plain.prepare(y, normals)
+    g_plain = plain.gradient(x, targets, True)[0]
+    d = torch.from_numpy(cKDTree(y[0].double().numpy()).query(x[0].double().numpy())[0])[None]
+    spacing = median_spacing(y[0].double().numpy())
+    off = E.off_target_ramp(d, spacing)
+    assert 0.1 < float((off > 0).double().mean()) < 0.9  # both kinds of vertex are there
+    factors = E.slack_edge_factors(off, topo.to("cpu", torch.float64), 0.25)
+    expected = g_plain.double() + MESH["lambda_e"] * E.weighted_edge_length_grad(
+        x.double(), topo.to("cpu", torch.float64), factors - 1.0) / base.tau
+    scale = float(g_plain.abs().max())
+    for name, g in grads.items():
+        assert float((g.double() - expected).abs().max()) <= 1e-4 * scale, name
+    touched = torch.zeros(x.shape[1], dtype=torch.bool)
+    for (i, j), f in zip(topo.edges.tolist(), factors[0].tolist()):
+        if f < 1.0:
+            touched[i] = touched[j] = True
+    assert float((grads["torch"] - g_plain)[0, ~touched].abs().max()) <= 1e-6 * scale
+    assert float((grads["torch"] - g_plain)[0, touched].abs().max()) > 1e-2 * scale

@@ -318,3 +318,36 @@ def test_area_weighted_relaxation_evens_out_the_area_per_vertex():
             x = x / x.norm(dim=-1, keepdim=True)  # back on the ellipsoid
         relaxed[weights] = spread(x)
     assert relaxed["area"] < 0.5 * spread(bunched) and relaxed["area"] < 0.5 * relaxed["uniform"], relaxed
+
+
+def test_weighted_edge_length_hand_value_and_gradient(tetra):
+    x, topo = tetra
+    # edges in topo.edges order; weight 2 on the first, 0 on the last, 1 elsewhere
+    w = torch.ones((1, 6), dtype=torch.float64)
+    w[0, 0], w[0, 5] = 2.0, 0.0
+    lengths = ((x[0, topo.edges[:, 0]] - x[0, topo.edges[:, 1]]) ** 2).sum(-1)
+    assert lengths.sum().item() == pytest.approx(9.0)
+    expected = 9.0 + lengths[0].item() - lengths[5].item()
+    assert E.weighted_edge_length(x, topo, w).item() == pytest.approx(expected)
+    # weights of one are the plain edge term
+    ones = torch.ones((1, 6), dtype=torch.float64)
+    assert torch.allclose(E.weighted_edge_length_grad(x, topo, ones), E.edge_length_grad(x, topo))
+    xr, topo_r = _random_mesh()
+    wr = torch.rand((1, topo_r.edges.shape[0]), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda z: E.weighted_edge_length(z, topo_r, wr), (xr.clone().requires_grad_(True),),
+                                    eps=1e-6, atol=1e-5)
+    h, e = 1e-6, torch.zeros_like(xr)
+    e[0, 11, 2] = h
+    fd = (E.weighted_edge_length(xr + e, topo_r, wr) - E.weighted_edge_length(xr - e, topo_r, wr)).item() / (2 * h)
+    assert fd == pytest.approx(E.weighted_edge_length_grad(xr, topo_r, wr)[0, 11, 2].item(), rel=1e-6)
+
+
+def test_off_target_ramp_and_slack_factors_hand_values(tetra):
+    _, topo = tetra
+    d = torch.tensor([[0.0, 0.2, 0.3, 0.5]], dtype=torch.float64)  # spacing 0.1: 0, 2, 3 and 5 spacings
+    off = E.off_target_ramp(d, 0.1)
+    assert torch.allclose(off, torch.tensor([[0.0, 0.0, 0.5, 1.0]], dtype=torch.float64))
+    factors = E.slack_edge_factors(off, topo, 0.25)
+    for (i, j), f in zip(topo.edges.tolist(), factors[0].tolist()):
+        worst = round(max(off[0, i].item(), off[0, j].item()), 6)
+        assert f == pytest.approx({0.0: 1.0, 0.5: 0.625, 1.0: 0.25}[worst])

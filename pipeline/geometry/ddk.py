@@ -186,6 +186,11 @@ class DDKConfig(DDKSection):
         return self._linear(self.noise_std_start, self.noise_std_end, j)
 
 
+# lambda_e_off_target: a vertex is on its target within the first many sample spacings of its
+# nearest target point and fully off beyond the second (the quality report's membranes lie beyond 4)
+OFF_TARGET_SPACINGS = (2.0, 4.0)
+
+
 @dataclass
 class Targets:
     """A batch of target shapes prepared for repeated nearest-neighbour queries."""
@@ -205,6 +210,9 @@ class Targets:
     reference: torch.Tensor | None = None
     basis_weights: torch.Tensor | None = None
     basis_used: list[bool] | None = None  # per shape: the fit is nearer the samples than the template
+    # lambda_e_off_target < 1: per shape, the median spacing of its points (B, 1), which says how
+    # far off the target a vertex is
+    spacing: torch.Tensor | None = None
 
 
 @dataclass
@@ -268,6 +276,7 @@ class DeformationKernel:
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
         self._untangler = Untangler(self.topology) if config.untangle_every > 0 else None
+        self._slack_edges = self.topology is not None and config.lambda_e > 0 and config.lambda_e_off_target < 1.0
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
         self._template_spacing = median_spacing(template.detach().double().cpu().numpy()) if self._fused else 0.0
@@ -302,8 +311,13 @@ class DeformationKernel:
         reference = basis_weights = used = None
         if self._basis is not None:
             reference, basis_weights, used = self._fit_basis(points, normals)
+        spacing = None
+        if self._slack_edges:
+            trees = index.trees or [None] * len(points)
+            spacing = torch.tensor([[median_spacing(y, tree)] for y, tree in
+                                    zip(points.detach().double().cpu().numpy(), trees)]).to(points)
         return Targets(points, normals, index, borders=borders, reference=reference, basis_weights=basis_weights,
-                       basis_used=used)
+                       basis_used=used, spacing=spacing)
 
     def _sampling_floor(self, n_points: int) -> float:
         """The chamfer of the template against n_points of its own surface samples: what a
@@ -355,7 +369,7 @@ class DeformationKernel:
         if self._fused is not None and state is not None:
             return self._gradient_compiled(x, targets, chamfer, state)
         c = self.config
-        d2_xy, idx_xy = targets.index.query(x, 1, distances=chamfer)
+        d2_xy, idx_xy = targets.index.query(x, 1, distances=chamfer or self._slack_edges)
         idx_xy = idx_xy[..., 0].to(x.device)
         # One KD-tree over x answers both the reverse chamfer and the potential's kNN.
         x_index = PointIndex(x, c.workers)
@@ -367,7 +381,9 @@ class DeformationKernel:
             grad += c.lambda_p * E.potential_grad(x, drop_self(knn.to(x.device)))
         topo = self.topology
         if topo is not None:
-            if c.lambda_e > 0:
+            if c.lambda_e > 0 and self._slack_edges:
+                grad += c.lambda_e * E.weighted_edge_length_grad(x, topo, self._edge_factors(d2_xy[..., 0].to(x.device), targets.spacing))
+            elif c.lambda_e > 0:
                 grad += c.lambda_e * E.edge_length_grad(x, topo)
             # With the previous state as reference the Laplacian term and its gradient vanish exactly
             # at x itself, so an explicit step sees no Laplacian force (data_specs/README.md).
@@ -379,6 +395,12 @@ class DeformationKernel:
                 grad += c.lambda_n * E.normal_consistency_grad(x, topo, E.gather_points(targets.normals, idx_xy))
         # The queries already returned the squared distances of the assignments.
         return grad / c.tau, (E.chamfer_mean(d2_xy[..., 0], d2_yx[..., 0]) if chamfer else None)
+
+    def _edge_factors(self, d2: torch.Tensor, spacing: torch.Tensor) -> torch.Tensor:
+        """lambda_e's factor (B, E) on every edge, from the squared distances (B, V) of the vertices
+        to their nearest target points (lambda_e_off_target)."""
+        off = E.off_target_ramp(d2.clamp_min(0.0).sqrt(), spacing, *OFF_TARGET_SPACINGS)
+        return E.slack_edge_factors(off, self.topology, self.config.lambda_e_off_target)
 
     def _gradient_compiled(self, x: torch.Tensor, targets: Targets, chamfer: bool,
                            state: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -411,9 +433,15 @@ class DeformationKernel:
             idx_yx, d2_yx = moving.reverse(xs[b])
             knn = moving.knn(xs[b])[0] if c.lambda_p > 0 else None
             normals_at = state["normals_np"][b][idx_xy] if c.lambda_n > 0 else None
-            grads.append(self._fused.gradient(xs[b], ys, idx_xy, idx_yx, knn, normals_at,
-                                              c.lambda_c, c.lambda_p, c.lambda_e, c.lambda_l, c.lambda_n,
-                                              c.laplacian_reference == "template"))
+            grad_b = self._fused.gradient(xs[b], ys, idx_xy, idx_yx, knn, normals_at,
+                                          c.lambda_c, c.lambda_p, c.lambda_e, c.lambda_l, c.lambda_n,
+                                          c.laplacian_reference == "template")
+            if self._slack_edges:  # the fused sum has lambda_e on every edge: take off its part on the slack ones
+                x_b = torch.from_numpy(xs[b])[None]
+                factors = self._edge_factors(torch.from_numpy(np.asarray(d2_xy, np.float64))[None],
+                                             targets.spacing[b:b + 1].double())
+                grad_b = grad_b + c.lambda_e * E.weighted_edge_length_grad(x_b, self.topology, factors - 1.0)[0].numpy()
+            grads.append(grad_b)
             if chamfer:
                 cds.append(d2_xy.mean() + d2_yx.mean())
         state["previous_x"] = xs

@@ -125,6 +125,34 @@ def edge_length_grad(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     return add_rows(torch.cat([g, -g], 1), torch.cat([i, j]), x.shape[1])
 
 
+def weighted_edge_length(x: torch.Tensor, topo: MeshTopology, weights: torch.Tensor) -> torch.Tensor:
+    """sum over unique edges e = (p, k) of w_e |p - k|^2, per shape. weights: (B, E). Returns (B,)."""
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    return (weights * ((x[:, i] - x[:, j]) ** 2).sum(-1)).sum(-1)
+
+
+def weighted_edge_length_grad(x: torch.Tensor, topo: MeshTopology, weights: torch.Tensor) -> torch.Tensor:
+    """Gradient (B, V, 3) of `weighted_edge_length`: 2 w_e (p - k) at p, its negative at k."""
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    g = 2.0 * weights.unsqueeze(-1).to(x.dtype) * (x[:, i] - x[:, j])
+    return add_rows(torch.cat([g, -g], 1), torch.cat([i, j]), x.shape[1])
+
+
+def off_target_ramp(distance: torch.Tensor, spacing: torch.Tensor | float,
+                    start: float = 2.0, end: float = 4.0) -> torch.Tensor:
+    """How far off its target each vertex is, in [0, 1]: 0 within `start` sample spacings of its
+    nearest target point, 1 beyond `end`, linear between. distance: (B, V); spacing: the targets'
+    sample spacing, a float or (B, 1), the same unit."""
+    return ((distance / spacing - start) / (end - start)).clamp(0.0, 1.0)
+
+
+def slack_edge_factors(off: torch.Tensor, topo: MeshTopology, factor: float) -> torch.Tensor:
+    """Edge weight factors (B, E): 1 on an edge with both ends on the target, `factor` on one with
+    an end fully off it (`off_target_ramp` of the ends, the larger one), linear between."""
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    return 1.0 - (1.0 - factor) * torch.maximum(off[:, i], off[:, j])
+
+
 # ---- potential energy ----------------------------------------------------------------------------
 def potential(x: torch.Tensor, knn_idx: torch.Tensor) -> torch.Tensor:
     """l_p = sum_p sum_{k in kNN(p)} 1 / (1 + |p - k|^2), per shape.
