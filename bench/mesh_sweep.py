@@ -1,6 +1,6 @@
 """Sphere-to-mesh kernel settings, tried on the targets of an existing mesh store.
 
-    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...] [--save DIR] [--seed N]
+    python -m bench.mesh_sweep SPEC SHAPE[,SHAPE...] [--set FIELD=VALUE ...] [--save DIR] [--seed N] [--frames DIR]
 
 Runs the DDK of SPEC's [ddk] section (with each --set override, e.g. tangential_smoothing=0.1)
 on the named shapes of SPEC's trajectory store (its template and target samples, so run
@@ -8,7 +8,7 @@ on the named shapes of SPEC's trajectory store (its template and target samples,
 `ddm-pipeline quality` (flipped and inverted faces and the off-target area in %, self-intersecting
 faces next to the target's own, chamfer next to its sampling floor) and the seconds of DDK. Nothing is written to
 the store: it is for comparing kernel settings on the same targets. --save writes each final mesh
-as DIR/SHAPE.obj (MeshLab, Blender).
+as DIR/SHAPE.obj (MeshLab, Blender); --frames DIR draws each shape's mesh along the run.
 """
 
 from __future__ import annotations
@@ -40,10 +40,11 @@ def _override(text: str) -> tuple[str, object]:
 
 
 def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path | None = None,
-               base_seed: int | None = None) -> list[dict]:
+               base_seed: int | None = None, frames: Path | None = None) -> list[dict]:
     """Quality rows (dicts) of the DDK final frames of `shapes` with `overrides` on the spec's [ddk]
     (a path or a loaded Spec); `base_seed` replaces its [experiment] seed in the shapes' noise and
-    level seeds (other noise and samples, the same targets)."""
+    level seeds (other noise and samples, the same targets). `frames`: a folder for one picture per
+    shape of its mesh along the run (`draw_frames`)."""
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
     spec = spec.replace("ddk", **overrides)  # validated again
     ddk = spec.ddk
@@ -69,6 +70,8 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed], levels=levels)
         seconds = time.perf_counter() - t0
         v = result.frames[0, 0].double().numpy()
+        if frames is not None:
+            draw_frames(result.frames[0].double().numpy(), faces, ddk.interval, frames / f"{name}_frames.png")
         if save is not None:
             save.mkdir(parents=True, exist_ok=True)
             trimesh.Trimesh(v, faces, process=False).export(save / f"{name}.obj")
@@ -89,6 +92,21 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
     return rows
 
 
+FRAME_SHARES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)  # of the steps
+FRAME_VIEWS = ((0.0, 180.0), (-60.0, 180.0))  # from behind and from below behind: where limbs meet
+
+
+def draw_frames(frames, faces, interval: int, path: Path) -> None:
+    """A PNG of the mesh at FRAME_SHARES of the run; frames (K, V, 3), frame 0 the last step."""
+    from pipeline.render import render_meshes
+
+    last = len(frames) - 1
+    picks = [round(last * share) for share in FRAME_SHARES]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    render_meshes([(frames[last - k], faces) for k in picks], path,
+                  titles=[f"step {k * interval}" for k in picks], cols=4, views=FRAME_VIEWS)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("spec", help="a mesh spec whose store exists, e.g. data_specs/specs/mesh_shared.toml")
@@ -96,6 +114,9 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
                     help="FIELD=VALUE override of the [ddk] section (TOML value), repeatable")
     ap.add_argument("--save", type=Path, default=None, help="write each final mesh as SAVE/SHAPE.obj")
+    ap.add_argument("--frames", type=Path, default=None,
+                    help="draw each shape's mesh at 10%%, 20%%, ... 60%%, 80%% and 100%% of the steps, from behind and "
+                         "below, as FRAMES/SHAPE_frames.png (when a membrane forms)")
     ap.add_argument("--seed", type=int, default=None,
                     help="the seed the shapes' DDK noise and level samples are drawn from, in place of the spec's "
                          "[experiment] seed (which reproduces the store's trajectories); another tells a setting from luck")
@@ -103,7 +124,7 @@ def main() -> None:
     torch.set_num_threads(1)
     overrides = dict(args.overrides)
     print(f"[ddk] overrides: {overrides or 'none'}")
-    for row in sweep_rows(args.spec, args.shapes.split(","), overrides, args.save, args.seed):
+    for row in sweep_rows(args.spec, args.shapes.split(","), overrides, args.save, args.seed, args.frames):
         print(json.dumps(row))
 
 

@@ -126,8 +126,9 @@ def test_synthetic_meshes_stay_valid(tmp_path):
 
     before = np.asarray(g["frames"][:])
     faces_shape = np.asarray(g["template_faces"][:]).shape
-    swept = sweep_rows(spec, [ids[0]], {"steps": 200, "interval": 20}, save=tmp_path / "swept")
+    swept = sweep_rows(spec, [ids[0]], {"steps": 200, "interval": 20}, save=tmp_path / "swept", frames=tmp_path / "frames")
     assert swept[0]["shape"] == ids[0] and swept[0]["valid"]
+    assert (tmp_path / "frames" / f"{ids[0]}_frames.png").stat().st_size > 10_000
     saved = trimesh.load(tmp_path / "swept" / f"{ids[0]}.obj", process=False)
     assert saved.faces.shape == faces_shape
     # the spec's own kernel and seed reproduce the stored final frame (rounded to 2^-13 there)

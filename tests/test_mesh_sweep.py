@@ -1,0 +1,24 @@
+"""bench.mesh_sweep's picture of a run: the frames it draws, in step order."""
+
+import numpy as np
+
+from bench import mesh_sweep
+
+
+def test_frames_are_drawn_in_step_order(monkeypatch, tmp_path):
+    drawn = {}
+
+    def fake_render(items, path, titles, cols, views):
+        drawn.update(items=items, path=path, titles=titles, views=views)
+
+    monkeypatch.setattr("pipeline.render.render_meshes", fake_render)
+    steps, interval = 200, 10
+    k = steps // interval
+    # frame 0 is the last step (the store's order); frame i holds the value of step (k - i) * interval
+    frames = np.stack([np.full((4, 3), float((k - i) * interval)) for i in range(k + 1)])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    mesh_sweep.draw_frames(frames, faces, interval, tmp_path / "x_frames.png")
+    shown = [int(v[0, 0]) for v, _ in drawn["items"]]
+    assert shown == [20, 40, 60, 80, 100, 120, 160, 200]
+    assert drawn["titles"] == [f"step {s}" for s in shown]
+    assert drawn["views"] == mesh_sweep.FRAME_VIEWS and drawn["path"] == tmp_path / "x_frames.png"
