@@ -322,7 +322,7 @@ def test_edges_off_the_target_are_slackened_on_both_paths(mesh_case):
     off = E.off_target_ramp(d, spacing)
     assert 0.1 < float((off > 0).double().mean()) < 0.9  # both kinds of vertex are there
     factors = E.slack_edge_factors(off, topo.to("cpu", torch.float64), 0.25)
-    expected = g_plain.double() + MESH["lambda_e"] * E.weighted_edge_length_grad(
+    expected = g_plain.double() + MESH["lambda_e"] * E.edge_length_grad(
         x.double(), topo.to("cpu", torch.float64), factors - 1.0) / base.tau
     scale = float(g_plain.abs().max())
     for name, g in grads.items():

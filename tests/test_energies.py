@@ -328,18 +328,18 @@ def test_weighted_edge_length_hand_value_and_gradient(tetra):
     lengths = ((x[0, topo.edges[:, 0]] - x[0, topo.edges[:, 1]]) ** 2).sum(-1)
     assert lengths.sum().item() == pytest.approx(9.0)
     expected = 9.0 + lengths[0].item() - lengths[5].item()
-    assert E.weighted_edge_length(x, topo, w).item() == pytest.approx(expected)
+    assert E.edge_length(x, topo, w).item() == pytest.approx(expected)
     # weights of one are the plain edge term
     ones = torch.ones((1, 6), dtype=torch.float64)
-    assert torch.allclose(E.weighted_edge_length_grad(x, topo, ones), E.edge_length_grad(x, topo))
+    assert torch.allclose(E.edge_length_grad(x, topo, ones), E.edge_length_grad(x, topo))
     xr, topo_r = _random_mesh()
     wr = torch.rand((1, topo_r.edges.shape[0]), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
-    assert torch.autograd.gradcheck(lambda z: E.weighted_edge_length(z, topo_r, wr), (xr.clone().requires_grad_(True),),
+    assert torch.autograd.gradcheck(lambda z: E.edge_length(z, topo_r, wr), (xr.clone().requires_grad_(True),),
                                     eps=1e-6, atol=1e-5)
     h, e = 1e-6, torch.zeros_like(xr)
     e[0, 11, 2] = h
-    fd = (E.weighted_edge_length(xr + e, topo_r, wr) - E.weighted_edge_length(xr - e, topo_r, wr)).item() / (2 * h)
-    assert fd == pytest.approx(E.weighted_edge_length_grad(xr, topo_r, wr)[0, 11, 2].item(), rel=1e-6)
+    fd = (E.edge_length(xr + e, topo_r, wr) - E.edge_length(xr - e, topo_r, wr)).item() / (2 * h)
+    assert fd == pytest.approx(E.edge_length_grad(xr, topo_r, wr)[0, 11, 2].item(), rel=1e-6)
 
 
 def test_off_target_ramp_and_slack_factors_hand_values(tetra):

@@ -381,10 +381,9 @@ class DeformationKernel:
             grad += c.lambda_p * E.potential_grad(x, drop_self(knn.to(x.device)))
         topo = self.topology
         if topo is not None:
-            if c.lambda_e > 0 and self._slack_edges:
-                grad += c.lambda_e * E.weighted_edge_length_grad(x, topo, self._edge_factors(d2_xy[..., 0].to(x.device), targets.spacing))
-            elif c.lambda_e > 0:
-                grad += c.lambda_e * E.edge_length_grad(x, topo)
+            if c.lambda_e > 0:
+                factors = self._edge_factors(d2_xy[..., 0].to(x.device), targets.spacing) if self._slack_edges else None
+                grad += c.lambda_e * E.edge_length_grad(x, topo, factors)
             # With the previous state as reference the Laplacian term and its gradient vanish exactly
             # at x itself, so an explicit step sees no Laplacian force (data_specs/README.md).
             if c.lambda_l > 0 and c.laplacian_reference == "template":
@@ -433,14 +432,15 @@ class DeformationKernel:
             idx_yx, d2_yx = moving.reverse(xs[b])
             knn = moving.knn(xs[b])[0] if c.lambda_p > 0 else None
             normals_at = state["normals_np"][b][idx_xy] if c.lambda_n > 0 else None
+            # with slack edges the edge term is summed here, with its factors, instead of in the fused sum
             grad_b = self._fused.gradient(xs[b], ys, idx_xy, idx_yx, knn, normals_at,
-                                          c.lambda_c, c.lambda_p, c.lambda_e, c.lambda_l, c.lambda_n,
-                                          c.laplacian_reference == "template")
-            if self._slack_edges:  # the fused sum has lambda_e on every edge: take off its part on the slack ones
-                x_b = torch.from_numpy(xs[b])[None]
+                                          c.lambda_c, c.lambda_p, 0.0 if self._slack_edges else c.lambda_e,
+                                          c.lambda_l, c.lambda_n, c.laplacian_reference == "template")
+            if self._slack_edges:
                 factors = self._edge_factors(torch.from_numpy(np.asarray(d2_xy, np.float64))[None],
                                              targets.spacing[b:b + 1].double())
-                grad_b = grad_b + c.lambda_e * E.weighted_edge_length_grad(x_b, self.topology, factors - 1.0)[0].numpy()
+                grad_b = grad_b + c.lambda_e * E.edge_length_grad(torch.from_numpy(xs[b])[None], self.topology,
+                                                                  factors)[0].numpy()
             grads.append(grad_b)
             if chamfer:
                 cds.append(d2_xy.mean() + d2_yx.mean())

@@ -109,32 +109,24 @@ def laplacian_grad(x: torch.Tensor, topo: MeshTopology, delta_ref: torch.Tensor)
 
 
 # ---- edge length ---------------------------------------------------------------------------------
-def edge_length(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
-    """l_e = sum over unique mesh edges (p, k) of |p - k|^2, per shape. Returns (B,).
+def edge_length(x: torch.Tensor, topo: MeshTopology, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """l_e = sum over unique mesh edges (p, k) of w_e |p - k|^2, per shape (w_e = 1 without
+    `weights` (B, E), in topo.edges order). Returns (B,).
 
     The paper writes sum_p sum_{k in N(p)}, which counts every edge twice; we count it once
     (the factor 2 is absorbed in lambda_e) so that the value is the plain sum over edges.
     """
     i, j = topo.edges[:, 0], topo.edges[:, 1]
-    return ((x[:, i] - x[:, j]) ** 2).sum((-1, -2))
+    squared = ((x[:, i] - x[:, j]) ** 2).sum(-1)
+    return (squared if weights is None else weights * squared).sum(-1)
 
 
-def edge_length_grad(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
+def edge_length_grad(x: torch.Tensor, topo: MeshTopology, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Gradient (B, V, 3) of `edge_length`: 2 w_e (p - k) at p, its negative at k."""
     i, j = topo.edges[:, 0], topo.edges[:, 1]
     g = 2.0 * (x[:, i] - x[:, j])
-    return add_rows(torch.cat([g, -g], 1), torch.cat([i, j]), x.shape[1])
-
-
-def weighted_edge_length(x: torch.Tensor, topo: MeshTopology, weights: torch.Tensor) -> torch.Tensor:
-    """sum over unique edges e = (p, k) of w_e |p - k|^2, per shape. weights: (B, E). Returns (B,)."""
-    i, j = topo.edges[:, 0], topo.edges[:, 1]
-    return (weights * ((x[:, i] - x[:, j]) ** 2).sum(-1)).sum(-1)
-
-
-def weighted_edge_length_grad(x: torch.Tensor, topo: MeshTopology, weights: torch.Tensor) -> torch.Tensor:
-    """Gradient (B, V, 3) of `weighted_edge_length`: 2 w_e (p - k) at p, its negative at k."""
-    i, j = topo.edges[:, 0], topo.edges[:, 1]
-    g = 2.0 * weights.unsqueeze(-1).to(x.dtype) * (x[:, i] - x[:, j])
+    if weights is not None:
+        g = weights.unsqueeze(-1).to(x.dtype) * g
     return add_rows(torch.cat([g, -g], 1), torch.cat([i, j]), x.shape[1])
 
 
