@@ -146,6 +146,15 @@ class DDKSection:
     # areas ("area": vertices drawn toward sparse parts, even area per vertex; a closer fit to thin
     # parts and detail, more folds: data_specs/README.md, "Sphere to mesh, area-weighted relaxation")
     tangential_weights: str = "uniform"
+    # tangential_weights = "feature": the vertex areas times (cap / s)^2, s the feature size of the
+    # target at each vertex's nearest sample (the distance to the nearest sample facing against it:
+    # the far side of a thin part, or the part across a narrow gap), clipped to [cap / sqrt(ratio), cap]:
+    # up to `ratio` times the vertex density where the target is thin; the ratio falls linearly to 1
+    # (the "area" weights) at feature_density_fraction of the steps (data_specs/README.md, "Sphere
+    # to mesh, feature-weighted relaxation")
+    feature_size_cap: float = 0.15
+    feature_density_ratio: float = 9.0
+    feature_density_fraction: float = 0.3
     # Mesh templates: the edge term's weight on an edge with an end off the current target (farther
     # than 2 sample spacings from its nearest target point, fully off beyond 4, linear between) is
     # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
@@ -271,6 +280,11 @@ class DDKSection:
         _at_least(where, "potential_k", self.potential_k, 1)
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
         _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
+        _positive(where, "feature_size_cap", self.feature_size_cap)
+        _at_least(where, "feature_density_ratio", self.feature_density_ratio, 1.0)
+        if not 0.0 < self.feature_density_fraction <= 1.0:
+            raise SpecError(f"{where}.feature_density_fraction: the share of the steps over which the density ratio "
+                            f"falls to 1 must lie in (0, 1], got {self.feature_density_fraction}")
         _choice(where, "coarse_to_fine_inside_kind", self.coarse_to_fine_inside_kind, INSIDE_KINDS)
         if self.coarse_to_fine_inside_kind == "grown" and self.coarse_to_fine_inside != self.coarse_to_fine_levels:
             raise SpecError(f"{where}.coarse_to_fine_inside_kind: 'grown' rows end at the whole target, and the flow's "
@@ -507,7 +521,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "coarse_to_fine_fraction", "normal_weight", "normal_weight_end", "border_weight",
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
             "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
-            "coarse_to_fine_inside_kind", "lambda_e_off_target"),
+            "coarse_to_fine_inside_kind", "lambda_e_off_target",
+            "feature_size_cap", "feature_density_ratio", "feature_density_fraction"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -137,6 +137,10 @@ def _face_spec(tmp_path, ddk: str):
     ('tangential_smoothing_end = 2.0', "ddk.tangential_smoothing_end"),
     ('lambda_e_off_target = 1.5', "ddk.lambda_e_off_target"),
     ('lambda_e_off_target = -0.5', "ddk.lambda_e_off_target"),
+    ('feature_size_cap = 0.0', "ddk.feature_size_cap"),
+    ('feature_density_ratio = 0.5', "ddk.feature_density_ratio"),
+    ('feature_density_fraction = 0.0', "ddk.feature_density_fraction"),
+    ('feature_density_fraction = 1.5', "ddk.feature_density_fraction"),
 ])
 def test_bad_arap_fields_are_named(tmp_path, ddk, field):
     section, name = field.split(".")

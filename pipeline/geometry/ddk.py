@@ -49,7 +49,12 @@ do, with the topology kept.  ``mu_j`` falls linearly from ``tangential_smoothing
 ``tangential_smoothing_end``.  With ``tangential_weights = "area"`` the neighbours' mean is
 weighted by their vertex areas (isotropic remeshing's relaxation): vertices drift toward sparse
 parts, the area per vertex evens out, thin parts and detail get more vertices (a closer fit, and
-more folds).
+more folds). With ``"feature"`` each weight is also multiplied by the vertex density asked for
+where the vertex lies (:mod:`.feature_size`: up to ``feature_density_ratio`` times where the
+final target is thin or faces another part across a narrow gap, falling to the plain area
+weights at ``feature_density_fraction`` of the steps, and faded out off the target): the stubs
+of two legs get vertices to part with before they grow. On beast the web between the legs
+shrinks, but it does not vanish (data_specs/README.md, "Sphere to mesh, feature-weighted relaxation").
 
 Coarse to fine (``coarse_to_fine_levels`` = L > 0, mesh targets): deformed straight toward a
 shape with limbs, the shrinking sphere reaches the limbs' convex hull first and the chamfer's
@@ -112,6 +117,7 @@ from .borders import (BORDER_PULL_MEMORY, BORDER_SMOOTHING_PASSES, border_anchor
 from .fused_cpu import FusedTerms
 from .neighbors import PointIndex, drop_self
 from .grid_nn import UniformGrid, median_spacing
+from .feature_size import density_factors, faded_off_target, feature_size
 from .verlet import ForwardLists, MovingLists
 from .topology import MeshTopology
 from .untangle import FINAL_PASSES, Untangler
@@ -171,6 +177,12 @@ class DDKConfig(DDKSection):
         """Tangential relaxation of step j: linear from tangential_smoothing (j = 0) to tangential_smoothing_end."""
         return self._linear(self.tangential_smoothing, self.tangential_smoothing_end, j)
 
+    def feature_ratio(self, j: int) -> float:
+        """The density ratio of step j (tangential_weights "feature"): linear from
+        feature_density_ratio at step 0 to 1 at feature_density_fraction of the steps, 1 after."""
+        share = j / max(self.feature_density_fraction * (self.steps - 1), 1e-12)
+        return 1.0 + max(0.0, 1.0 - share) * (self.feature_density_ratio - 1.0)
+
     def level(self, j: int) -> int | None:
         """Coarse-to-fine level row of step j (0 = the roundest), or None once the steps deform
         toward the target itself: the first coarse_to_fine_fraction of the steps are split evenly
@@ -185,6 +197,13 @@ class DDKConfig(DDKSection):
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
         return self._linear(self.noise_std_start, self.noise_std_end, j)
 
+
+# tangential_weights "feature": the density asked for fades out linearly with the distance to the final
+# target, to none at this many feature_size_cap (the first rows' ball lies deep inside, where the
+# nearest target samples say nothing about the vertices; asked for there, the density turned
+# part of ogre inside out on all three seeds: data_specs/README.md, "Sphere to mesh, feature-weighted
+# relaxation")
+FEATURE_REACH = 1.0
 
 # lambda_e_off_target: a vertex is on its target within the first many sample spacings of its
 # nearest target point and fully off beyond the second (the quality report's membranes lie beyond 4)
@@ -615,16 +634,54 @@ class DeformationKernel:
             x = x - self.config.eta * grad
         mu = self.config.tangential(j)
         if mu > 0:
+            weights = self.config.tangential_weights
+            density = self._vertex_density(x, state, j) if weights == "feature" else None
+            weights = "area" if weights == "feature" and density is None else weights
             if self._fused is not None:
-                moves = np.stack([self._fused.tangential(xb, self.config.tangential_weights)
-                                  for xb in x.detach().double().numpy()])
+                moves = np.stack([self._fused.tangential(xb, weights, None if density is None else density[b])
+                                  for b, xb in enumerate(x.detach().double().numpy())])
                 x = x + mu * torch.from_numpy(moves).to(x.dtype)
             else:
-                x = x + mu * E.tangential_relaxation(x, self.topology, self.config.tangential_weights)
+                x = x + mu * E.tangential_relaxation(
+                    x, self.topology, weights, None if density is None else torch.from_numpy(density).to(x))
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)
         return x
+
+    def feature_sizes(self, points: torch.Tensor, normals: torch.Tensor | None) -> list[tuple[cKDTree, np.ndarray]]:
+        """Per target of points (B, M, 3), normals (B, M, 3): a KD-tree over its samples and their
+        feature sizes (M,) (``tangential_weights = "feature"``: :func:`.feature_size.feature_size`),
+        on the CPU in float64."""
+        if normals is None:
+            raise ValueError("DDK: tangential_weights = 'feature' needs target normals (the feature size looks for "
+                             "samples facing against each other)")
+        out = []
+        for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
+            tree = cKDTree(y)
+            out.append((tree, feature_size(y, n, self.config.feature_size_cap, tree)))
+        return out
+
+    def _vertex_density(self, x: torch.Tensor, state: dict | None, j: int) -> np.ndarray | None:
+        """(B, V) the vertex density asked for at each vertex of x (B, V, 3) in step j: the
+        `density_factors` of the feature size at its nearest sample of the final target (whatever
+        level the step deforms toward: the limbs to come get their vertices before they grow),
+        faded out with the distance to it (`faded_off_target`, FEATURE_REACH), or None once the
+        ratio has fallen to 1 (the plain area weights)."""
+        c = self.config
+        ratio = c.feature_ratio(j)
+        if ratio <= 1.0:
+            return None
+        if state is None or state.get("feature_sizes") is None:
+            raise ValueError("DDK: tangential_weights = 'feature' needs the targets' feature sizes; step through "
+                             "`run`, or pass state={'feature_sizes': kernel.feature_sizes(points, normals)}")
+        xs = x.detach().double().cpu().numpy()
+        reach = FEATURE_REACH * c.feature_size_cap
+        out = []
+        for xb, (tree, size) in zip(xs, state["feature_sizes"]):
+            distance, nearest = tree.query(xb)
+            out.append(faded_off_target(density_factors(size[nearest], c.feature_size_cap, ratio), distance, reach))
+        return np.stack(out)
 
     def run(
         self,
@@ -656,12 +713,15 @@ class DeformationKernel:
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         x = self.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
         kept = [x]
-        state: dict = {}
+        # "feature": the final targets' sizes steer the relaxation from the start, through every level
+        sizes = (self.feature_sizes(points, normals) if c.tangential_weights == "feature"
+                 and max(c.tangential_smoothing, c.tangential_smoothing_end) > 0 else None)
+        state: dict = {"feature_sizes": sizes}
         row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
             if c.level(j) != row:
                 # a new chamfer target: the neighbour lists of the last one do not hold for it
-                row, state = c.level(j), {}
+                row, state = c.level(j), {"feature_sizes": sizes}
                 targets = (self.prepare(points, normals) if row is None
                            else self.prepare(levels[0][:, row], None if normals is None else levels[1][:, row]))
             x = self.step(x, targets, j, generators, state)

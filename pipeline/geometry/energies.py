@@ -194,19 +194,25 @@ def vertex_areas(x: torch.Tensor, topo: MeshTopology) -> torch.Tensor:
     return add_rows(torch.cat([third, third, third], 1), torch.cat([f[:, 0], f[:, 1], f[:, 2]]), x.shape[1])[..., 0]
 
 
-def tangential_relaxation(x: torch.Tensor, topo: MeshTopology, weights: str = "uniform") -> torch.Tensor:
+def tangential_relaxation(x: torch.Tensor, topo: MeshTopology, weights: str = "uniform",
+                          density: torch.Tensor | None = None) -> torch.Tensor:
     """The tangential part of the umbrella vector (mean of the neighbours minus p) at every vertex of
     x (B, V, 3): the move that evens out the vertex spacing along the surface without changing its
     shape to first order (the normal part, which would shrink the mesh, is removed). (B, V, 3).
     weights "area": the neighbours' mean weighted by their `vertex_areas` (clipped to within
     AREA_WEIGHT_RATIO of the median), so that a vertex moves toward sparse neighbours and the area
     per vertex evens out (the tangential relaxation of isotropic remeshing, Botsch and Kobbelt
-    2004); "uniform": equal weights."""
-    if weights == "area":
+    2004); "feature": those clipped areas times `density` (B, V), the vertex density asked for
+    at each vertex (:func:`.feature_size.density_factors`); "uniform": equal weights."""
+    if weights == "feature" and density is None:
+        raise ValueError("tangential_relaxation: weights 'feature' needs the vertex density (B, V)")
+    if weights in ("area", "feature"):
         p, k = topo.pairs[:, 0], topo.pairs[:, 1]
         area = vertex_areas(x, topo)
         median = area.median(dim=1, keepdim=True).values
         area = torch.minimum(torch.maximum(area, median / AREA_WEIGHT_RATIO), median * AREA_WEIGHT_RATIO)
+        if weights == "feature":
+            area = area * density
         w = area[:, k, None]  # (B, 2E, 1)
         total = add_rows(w, p, x.shape[1]).clamp_min(1e-300)
         umbrella = add_rows(w * x[:, k], p, x.shape[1]) / total - x

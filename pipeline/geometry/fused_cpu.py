@@ -212,10 +212,15 @@ class FusedTerms:
                         lam_n if normals_at is not None else 0.0, bool(lam_l > 0 and template_laplacian), g)
         return g
 
-    def tangential(self, x: np.ndarray, weights: str = "uniform") -> np.ndarray:
-        """The tangential relaxation (V, 3) of x (V, 3) float64 (energies.tangential_relaxation)."""
+    def tangential(self, x: np.ndarray, weights: str = "uniform", density: np.ndarray | None = None) -> np.ndarray:
+        """The tangential relaxation (V, 3) of x (V, 3) float64 (energies.tangential_relaxation;
+        "feature": the clipped areas times `density` (V,))."""
         out = np.empty(x.shape)
-        weight = (_clipped_vertex_areas(x, self.faces, AREA_WEIGHT_RATIO) if weights == "area"
+        weight = (_clipped_vertex_areas(x, self.faces, AREA_WEIGHT_RATIO) if weights in ("area", "feature")
                   else np.ones(x.shape[0]))
+        if weights == "feature":
+            if density is None:
+                raise ValueError("FusedTerms.tangential: weights 'feature' needs the vertex density (V,)")
+            weight = weight * density
         _tangential(x, self.faces, self.nbr_off, self.nbr, weight, out)
         return out
