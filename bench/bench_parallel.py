@@ -22,7 +22,9 @@ def _spec(tmp: Path, name: str) -> Path:
     path = tmp / f"{name}.toml"
     demo = (ROOT / "data_specs" / "specs" / "demo.toml").read_text()
     demo = demo.replace('output = "runs/demo"', f'output = "{tmp / name}"')
-    demo = demo.replace("count = 96", f"count = {8 if QUICK else 24}")
+    # the demo's whole family: since the compiled DDK path, 24 shapes took about 2 s and the
+    # child's start-up decided the ratio (0.69x on 2026-12-24)
+    demo = demo.replace("count = 96", f"count = {8 if QUICK else 96}")
     demo = demo.replace("average_steps = 400", "average_steps = 40")
     path.write_text(demo)
     return path
