@@ -155,6 +155,12 @@ class DDKSection:
     feature_size_cap: float = 0.15
     feature_density_ratio: float = 9.0
     feature_density_fraction: float = 0.3
+    # Mesh templates: weight of the chamfer's forward half measured on surface_samples x V points
+    # drawn over the faces each step (as PyTorch3D's mesh fitting measures it), on top of the vertex
+    # term (0 = off, the paper's kernel as this project computes it): big faces off the target
+    # (webs) are pulled in (data_specs/README.md, "Sphere to mesh, surface samples")
+    lambda_s: float = 0.0
+    surface_samples: float = 2.0
     # Mesh templates: the edge term's weight on an edge with an end off the current target (farther
     # than 2 sample spacings from its nearest target point, fully off beyond 4, linear between) is
     # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
@@ -280,6 +286,11 @@ class DDKSection:
         _at_least(where, "potential_k", self.potential_k, 1)
         _choice(where, "laplacian_reference", self.laplacian_reference, LAPLACIAN_REFERENCES)
         _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
+        _at_least(where, "lambda_s", self.lambda_s, 0.0)
+        _positive(where, "surface_samples", self.surface_samples)
+        if self.lambda_s > 0 and self.solver != "gradient":
+            raise SpecError(f"{where}.lambda_s: the surface samples' pull is a term of solver = 'gradient'; "
+                            f"set lambda_s = 0 or use solver = 'gradient'")
         _positive(where, "feature_size_cap", self.feature_size_cap)
         _at_least(where, "feature_density_ratio", self.feature_density_ratio, 1.0)
         if not 0.0 < self.feature_density_fraction <= 1.0:
@@ -522,7 +533,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "border_reverse_weight", "untangle_every", "basis_iterations", "basis_restarts", "basis_normal_weight", "basis_weight_min", "basis_weight_max", "basis_anchor_weight", "basis_max_chamfer_to_floor",
             "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
-            "feature_size_cap", "feature_density_ratio", "feature_density_fraction"),
+            "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
+            "surface_samples"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -56,6 +56,13 @@ weights at ``feature_density_fraction`` of the steps, and faded out off the targ
 of two legs get vertices to part with before they grow. On beast the web between the legs
 shrinks, but it does not vanish (data_specs/README.md, "Sphere to mesh, feature-weighted relaxation").
 
+Surface samples (``lambda_s`` > 0, mesh templates, solver 'gradient'): the chamfer above pulls
+each vertex to the target, so a web whose vertices lie on two legs costs it little. With
+``lambda_s`` the step also pulls ``surface_samples`` x V points drawn over the faces each step (as
+PyTorch3D's mesh fitting measures the chamfer) toward their nearest target points, big faces
+hardest (:mod:`.surface_pull`). The points are drawn on the CPU from a generator per shape, so
+both paths draw the same ones.
+
 Coarse to fine (``coarse_to_fine_levels`` = L > 0, mesh targets): deformed straight toward a
 shape with limbs, the shrinking sphere reaches the limbs' convex hull first and the chamfer's
 nearest-point pull then splits the surface spanning them into membranes and folds.  With levels
@@ -118,6 +125,7 @@ from .fused_cpu import FusedTerms
 from .neighbors import PointIndex, drop_self
 from .grid_nn import UniformGrid, median_spacing
 from .feature_size import density_factors, faded_off_target, feature_size
+from . import surface_pull as SP
 from .verlet import ForwardLists, MovingLists
 from .topology import MeshTopology
 from .untangle import FINAL_PASSES, Untangler
@@ -155,7 +163,8 @@ class DDKConfig(DDKSection):
     @property
     def uses_mesh(self) -> bool:
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
-                or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0)
+                or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0
+                or self.lambda_s > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -204,6 +213,9 @@ class DDKConfig(DDKSection):
 # part of ogre inside out on all three seeds: data_specs/README.md, "Sphere to mesh, feature-weighted
 # relaxation")
 FEATURE_REACH = 1.0
+
+# lambda_s: the surface samples' generators are seeded by (this, the shape's seed): a stream of their own
+SURFACE_SEED = 0x5AF
 
 # lambda_e_off_target: a vertex is on its target within the first many sample spacings of its
 # nearest target point and fully off beyond the second (the quality report's membranes lie beyond 4)
@@ -259,7 +271,7 @@ class DeformationKernel:
             raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
                              "(pass compiled=None or False there: the torch path)")
         if config.uses_mesh and topology is None:
-            raise ValueError("DDK: lambda_e/lambda_n/lambda_l, solver 'arap', tangential_smoothing and "
+            raise ValueError("DDK: lambda_e/lambda_n/lambda_l/lambda_s, solver 'arap', tangential_smoothing and "
                              "untangle_every need a mesh template (faces); for point clouds set them to 0 "
                              "and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
@@ -628,6 +640,8 @@ class DeformationKernel:
             x = x + self.config.eta * (state["x_star"] - x)
         else:
             grad, _ = self.gradient(x, targets, chamfer=False, state=state)
+            if self.config.lambda_s > 0:
+                grad = grad + (self.config.lambda_s / self.config.tau) * self._surface_pull(x, targets, state)
             passes = self.config.smoothing(j) if self._smoothing_graph is not None else 0
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
@@ -648,6 +662,27 @@ class DeformationKernel:
         if sigma > 0:
             x = x + sigma * _noise(x, generators)
         return x
+
+    def _surface_pull(self, x: torch.Tensor, targets: Targets, state: dict | None) -> torch.Tensor:
+        """(B, V, 3) the pull of ``lambda_s``'s surface samples (:mod:`.surface_pull`) on x (B, V, 3):
+        surface_samples x V points per shape, drawn on the CPU from each shape's generator (which
+        `run` keeps in state["surface_rngs"], seeded by the shape's seed, so both paths draw the
+        same points), their nearest target points from the targets' index."""
+        if state is None or state.get("surface_rngs") is None:
+            raise ValueError("DDK: lambda_s > 0 draws surface samples from per-shape generators; step through `run`, "
+                             "or pass state={'surface_rngs': [numpy Generator per shape]}")
+        faces = self.topology.faces
+        faces_np = faces.cpu().numpy()
+        n = max(1, int(round(self.config.surface_samples * x.shape[1])))
+        drawn = [SP.sample_faces(xb, faces_np, n, rng)
+                 for xb, rng in zip(x.detach().double().cpu().numpy(), state["surface_rngs"])]
+        face = torch.from_numpy(np.stack([d[0] for d in drawn])).to(x.device)
+        bary = torch.from_numpy(np.stack([d[1] for d in drawn])).to(x.device, x.dtype)
+        points = torch.stack([SP.sample_points(x[b], faces, face[b], bary[b]) for b in range(len(x))])
+        _, idx = targets.index.query(points, 1, distances=False)
+        nearest = E.gather_points(targets.points, idx[..., 0].to(x.device))
+        return torch.stack([SP.surface_pull(x[b], faces, face[b], bary[b], nearest[b], SP.SURFACE_AREA_CLIP)
+                            for b in range(len(x))])
 
     def feature_sizes(self, points: torch.Tensor, normals: torch.Tensor | None) -> list[tuple[cKDTree, np.ndarray]]:
         """Per target of points (B, M, 3), normals (B, M, 3): a KD-tree over its samples and their
@@ -716,12 +751,15 @@ class DeformationKernel:
         # "feature": the final targets' sizes steer the relaxation from the start, through every level
         sizes = (self.feature_sizes(points, normals) if c.tangential_weights == "feature"
                  and max(c.tangential_smoothing, c.tangential_smoothing_end) > 0 else None)
-        state: dict = {"feature_sizes": sizes}
+        # lambda_s: one generator per shape for the surface samples, kept across the levels
+        rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds] if c.lambda_s > 0 else None)
+        scope = {"feature_sizes": sizes, "surface_rngs": rngs}
+        state: dict = dict(scope)
         row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
             if c.level(j) != row:
                 # a new chamfer target: the neighbour lists of the last one do not hold for it
-                row, state = c.level(j), {"feature_sizes": sizes}
+                row, state = c.level(j), dict(scope)
                 targets = (self.prepare(points, normals) if row is None
                            else self.prepare(levels[0][:, row], None if normals is None else levels[1][:, row]))
             x = self.step(x, targets, j, generators, state)

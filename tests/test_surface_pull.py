@@ -1,0 +1,100 @@
+"""The chamfer's forward half on points drawn over the faces (`[ddk] lambda_s`)."""
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+from pipeline.geometry.surface_pull import SURFACE_AREA_CLIP, sample_faces, sample_points, surface_pull
+from pipeline.geometry.template import sphere_mesh
+from pipeline.geometry.topology import topology_from_faces
+
+
+def _two_triangles():
+    """Triangle 0 of area 1/2 and triangle 1 of area 5/2 ((2, 3) x (-1, 1) = 5), sharing the edge 1-2."""
+    x = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [3.0, 3.0, 0.0]])
+    return x, np.array([[0, 1, 2], [1, 3, 2]])
+
+
+def test_samples_lie_on_their_faces_in_proportion_to_area():
+    x, f = _two_triangles()
+    face, bary = sample_faces(x, f, 40000, np.random.default_rng(0))
+    assert (bary >= 0).all() and np.allclose(bary.sum(1), 1.0)
+    area = 0.5 * np.abs(np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])[:, 2])
+    assert area == pytest.approx([0.5, 2.5])
+    assert (face == 1).mean() == pytest.approx(2.5 / 3.0, abs=0.01)
+    # uniform within a face: the mean of the barycentric coordinates is the centroid's (1/3 each)
+    assert np.allclose(bary[face == 0].mean(0), 1.0 / 3.0, atol=0.01)
+    p = sample_points(torch.tensor(x), torch.tensor(f), torch.tensor(face), torch.tensor(bary)).numpy()
+    assert np.allclose(p[:, 2], 0.0) and (p[face == 0].sum(1) <= 1.0 + 1e-12).all()  # inside triangle 0
+
+
+def test_pull_hand_values():
+    """Every sample's nearest target point 0.1 below it: each vertex's mean pull is 2 (0, 0, 0.1),
+    scaled by its vertex area over the median, clipped. Vertex areas (a third of each face's):
+    1/6, 1, 1, 5/6; median 5/6 (torch's: the lower of the two middle values)."""
+    x, f = _two_triangles()
+    face, bary = sample_faces(x, f, 2000, np.random.default_rng(1))
+    xt, ft, facet, baryt = torch.tensor(x), torch.tensor(f), torch.tensor(face), torch.tensor(bary)
+    p = sample_points(xt, ft, facet, baryt)
+    pull = surface_pull(xt, ft, facet, baryt, p - torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64))
+    scale = np.minimum(np.array([1 / 6, 1.0, 1.0, 5 / 6]) / (5 / 6), SURFACE_AREA_CLIP)
+    assert np.allclose(pull.numpy(), scale[:, None] * np.array([0.0, 0.0, 0.2]), atol=1e-12)
+    # clipped: with a clip of 1, no vertex is scaled up
+    pull1 = surface_pull(xt, ft, facet, baryt, p - torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64), clip=1.0)
+    assert np.allclose(pull1.numpy()[:, 2], 0.2 * np.minimum(scale, 1.0))
+
+
+def test_a_web_the_vertex_chamfer_does_not_see():
+    """Target samples on the rim of a square only, and the square meshed by its four corners: every
+    vertex sits on a target point (the vertex chamfer's pull is zero), but the two faces' points lie
+    up to 0.5 from the rim, and the surface pull moves every corner."""
+    rim = np.concatenate([np.stack([t, np.zeros_like(t)], 1) for t in [np.linspace(0, 1, 101)]] +
+                         [np.stack([np.ones(101), np.linspace(0, 1, 101)], 1),
+                          np.stack([np.linspace(0, 1, 101), np.ones(101)], 1),
+                          np.stack([np.zeros(101), np.linspace(0, 1, 101)], 1)])
+    rim = np.column_stack([rim, np.zeros(len(rim))])
+    x = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(rim)
+    assert np.allclose(tree.query(x)[0], 0.0)
+    face, bary = sample_faces(x, f, 4000, np.random.default_rng(2))
+    xt, ft = torch.tensor(x), torch.tensor(f)
+    p = sample_points(xt, ft, torch.tensor(face), torch.tensor(bary))
+    nearest = torch.tensor(rim[tree.query(p.numpy())[1]])
+    pull = surface_pull(xt, ft, torch.tensor(face), torch.tensor(bary), nearest)
+    assert pull.norm(dim=1).min() > 0.05
+    # a sample's nearest rim point lies outward of it, so p - q points inward: the gradient at each
+    # corner points to the square's middle, and the step (against it) spreads the corners outward
+    centre = torch.tensor([0.5, 0.5, 0.0], dtype=torch.float64)
+    assert ((pull * (centre - xt)).sum(1) > 0).all()
+
+
+def _kernel_case(lambda_s, compiled=None, steps=60):
+    v, f = sphere_mesh(400)
+    template, topo = torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v))
+    import trimesh
+
+    box = trimesh.creation.box(extents=(1.0, 0.7, 0.5))
+    pts, face = trimesh.sample.sample_surface(box, 1500, seed=0)
+    y = torch.tensor(pts, dtype=torch.float32)[None]
+    normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]
+    cfg = DDKConfig(steps=steps, interval=steps // 2, lambda_c=1.0, lambda_e=0.6, lambda_n=0.01, lambda_l=0.15,
+                    lambda_p=0.01, laplacian_reference="template", tangential_smoothing=0.2, lambda_s=lambda_s)
+    return DeformationKernel(cfg, template, topo, compiled=compiled).run(y, normals, [0])
+
+
+def test_the_kernel_with_surface_samples_is_deterministic_and_agrees_on_both_paths():
+    a, b = _kernel_case(0.3), _kernel_case(0.3)
+    assert torch.equal(a.frames, b.frames)
+    plain = _kernel_case(0.0)
+    assert not torch.equal(a.frames, plain.frames)  # the term acts
+    slow = _kernel_case(0.3, compiled=False)
+    assert abs(float(a.final_chamfer[0] - slow.final_chamfer[0])) <= 0.05 * float(slow.final_chamfer[0])
+
+
+def test_lambda_s_needs_a_mesh_template():
+    with pytest.raises(ValueError, match="lambda_s"):
+        DeformationKernel(DDKConfig(steps=4, interval=2, lambda_c=1.0, lambda_s=0.3), torch.zeros((10, 3)))
