@@ -4,10 +4,20 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.geometry import energies as E
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
-from pipeline.geometry.surface_pull import SURFACE_AREA_CLIP, sample_faces, sample_points, surface_pull
+from pipeline.geometry.surface_pull import SURFACE_AREA_CLIP, sample_faces, sample_points, surface_pull, vertex_areas
 from pipeline.geometry.template import sphere_mesh
 from pipeline.geometry.topology import topology_from_faces
+
+
+def _vertex_areas(x: torch.Tensor, f: np.ndarray) -> torch.Tensor:
+    """(V,) a third of the area of each vertex's faces, as the kernel computes them; equal to
+    energies.vertex_areas to float rounding."""
+    area = vertex_areas(x, torch.tensor(f))
+    reference = E.vertex_areas(x[None], topology_from_faces(f, len(x)).to("cpu", torch.float64))[0]
+    assert torch.allclose(area, reference, rtol=1e-12, atol=1e-15)
+    return area
 
 
 def _two_triangles():
@@ -37,11 +47,12 @@ def test_pull_hand_values():
     face, bary = sample_faces(x, f, 2000, np.random.default_rng(1))
     xt, ft, facet, baryt = torch.tensor(x), torch.tensor(f), torch.tensor(face), torch.tensor(bary)
     p = sample_points(xt, ft, facet, baryt)
-    pull = surface_pull(xt, ft, facet, baryt, p - torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64))
+    area = _vertex_areas(xt, f)
+    pull = surface_pull(p, p - torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64), ft[facet], baryt, area)
     scale = np.minimum(np.array([1 / 6, 1.0, 1.0, 5 / 6]) / (5 / 6), SURFACE_AREA_CLIP)
     assert np.allclose(pull.numpy(), scale[:, None] * np.array([0.0, 0.0, 0.2]), atol=1e-12)
     # clipped: with a clip of 1, no vertex is scaled up
-    pull1 = surface_pull(xt, ft, facet, baryt, p - torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64), clip=1.0)
+    pull1 = surface_pull(p, p - torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64), ft[facet], baryt, area, clip=1.0)
     assert np.allclose(pull1.numpy()[:, 2], 0.2 * np.minimum(scale, 1.0))
 
 
@@ -64,7 +75,7 @@ def test_a_web_the_vertex_chamfer_does_not_see():
     xt, ft = torch.tensor(x), torch.tensor(f)
     p = sample_points(xt, ft, torch.tensor(face), torch.tensor(bary))
     nearest = torch.tensor(rim[tree.query(p.numpy())[1]])
-    pull = surface_pull(xt, ft, torch.tensor(face), torch.tensor(bary), nearest)
+    pull = surface_pull(p, nearest, ft[torch.tensor(face)], torch.tensor(bary), _vertex_areas(xt, f))
     assert pull.norm(dim=1).min() > 0.05
     # a sample's nearest rim point lies outward of it, so p - q points inward: the gradient at each
     # corner points to the square's middle, and the step (against it) spreads the corners outward

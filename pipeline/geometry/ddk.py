@@ -681,8 +681,8 @@ class DeformationKernel:
         points = torch.stack([SP.sample_points(x[b], faces, face[b], bary[b]) for b in range(len(x))])
         _, idx = targets.index.query(points, 1, distances=False)
         nearest = E.gather_points(targets.points, idx[..., 0].to(x.device))
-        return torch.stack([SP.surface_pull(x[b], faces, face[b], bary[b], nearest[b], SP.SURFACE_AREA_CLIP)
-                            for b in range(len(x))])
+        return torch.stack([SP.surface_pull(points[b], nearest[b], faces[face[b]], bary[b], SP.vertex_areas(x[b], faces),
+                                             SP.SURFACE_AREA_CLIP) for b in range(len(x))])
 
     def feature_sizes(self, points: torch.Tensor, normals: torch.Tensor | None) -> list[tuple[cKDTree, np.ndarray]]:
         """Per target of points (B, M, 3), normals (B, M, 3): a KD-tree over its samples and their

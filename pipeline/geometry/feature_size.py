@@ -49,7 +49,6 @@ def density_factors(size: np.ndarray, cap: float, ratio: float) -> np.ndarray:
     return (cap / np.clip(size, lo, cap)) ** 2
 
 
-
 def faded_off_target(factors: np.ndarray, distance: np.ndarray, reach: float) -> np.ndarray:
     """(V,) 1 + (factors - 1) (1 - distance / reach), clipped to [0, 1] in the fade: the density
     `factors` (V,) asked for at vertices `distance` (V,) from the target, in full on it, none

@@ -22,15 +22,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .surface import face_areas
+
 SURFACE_AREA_CLIP = 16.0  # the most a vertex's pull is scaled by its area over the median (4 held beast's web)
 
 
 def sample_faces(x: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """n points uniform over the surface of (x (V, 3), faces (F, 3)): their faces (n,) int64,
     each chosen in proportion to its area, and barycentric coordinates (n, 3), uniform in it."""
-    a, b, c = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    cdf = np.cumsum(area)
+    cdf = np.cumsum(face_areas(x, faces))
     face = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(faces) - 1)
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     bary = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1)
@@ -42,21 +42,29 @@ def sample_points(x: torch.Tensor, faces: torch.Tensor, face: torch.Tensor, bary
     return (bary.unsqueeze(-1) * x[faces[face]]).sum(1)
 
 
-def surface_pull(x: torch.Tensor, faces: torch.Tensor, face: torch.Tensor, bary: torch.Tensor,
-                 nearest: torch.Tensor, clip: float = SURFACE_AREA_CLIP) -> torch.Tensor:
-    """(V, 3) the surface term's pull on every vertex of x (V, 3) (a gradient: the step moves
-    against it): the samples at bary (n, 3) in faces[face] (n,), each pulled by 2 (p - q) toward
-    its nearest target point q = nearest (n, 3), averaged per vertex with the barycentric weights
-    and scaled by min(vertex area / median vertex area, clip). A vertex with no sample gets none."""
-    p = sample_points(x, faces, face, bary)
-    pull = 2.0 * (p - nearest)  # (n, 3)
-    corners = faces[face].reshape(-1)  # (3n,)
-    w = bary.reshape(-1, 1)
-    V = x.shape[0]
-    total = torch.zeros((V, 3), dtype=x.dtype, device=x.device).index_add_(0, corners, (w * pull.repeat_interleave(3, 0)))
-    weight = torch.zeros((V, 1), dtype=x.dtype, device=x.device).index_add_(0, corners, w)
+def vertex_areas(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(V,) a third of the area of every face around each vertex of x (V, 3). The same quantity as
+    `energies.vertex_areas`, summed in another order: the measured `lambda_s` runs
+    (data_specs/README.md) were made with this one, and the other changes them by float rounding
+    (beast, seed 0: 0.79% inverted against 0.92%; the 4000-step runs are chaotic)."""
     a, b, c = x[faces[:, 0]], x[faces[:, 1]], x[faces[:, 2]]
     third = torch.linalg.cross(b - a, c - a).norm(dim=-1, keepdim=True) / 6.0  # (F, 1)
-    area = torch.zeros((V, 1), dtype=x.dtype, device=x.device).index_add_(0, faces.reshape(-1), third.repeat_interleave(3, 0))
-    scale = (area / area.median().clamp_min(1e-300)).clamp(max=clip)
+    area = torch.zeros((x.shape[0], 1), dtype=x.dtype, device=x.device)
+    return area.index_add_(0, faces.reshape(-1), third.repeat_interleave(3, 0))[:, 0]
+
+
+def surface_pull(points: torch.Tensor, nearest: torch.Tensor, corners: torch.Tensor, bary: torch.Tensor,
+                 vertex_area: torch.Tensor, clip: float = SURFACE_AREA_CLIP) -> torch.Tensor:
+    """(V, 3) the surface term's pull on every vertex (a gradient: the step moves against it): the
+    samples `points` (n, 3) at bary (n, 3) in the faces with vertices corners (n, 3), each pulled by
+    2 (p - q) toward its nearest target point q = nearest (n, 3), averaged per vertex with the
+    barycentric weights and scaled by min(vertex_area (V,) / its median, clip). A vertex with no
+    sample gets none."""
+    pull = 2.0 * (points - nearest)  # (n, 3)
+    flat = corners.reshape(-1)  # (3n,), corner by corner, sample by sample
+    w = bary.reshape(-1, 1)
+    V = vertex_area.shape[0]
+    total = torch.zeros((V, 3), dtype=pull.dtype, device=pull.device).index_add_(0, flat, w * pull.repeat_interleave(3, 0))
+    weight = torch.zeros((V, 1), dtype=pull.dtype, device=pull.device).index_add_(0, flat, w)
+    scale = (vertex_area / vertex_area.median().clamp_min(1e-300)).clamp(max=clip).unsqueeze(-1)
     return torch.where(weight > 0, total / weight.clamp_min(1e-300), torch.zeros_like(total)) * scale
