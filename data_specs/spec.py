@@ -161,6 +161,9 @@ class DDKSection:
     # (webs) are pulled in (data_specs/README.md, "Sphere to mesh, surface samples")
     lambda_s: float = 0.0
     surface_samples: float = 2.0
+    # ... held off (0) over this share of the steps, full after: the pull on the early ball of a
+    # grown run can split it open (data_specs/README.md, "Sphere to mesh, surface samples")
+    lambda_s_start_fraction: float = 0.0
     # Mesh templates: the edge term's weight on an edge with an end off the current target (farther
     # than 2 sample spacings from its nearest target point, fully off beyond 4, linear between) is
     # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
@@ -288,6 +291,9 @@ class DDKSection:
         _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
         _at_least(where, "lambda_s", self.lambda_s, 0.0)
         _positive(where, "surface_samples", self.surface_samples)
+        if not 0.0 <= self.lambda_s_start_fraction < 1.0:
+            raise SpecError(f"{where}.lambda_s_start_fraction: the share of the steps with the surface samples' pull "
+                            f"held off must lie in [0, 1), got {self.lambda_s_start_fraction}")
         if self.lambda_s > 0 and self.solver != "gradient":
             raise SpecError(f"{where}.lambda_s: the surface samples' pull is a term of solver = 'gradient'; "
                             f"set lambda_s = 0 or use solver = 'gradient'")
@@ -534,7 +540,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
-            "surface_samples"),
+            "surface_samples", "lambda_s_start_fraction"),
     "template": ("basis", "basis_exclude"),
 }
 

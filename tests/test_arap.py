@@ -143,6 +143,8 @@ def _face_spec(tmp_path, ddk: str):
     ('feature_density_fraction = 1.5', "ddk.feature_density_fraction"),
     ('lambda_s = -0.1', "ddk.lambda_s"),
     ('surface_samples = 0.0', "ddk.surface_samples"),
+    ('lambda_s_start_fraction = 1.0', "ddk.lambda_s_start_fraction"),
+    ('lambda_s_start_fraction = -0.1', "ddk.lambda_s_start_fraction"),
     ('solver = "arap"\nlambda_p = 0.0\nlambda_s = 0.3', "ddk.lambda_s"),
 ])
 def test_bad_arap_fields_are_named(tmp_path, ddk, field):

@@ -83,7 +83,7 @@ def test_a_web_the_vertex_chamfer_does_not_see():
     assert ((pull * (centre - xt)).sum(1) > 0).all()
 
 
-def _kernel_case(lambda_s, compiled=None, steps=60):
+def _kernel_case(lambda_s, compiled=None, steps=60, start=0.0):
     v, f = sphere_mesh(400)
     template, topo = torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v))
     import trimesh
@@ -93,7 +93,8 @@ def _kernel_case(lambda_s, compiled=None, steps=60):
     y = torch.tensor(pts, dtype=torch.float32)[None]
     normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]
     cfg = DDKConfig(steps=steps, interval=steps // 2, lambda_c=1.0, lambda_e=0.6, lambda_n=0.01, lambda_l=0.15,
-                    lambda_p=0.01, laplacian_reference="template", tangential_smoothing=0.2, lambda_s=lambda_s)
+                    lambda_p=0.01, laplacian_reference="template", tangential_smoothing=0.2, lambda_s=lambda_s,
+                    lambda_s_start_fraction=start)
     return DeformationKernel(cfg, template, topo, compiled=compiled).run(y, normals, [0])
 
 
@@ -109,3 +110,17 @@ def test_the_kernel_with_surface_samples_is_deterministic_and_agrees_on_both_pat
 def test_lambda_s_needs_a_mesh_template():
     with pytest.raises(ValueError, match="lambda_s"):
         DeformationKernel(DDKConfig(steps=4, interval=2, lambda_c=1.0, lambda_s=0.3), torch.zeros((10, 3)))
+
+
+def test_surface_weight_schedule_by_hand():
+    cfg = DDKConfig(steps=100, lambda_s=0.3, lambda_s_start_fraction=0.2)
+    assert [cfg.surface_weight(j) for j in (0, 19, 20, 99)] == [0.0, 0.0, 0.3, 0.3]
+    assert DDKConfig(steps=100, lambda_s=0.3).surface_weight(0) == 0.3
+
+
+def test_a_held_off_pull_leaves_the_first_steps_alone():
+    """With the pull held off over the first half, the first stored frames are the plain run's, bit
+    for bit, and the last is not."""
+    held, plain = _kernel_case(0.3, start=0.5), _kernel_case(0.0)
+    assert torch.equal(held.frames[:, 1:], plain.frames[:, 1:])  # the template and step 30 (t = 2, 1)
+    assert not torch.equal(held.frames[:, 0], plain.frames[:, 0])  # step 60, the data end

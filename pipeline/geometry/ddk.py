@@ -192,6 +192,10 @@ class DDKConfig(DDKSection):
         share = j / max(self.feature_density_fraction * (self.steps - 1), 1e-12)
         return 1.0 + max(0.0, 1.0 - share) * (self.feature_density_ratio - 1.0)
 
+    def surface_weight(self, j: int) -> float:
+        """lambda_s at step j: 0 over the first lambda_s_start_fraction of the steps, lambda_s after."""
+        return self.lambda_s if j >= self.lambda_s_start_fraction * self.steps else 0.0
+
     def level(self, j: int) -> int | None:
         """Coarse-to-fine level row of step j (0 = the roundest), or None once the steps deform
         toward the target itself: the first coarse_to_fine_fraction of the steps are split evenly
@@ -640,8 +644,9 @@ class DeformationKernel:
             x = x + self.config.eta * (state["x_star"] - x)
         else:
             grad, _ = self.gradient(x, targets, chamfer=False, state=state)
-            if self.config.lambda_s > 0:
-                grad = grad + (self.config.lambda_s / self.config.tau) * self._surface_pull(x, targets, state)
+            surface = self.config.surface_weight(j)
+            if surface > 0:
+                grad = grad + (surface / self.config.tau) * self._surface_pull(x, targets, state)
             passes = self.config.smoothing(j) if self._smoothing_graph is not None else 0
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
