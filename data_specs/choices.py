@@ -10,6 +10,7 @@ TEMPLATE_KINDS = ("average", "sphere", "given", "gaussian")
 LAPLACIAN_REFERENCES = ("previous", "template")
 # How the tangential relaxation weighs a vertex's neighbours: equally, or by their vertex areas
 TANGENTIAL_WEIGHTS = ("uniform", "area", "feature")
+SURFACE_QUADRATURES = ("random", "centroids")
 # What the levels cut to the target's inside are: the flow's levels cut to it, or its inside grown
 # from a deep point by distance inside it
 INSIDE_KINDS = ("flow", "grown")

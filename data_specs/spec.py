@@ -24,7 +24,7 @@ from .store import MAX_QUANTUM_BITS
 
 # re-exported: callers name them data_specs.spec.X
 from .choices import (  # noqa: F401
-    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, TANGENTIAL_WEIGHTS, INSIDE_KINDS, DDK_SOLVERS,
+    TASKS, NORMALIZATIONS, SAMPLINGS, TEMPLATE_KINDS, LAPLACIAN_REFERENCES, TANGENTIAL_WEIGHTS, SURFACE_QUADRATURES, INSIDE_KINDS, DDK_SOLVERS,
     MODEL_SIZES, CONDITIONINGS, PRIORS, KERNELS, STEP_SAMPLINGS, TARGETS, DATA_END_INPUTS,
     LATENT_PATHWAYS, LATENT_CODES, POINT_ENCODINGS, LATENT_SCHEDULES, DEVICES, METRIC_NORMALIZATIONS, JSD_MODES,
     EMD_MODES, device_kind,
@@ -164,6 +164,10 @@ class DDKSection:
     # ... held off (0) over this share of the steps, full after: the pull on the early ball of a
     # grown run can split it open (data_specs/README.md, "Sphere to mesh, surface samples")
     lambda_s_start_fraction: float = 0.0
+    # where the surface is measured: "random" (surface_samples x V points drawn each step, faces in
+    # proportion to area) or "centroids" (each face's centroid, its pull weighted by the face's
+    # area: no sampling noise, and the nearest target points come from Verlet lists)
+    surface_quadrature: str = "random"
     # Mesh templates: the edge term's weight on an edge with an end off the current target (farther
     # than 2 sample spacings from its nearest target point, fully off beyond 4, linear between) is
     # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
@@ -291,6 +295,7 @@ class DDKSection:
         _choice(where, "tangential_weights", self.tangential_weights, TANGENTIAL_WEIGHTS)
         _at_least(where, "lambda_s", self.lambda_s, 0.0)
         _positive(where, "surface_samples", self.surface_samples)
+        _choice(where, "surface_quadrature", self.surface_quadrature, SURFACE_QUADRATURES)
         if not 0.0 <= self.lambda_s_start_fraction < 1.0:
             raise SpecError(f"{where}.lambda_s_start_fraction: the share of the steps with the surface samples' pull "
                             f"held off must lie in [0, 1), got {self.lambda_s_start_fraction}")
@@ -540,7 +545,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
-            "surface_samples", "lambda_s_start_fraction"),
+            "surface_samples", "lambda_s_start_fraction", "surface_quadrature"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -144,6 +144,7 @@ def _face_spec(tmp_path, ddk: str):
     ('lambda_s = -0.1', "ddk.lambda_s"),
     ('surface_samples = 0.0', "ddk.surface_samples"),
     ('lambda_s_start_fraction = 1.0', "ddk.lambda_s_start_fraction"),
+    ('surface_quadrature = "grid"', "ddk.surface_quadrature"),
     ('lambda_s_start_fraction = -0.1', "ddk.lambda_s_start_fraction"),
     ('solver = "arap"\nlambda_p = 0.0\nlambda_s = 0.3', "ddk.lambda_s"),
 ])

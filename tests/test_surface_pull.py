@@ -6,7 +6,8 @@ import torch
 
 from pipeline.geometry import energies as E
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
-from pipeline.geometry.surface_pull import SURFACE_AREA_CLIP, sample_faces, sample_points, surface_pull, vertex_areas
+from pipeline.geometry.surface_pull import (SURFACE_AREA_CLIP, centroid_pull, face_centroids, sample_faces, sample_points,
+                                            surface_pull, vertex_areas)
 from pipeline.geometry.template import sphere_mesh
 from pipeline.geometry.topology import topology_from_faces
 
@@ -83,7 +84,7 @@ def test_a_web_the_vertex_chamfer_does_not_see():
     assert ((pull * (centre - xt)).sum(1) > 0).all()
 
 
-def _kernel_case(lambda_s, compiled=None, steps=60, start=0.0):
+def _kernel_case(lambda_s, compiled=None, steps=60, start=0.0, quadrature="random"):
     v, f = sphere_mesh(400)
     template, topo = torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v))
     import trimesh
@@ -94,7 +95,7 @@ def _kernel_case(lambda_s, compiled=None, steps=60, start=0.0):
     normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]
     cfg = DDKConfig(steps=steps, interval=steps // 2, lambda_c=1.0, lambda_e=0.6, lambda_n=0.01, lambda_l=0.15,
                     lambda_p=0.01, laplacian_reference="template", tangential_smoothing=0.2, lambda_s=lambda_s,
-                    lambda_s_start_fraction=start)
+                    lambda_s_start_fraction=start, surface_quadrature=quadrature)
     return DeformationKernel(cfg, template, topo, compiled=compiled).run(y, normals, [0])
 
 
@@ -124,3 +125,31 @@ def test_a_held_off_pull_leaves_the_first_steps_alone():
     held, plain = _kernel_case(0.3, start=0.5), _kernel_case(0.0)
     assert torch.equal(held.frames[:, 1:], plain.frames[:, 1:])  # the template and step 30 (t = 2, 1)
     assert not torch.equal(held.frames[:, 0], plain.frames[:, 0])  # step 60, the data end
+
+
+def test_centroid_pull_hand_values():
+    """Faces of area 1/2 and 5/2 whose centroids lie 0.1 and 0.3 above their nearest target points:
+    vertex 0 (face 0 only) gets 2 (0, 0, 0.1), vertex 3 (face 1 only) 2 (0, 0, 0.3), vertices 1 and
+    2 (both faces) the area-weighted mean 2 (0, 0, (0.5 * 0.1 + 2.5 * 0.3) / 3); each times its
+    vertex area over the median (5/6), as in test_pull_hand_values."""
+    x, f = _two_triangles()
+    xt, ft = torch.tensor(x), torch.tensor(f)
+    centroids = face_centroids(xt, ft)
+    assert np.allclose(centroids.numpy(), [[1 / 3, 1 / 3, 0.0], [4 / 3, 4 / 3, 0.0]])
+    nearest = centroids - torch.tensor([[0.0, 0.0, 0.1], [0.0, 0.0, 0.3]], dtype=torch.float64)
+    pull = centroid_pull(xt, ft, nearest, _vertex_areas(xt, f)).numpy()
+    mixed = (0.5 * 0.1 + 2.5 * 0.3) / 3.0
+    scale = np.array([1 / 6, 1.0, 1.0, 5 / 6]) / (5 / 6)
+    assert np.allclose(pull[:, 2], 2.0 * scale * np.array([0.1, mixed, mixed, 0.3]), atol=1e-12)
+    assert np.allclose(pull[:, :2], 0.0)
+
+
+def test_the_kernel_with_centroids_is_deterministic_and_agrees_on_both_paths():
+    """The compiled path finds the centroids' nearest target points with Verlet lists, the torch
+    path with the KD-tree index: the runs end within 5% of each other's chamfer."""
+    a, b = _kernel_case(0.3, quadrature="centroids"), _kernel_case(0.3, quadrature="centroids")
+    assert torch.equal(a.frames, b.frames)
+    assert not torch.equal(a.frames, _kernel_case(0.0).frames)
+    assert not torch.equal(a.frames, _kernel_case(0.3).frames)  # not the random samples
+    slow = _kernel_case(0.3, compiled=False, quadrature="centroids")
+    assert abs(float(a.final_chamfer[0] - slow.final_chamfer[0])) <= 0.05 * float(slow.final_chamfer[0])

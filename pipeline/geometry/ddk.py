@@ -677,6 +677,8 @@ class DeformationKernel:
             raise ValueError("DDK: lambda_s > 0 draws surface samples from per-shape generators; step through `run`, "
                              "or pass state={'surface_rngs': [numpy Generator per shape]}")
         faces = self.topology.faces
+        if self.config.surface_quadrature == "centroids":
+            return self._centroid_pull(x, targets, state)
         faces_np = faces.cpu().numpy()
         n = max(1, int(round(self.config.surface_samples * x.shape[1])))
         drawn = [SP.sample_faces(xb, faces_np, n, rng)
@@ -688,6 +690,31 @@ class DeformationKernel:
         nearest = E.gather_points(targets.points, idx[..., 0].to(x.device))
         return torch.stack([SP.surface_pull(points[b], nearest[b], faces[face[b]], bary[b], SP.vertex_areas(x[b], faces),
                                              SP.SURFACE_AREA_CLIP) for b in range(len(x))])
+
+    def _centroid_pull(self, x: torch.Tensor, targets: Targets, state: dict) -> torch.Tensor:
+        """(B, V, 3) ``surface_quadrature = "centroids"``: the pull of the faces' centroids
+        (:func:`.surface_pull.centroid_pull`). On the compiled path their nearest target points
+        come from Verlet lists of their own over the vertex lists' grids (kept in state; exact, as
+        a KD-tree query), elsewhere from the targets' index."""
+        faces = self.topology.faces
+        centroids = x[:, faces].mean(2)  # (B, F, 3), as SP.face_centroids
+        if self._fused is not None and "lists" in state:
+            cs = centroids.detach().double().numpy()
+            if "centroid_lists" not in state:
+                state["centroid_lists"] = [ForwardLists(forward.levels, forward.min_skin, forward.max_skin)
+                                           for forward, _ in state["lists"]]
+                state["previous_centroids"] = cs.copy()
+            idx = []
+            for b, lists in enumerate(state["centroid_lists"]):
+                moved = cs[b] - state["previous_centroids"][b]
+                idx.append(lists.query(cs[b], np.sqrt(np.einsum("ij,ij->i", moved, moved)))[0])
+            state["previous_centroids"] = cs.copy()
+            idx = torch.from_numpy(np.stack(idx))
+        else:
+            idx = targets.index.query(centroids, 1, distances=False)[1][..., 0]
+        nearest = E.gather_points(targets.points, idx.to(x.device))
+        return torch.stack([SP.centroid_pull(x[b], faces, nearest[b], SP.vertex_areas(x[b], faces), SP.SURFACE_AREA_CLIP)
+                            for b in range(len(x))])
 
     def feature_sizes(self, points: torch.Tensor, normals: torch.Tensor | None) -> list[tuple[cKDTree, np.ndarray]]:
         """Per target of points (B, M, 3), normals (B, M, 3): a KD-tree over its samples and their

@@ -13,8 +13,12 @@ in its faces (weighted by their barycentric coordinate of it), times its vertex 
 median vertex area, clipped at SURFACE_AREA_CLIP. Unclipped, that is in expectation the gradient
 of V times the area-mean squared distance of the surface to the target, so big (stretched) faces
 pull hardest; clipped, the step stays stable where one vertex holds many times the median area
-(a thin leg's long faces made the unclipped sum diverge on the deer). Letters: V vertices, F
-faces, n samples. Units: the mesh's own.
+(a thin leg's long faces made the unclipped sum diverge on the deer).
+
+With ``surface_quadrature = "centroids"`` the points are the faces' centroids instead, one per
+face, each pull weighted by its face's area (`centroid_pull`): the same mean in expectation to
+first order, without the sampling noise, which grows with the distance to the target. Letters: V
+vertices, F faces, n samples. Units: the mesh's own.
 """
 
 from __future__ import annotations
@@ -68,3 +72,19 @@ def surface_pull(points: torch.Tensor, nearest: torch.Tensor, corners: torch.Ten
     weight = torch.zeros((V, 1), dtype=pull.dtype, device=pull.device).index_add_(0, flat, w)
     scale = (vertex_area / vertex_area.median().clamp_min(1e-300)).clamp(max=clip).unsqueeze(-1)
     return torch.where(weight > 0, total / weight.clamp_min(1e-300), torch.zeros_like(total)) * scale
+
+
+def face_centroids(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(F, 3) the centroid of every face (F, 3) of x (V, 3)."""
+    return x[faces].mean(1)
+
+
+def centroid_pull(x: torch.Tensor, faces: torch.Tensor, nearest: torch.Tensor, vertex_area: torch.Tensor,
+                  clip: float = SURFACE_AREA_CLIP) -> torch.Tensor:
+    """(V, 3) `surface_pull` with one point per face, its centroid, pulled toward nearest (F, 3) (its
+    nearest target point) and weighted by the face's area: a vertex moves by the area-weighted mean
+    pull of its faces' centroids, times min(vertex_area (V,) / its median, clip)."""
+    corners = x[faces]  # (F, 3, 3)
+    area = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=-1) / 2.0
+    weights = (area / 3.0).unsqueeze(-1).expand(-1, 3)  # each corner's share of its face's pull
+    return surface_pull(corners.mean(1), nearest, faces, weights, vertex_area, clip)
