@@ -7,7 +7,7 @@ data. This bench builds such shapes itself, so that anyone can rerun it: each qu
 of capsules and ellipsoids (a signed-distance expression), meshed by pymeshlab's implicit surface
 (marching cubes) and decimated to 20,000 faces, then checked to be closed, edge-manifold and of
 genus 0 (a sphere can only become a genus-0 shape). Then, for every spec (by default
-`mesh_shared.toml` and `mesh_shared_grown.toml`), the spec's three stages run on the quadrupeds in
+`mesh_shared.toml`, `mesh_shared_grown.toml` and `mesh_shared_thin.toml`), the spec's three stages run on the quadrupeds in
 DIR/<spec name>/ (its `[source] path` and `[experiment] output` replaced, and `[ddk] batch_size` 1 so
 that the processes share the two shapes; nothing else changed) and
 `ddm-pipeline quality`'s columns are printed per shape: inverted faces and the off-target area in
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 SPECS = Path(__file__).resolve().parents[1] / "data_specs" / "specs"
-DEFAULT_SPECS = (SPECS / "mesh_shared.toml", SPECS / "mesh_shared_grown.toml")
+DEFAULT_SPECS = (SPECS / "mesh_shared.toml", SPECS / "mesh_shared_grown.toml", SPECS / "mesh_shared_thin.toml")
 FACES = 20000  # the shared meshes' size after normalisation is 10,000 faces (max_faces)
 
 
@@ -175,7 +175,7 @@ COLUMNS = ("inverted_fraction", "off_target_area_fraction", "self_intersecting_f
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spec", type=Path, action="append", default=None,
-                    help="a mesh spec to run (repeatable); default mesh_shared.toml and mesh_shared_grown.toml")
+                    help="a mesh spec to run (repeatable); default mesh_shared.toml, mesh_shared_grown.toml and mesh_shared_thin.toml")
     ap.add_argument("--out", type=Path, default=Path("runs/thin_parts"), help="the meshes and one run per spec go here")
     ap.add_argument("--jobs", type=int, default=2, help="DDK processes (2 on a 2-core machine)")
     ap.add_argument("--render", type=Path, default=None,

@@ -168,13 +168,17 @@ def quality(
     spec: SpecArg,
     as_json: Annotated[bool, typer.Option("--json", help="Print the per-shape reports as JSON.")] = False,
     samples: Annotated[Optional[Path], typer.Option("--samples", help="Assess sampled meshes instead: the samples.npy (n, V, 3) of `ddm-train sample`, on the store's template faces; chamfer/normals against each sample's nearest target.")] = None,
+    render: Annotated[Optional[Path], typer.Option("--render", help="Also draw every shape's final frame next to its target mesh (from the front and from behind, titled with its inverted share and chamfer over the floor) into this PNG. Not with --samples.")] = None,
 ):
     """Mesh quality of the DDK final frames (or of sampled meshes): manifoldness, Euler, flips,
     inverted faces, membranes (area off the target), self-intersections, triangle shape,
     chamfer/normal fit, and where the targets share the topology the per-vertex error, split
     across and along the surface."""
-    from .quality_report import print_quality, samples_quality, store_quality
+    from .quality_report import print_quality, render_store_quality, samples_quality, store_quality
 
+    if samples is not None and render is not None:
+        console.print("[red]quality: --render draws the store's final frames; leave it out with --samples[/red]")
+        raise typer.Exit(2)
     if samples is not None:
         rows = _guard(samples_quality, _load(spec), samples)
         title = f"mesh quality of {samples}"
@@ -186,6 +190,9 @@ def quality(
         sys.stdout.write(json.dumps(rows, indent=2) + "\n")
     else:
         print_quality(rows, console, title)
+    if render is not None:
+        out = _guard(render_store_quality, _load(spec), rows, render)
+        (Console(stderr=True) if as_json else console).print(f"quality: final frames drawn -> {out}", soft_wrap=True)
 
 
 def main() -> None:  # pragma: no cover

@@ -86,6 +86,34 @@ def store_quality(spec: Spec, console: Console | None = None) -> list[dict]:
     return rows
 
 
+# the views of `quality --render`: from the front and above, and from behind (where limbs meet)
+QUALITY_VIEWS = ((10.0, -60.0), (0.0, 180.0))
+
+
+def render_store_quality(spec: Spec, rows: list[dict], path: Path) -> Path:
+    """A PNG of every complete shape's final frame (two views, QUALITY_VIEWS), each next to its
+    normalised target mesh where the normalized store keeps one, titled with the report's
+    inverted share and chamfer over the floor from `rows` (`store_quality`'s, same order)."""
+    from .render import render_meshes
+
+    store = TrajectoryStore(spec.trajectory_store)
+    faces = store.template_faces
+    norm = zarr.open_group(str(spec.normalized_store), mode="r") if spec.normalized_store.exists() else None
+    meshes, titles = [], []
+    for s, row in zip(store.shapes(), rows):
+        meshes.append((store.frames(s, 0).astype(np.float64), faces))
+        inverted, fit = row.get("inverted_fraction"), row.get("chamfer_to_floor")
+        titles.append(f"{row['shape_id']}" + (f": {100 * inverted:.2f}% inverted" if inverted is not None else "")
+                      + (f", {fit:.2f}x floor" if fit is not None else ""))
+        target = target_mesh(norm, s)
+        if target is not None:
+            meshes.append(target)
+            titles.append(f"{row['shape_id']} target")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return render_meshes(meshes, path, titles, cols=4, views=QUALITY_VIEWS)
+
+
 def target_mesh(norm: zarr.Group | None, s: int) -> tuple[np.ndarray, np.ndarray] | None:
     """The normalised source mesh of store row s from the normalized store `norm`: (vertices (V, 3)
     float64, faces (F, 3) int64), or None when it keeps none."""

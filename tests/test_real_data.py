@@ -120,6 +120,18 @@ def test_synthetic_meshes_stay_valid(tmp_path):
     for r in rows:
         assert r["inverted_fraction"] < 0.01 and r["target_self_intersecting_faces"] == 0, r
         assert r["chamfer_to_floor"] == pytest.approx(r["chamfer"] / r["chamfer_floor"]) and r["chamfer_floor"] > 0
+    # `quality --render`: each final frame next to its target, titled from the report
+    from typer.testing import CliRunner
+
+    from pipeline.cli import app
+
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text(spec.to_toml())
+    result = CliRunner().invoke(app, ["quality", str(spec_file), "--render", str(tmp_path / "q" / "quality.png")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "q" / "quality.png").stat().st_size > 10_000 and "final frames drawn" in result.output
+    refused = CliRunner().invoke(app, ["quality", str(spec_file), "--samples", str(samples), "--render", str(tmp_path / "x.png")])
+    assert refused.exit_code == 2 and "--samples" in refused.output and not (tmp_path / "x.png").exists()
 
     # bench.mesh_sweep reruns the kernel with overrides on the store's targets, writing nothing
     from bench.mesh_sweep import sweep_rows
