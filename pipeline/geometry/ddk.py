@@ -673,12 +673,12 @@ class DeformationKernel:
         surface_samples x V points per shape, drawn on the CPU from each shape's generator (which
         `run` keeps in state["surface_rngs"], seeded by the shape's seed, so both paths draw the
         same points), their nearest target points from the targets' index."""
+        if self.config.surface_quadrature == "centroids":
+            return self._centroid_pull(x, targets, {} if state is None else state)
         if state is None or state.get("surface_rngs") is None:
             raise ValueError("DDK: lambda_s > 0 draws surface samples from per-shape generators; step through `run`, "
                              "or pass state={'surface_rngs': [numpy Generator per shape]}")
         faces = self.topology.faces
-        if self.config.surface_quadrature == "centroids":
-            return self._centroid_pull(x, targets, state)
         faces_np = faces.cpu().numpy()
         n = max(1, int(round(self.config.surface_samples * x.shape[1])))
         drawn = [SP.sample_faces(xb, faces_np, n, rng)
