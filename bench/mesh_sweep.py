@@ -14,6 +14,7 @@ as DIR/SHAPE.obj (MeshLab, Blender); --frames DIR draws each shape's mesh along 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 import tomllib
@@ -24,7 +25,7 @@ import torch
 import trimesh
 import zarr
 
-from data_specs import Spec, TrajectoryStore, load_spec
+from data_specs import SPECS_DIR, Spec, TrajectoryStore, load_spec
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality_report import quality_against_target, target_mesh
@@ -39,6 +40,21 @@ def _override(text: str) -> tuple[str, object]:
     return name, tomllib.loads(f"v = {value}")["v"]
 
 
+def drift_from_shipped(spec: Spec, overrides: dict) -> list[str]:
+    """The [ddk] fields where `spec` differs from the shipped spec of the same [experiment] name
+    (data_specs/specs/NAME.toml), other than `overrides` and batch_size, as "field: value (shipped
+    value)"; [] when no shipped spec has that name. A store's spec file lists every field with
+    the values of the day it was written, so a sweep on an old store can run values that the
+    shipped spec no longer has."""
+    shipped_path = SPECS_DIR / f"{spec.experiment.name}.toml"
+    if not shipped_path.exists():
+        return []
+    shipped = load_spec(shipped_path).ddk
+    return [f"{f.name}: {getattr(spec.ddk, f.name)!r} (shipped {getattr(shipped, f.name)!r})"
+            for f in dataclasses.fields(shipped)
+            if f.name not in overrides and f.name != "batch_size" and getattr(spec.ddk, f.name) != getattr(shipped, f.name)]
+
+
 def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path | None = None,
                base_seed: int | None = None, frames: Path | None = None) -> list[dict]:
     """Quality rows (dicts) of the DDK final frames of `shapes` with `overrides` on the spec's [ddk]
@@ -46,6 +62,9 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
     level seeds (other noise and samples, the same targets). `frames`: a folder for one picture per
     shape of its mesh along the run (`draw_frames`)."""
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
+    drift = drift_from_shipped(spec, overrides)
+    if drift:
+        print(f"[ddk] this spec differs from the shipped {spec.experiment.name}.toml in: " + "; ".join(drift))
     spec = spec.replace("ddk", **overrides)  # validated again
     ddk = spec.ddk
     store = TrajectoryStore(spec.trajectory_store)
