@@ -137,7 +137,9 @@ def test_centroid_pull_hand_values():
     centroids = face_centroids(xt, ft)
     assert np.allclose(centroids.numpy(), [[1 / 3, 1 / 3, 0.0], [4 / 3, 4 / 3, 0.0]])
     nearest = centroids - torch.tensor([[0.0, 0.0, 0.1], [0.0, 0.0, 0.3]], dtype=torch.float64)
-    pull = centroid_pull(xt, ft, nearest, _vertex_areas(xt, f)).numpy()
+    pull = centroid_pull(xt, ft, centroids, nearest, _vertex_areas(xt, f)).numpy()
+    # one call on a batch of two copies gives the same centroids, shape by shape
+    assert torch.equal(face_centroids(torch.stack([xt, xt]), ft), torch.stack([centroids, centroids]))
     mixed = (0.5 * 0.1 + 2.5 * 0.3) / 3.0
     scale = np.array([1 / 6, 1.0, 1.0, 5 / 6]) / (5 / 6)
     assert np.allclose(pull[:, 2], 2.0 * scale * np.array([0.1, mixed, mixed, 0.3]), atol=1e-12)

@@ -61,7 +61,9 @@ each vertex to the target, so a web whose vertices lie on two legs costs it litt
 ``lambda_s`` the step also pulls ``surface_samples`` x V points drawn over the faces each step (as
 PyTorch3D's mesh fitting measures the chamfer) toward their nearest target points, big faces
 hardest (:mod:`.surface_pull`). The points are drawn on the CPU from a generator per shape, so
-both paths draw the same ones.
+both paths draw the same ones. With ``surface_quadrature = "centroids"`` the faces' centroids
+are pulled instead, each weighted by its face's area (no sampling noise), and with
+``lambda_s_start_fraction`` the pull is held off over the first steps.
 
 Coarse to fine (``coarse_to_fine_levels`` = L > 0, mesh targets): deformed straight toward a
 shape with limbs, the shrinking sphere reaches the limbs' convex hull first and the chamfer's
@@ -697,7 +699,7 @@ class DeformationKernel:
         come from Verlet lists of their own over the vertex lists' grids (kept in state; exact, as
         a KD-tree query), elsewhere from the targets' index."""
         faces = self.topology.faces
-        centroids = x[:, faces].mean(2)  # (B, F, 3), as SP.face_centroids
+        centroids = SP.face_centroids(x, faces)  # (B, F, 3)
         if self._fused is not None and "lists" in state:
             cs = centroids.detach().double().numpy()
             if "centroid_lists" not in state:
@@ -713,8 +715,8 @@ class DeformationKernel:
         else:
             idx = targets.index.query(centroids, 1, distances=False)[1][..., 0]
         nearest = E.gather_points(targets.points, idx.to(x.device))
-        return torch.stack([SP.centroid_pull(x[b], faces, nearest[b], SP.vertex_areas(x[b], faces), SP.SURFACE_AREA_CLIP)
-                            for b in range(len(x))])
+        return torch.stack([SP.centroid_pull(x[b], faces, centroids[b], nearest[b], SP.vertex_areas(x[b], faces),
+                                             SP.SURFACE_AREA_CLIP) for b in range(len(x))])
 
     def feature_sizes(self, points: torch.Tensor, normals: torch.Tensor | None) -> list[tuple[cKDTree, np.ndarray]]:
         """Per target of points (B, M, 3), normals (B, M, 3): a KD-tree over its samples and their
@@ -783,8 +785,9 @@ class DeformationKernel:
         # "feature": the final targets' sizes steer the relaxation from the start, through every level
         sizes = (self.feature_sizes(points, normals) if c.tangential_weights == "feature"
                  and max(c.tangential_smoothing, c.tangential_smoothing_end) > 0 else None)
-        # lambda_s: one generator per shape for the surface samples, kept across the levels
-        rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds] if c.lambda_s > 0 else None)
+        # lambda_s with random points: one generator per shape for them, kept across the levels
+        rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds]
+                if c.lambda_s > 0 and c.surface_quadrature == "random" else None)
         scope = {"feature_sizes": sizes, "surface_rngs": rngs}
         state: dict = dict(scope)
         row = -1  # no row yet: level(j) is None or >= 0

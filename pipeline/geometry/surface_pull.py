@@ -75,16 +75,17 @@ def surface_pull(points: torch.Tensor, nearest: torch.Tensor, corners: torch.Ten
 
 
 def face_centroids(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(F, 3) the centroid of every face (F, 3) of x (V, 3)."""
-    return x[faces].mean(1)
+    """(..., F, 3) the centroid of every face (F, 3) of x (..., V, 3), a batch or one mesh."""
+    return x[..., faces, :].mean(-2)
 
 
-def centroid_pull(x: torch.Tensor, faces: torch.Tensor, nearest: torch.Tensor, vertex_area: torch.Tensor,
-                  clip: float = SURFACE_AREA_CLIP) -> torch.Tensor:
-    """(V, 3) `surface_pull` with one point per face, its centroid, pulled toward nearest (F, 3) (its
-    nearest target point) and weighted by the face's area: a vertex moves by the area-weighted mean
-    pull of its faces' centroids, times min(vertex_area (V,) / its median, clip)."""
+def centroid_pull(x: torch.Tensor, faces: torch.Tensor, centroids: torch.Tensor, nearest: torch.Tensor,
+                  vertex_area: torch.Tensor, clip: float = SURFACE_AREA_CLIP) -> torch.Tensor:
+    """(V, 3) `surface_pull` with one point per face of x (V, 3), its centroid (centroids (F, 3),
+    `face_centroids`), pulled toward nearest (F, 3) (its nearest target point) and weighted by the
+    face's area: a vertex moves by the area-weighted mean pull of its faces' centroids, times
+    min(vertex_area (V,) / its median, clip)."""
     corners = x[faces]  # (F, 3, 3)
     area = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=-1) / 2.0
     weights = (area / 3.0).unsqueeze(-1).expand(-1, 3)  # each corner's share of its face's pull
-    return surface_pull(corners.mean(1), nearest, faces, weights, vertex_area, clip)
+    return surface_pull(centroids, nearest, faces, weights, vertex_area, clip)
