@@ -96,6 +96,10 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     true displacement, their ratio `error_to_displacement` (1 = no better than not moving), and
     per vertex subset of `regions` ({"mouth": indices, ...}) `<name>_error_mean` and
     `<name>_error_to_displacement` (the region's mean error over its mean true displacement).
+    `flipped_against_truth_fraction`: `flipped_fraction` against the true mesh instead of the
+    template, the folds the output adds. Against the template a face also counts as flipped where
+    the truth itself turned it over (a face rig's lips roll inward: the shared combinations turn
+    up to 3.4% of their faces against the neutral).
 
     The error split by direction (also over the mean true displacement):
     `error_across_to_displacement`, its part along the true mesh's vertex normals (off the
@@ -140,6 +144,7 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
                      "normal_only_error_to_displacement": float(motion_along.mean() / split_scale)}
         out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
                     "true_displacement_mean": float(moved.mean()),
+                    "flipped_against_truth_fraction": flipped_fraction(v, f, true_vertices),
                     "error_to_displacement": float(err.mean() / scale), **split})
         for name, idx in (regions or {}).items():
             if len(idx):

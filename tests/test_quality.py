@@ -34,6 +34,21 @@ def test_flips_and_self_intersections_are_counted():
     assert mesh_quality(folded, f, v)["self_intersecting_faces"] > 0
 
 
+def test_flips_against_the_truth_count_only_the_outputs_folds():
+    """A truth that turns a face over (a lip rolling in) flips it against the template: an output
+    equal to the truth has that flip against the template but none against the truth; an output
+    left at the template has it against the truth."""
+    plane = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    tris = np.array([[0, 1, 2], [1, 3, 2]])
+    truth = plane.copy()
+    truth[3] = [0.2, 0.2, 0.0]  # face (1, 3, 2) now winds the other way: its normal is -z
+    followed = mesh_quality(truth, tris, plane, true_vertices=truth)
+    assert followed["flipped_fraction"] == 0.5 and followed["flipped_against_truth_fraction"] == 0.0
+    stayed = mesh_quality(plane, tris, plane, true_vertices=truth)
+    assert stayed["flipped_fraction"] == 0.0 and stayed["flipped_against_truth_fraction"] == 0.5
+    assert "flipped_against_truth_fraction" not in mesh_quality(plane, tris, plane)
+
+
 def test_inverted_counts_folds_not_rotations():
     """A sphere turned 180 degrees keeps every face outward (flipped against the template's own
     faces, not inverted against the target); the sphere mirrored through its centre is inside out."""
