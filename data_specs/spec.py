@@ -168,6 +168,10 @@ class DDKSection:
     # proportion to area) or "centroids" (each face's centroid, its pull weighted by the face's
     # area: no sampling noise, and the nearest target points come from Verlet lists)
     surface_quadrature: str = "random"
+    # Mesh templates: a face whose normal turns against its normal before the step has its
+    # vertices' step halved, up to this many times, then undone (0 = off, the paper's kernel): no
+    # face turns over within a step (data_specs/README.md, "Sphere to mesh, steps that turn no face over")
+    orientation_backtracks: int = 0
     # Mesh templates: the edge term's weight on an edge with an end off the current target (farther
     # than 2 sample spacings from its nearest target point, fully off beyond 4, linear between) is
     # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
@@ -296,6 +300,7 @@ class DDKSection:
         _at_least(where, "lambda_s", self.lambda_s, 0.0)
         _positive(where, "surface_samples", self.surface_samples)
         _choice(where, "surface_quadrature", self.surface_quadrature, SURFACE_QUADRATURES)
+        _at_least(where, "orientation_backtracks", self.orientation_backtracks, 0)
         if not 0.0 <= self.lambda_s_start_fraction < 1.0:
             raise SpecError(f"{where}.lambda_s_start_fraction: the share of the steps with the surface samples' pull "
                             f"held off must lie in [0, 1), got {self.lambda_s_start_fraction}")
@@ -545,7 +550,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "basis_untangle_passes", "basis_ramp_fraction", "coarse_to_fine_inside", "tangential_weights",
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
-            "surface_samples", "lambda_s_start_fraction", "surface_quadrature"),
+            "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
+            "orientation_backtracks"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -65,6 +65,10 @@ both paths draw the same ones. With ``surface_quadrature = "centroids"`` the fac
 are pulled instead, each weighted by its face's area (no sampling noise), and with
 ``lambda_s_start_fraction`` the pull is held off over the first steps.
 
+Steps that turn no face over (``orientation_backtracks`` = N > 0, mesh templates): a face whose
+normal turns against its normal before the step has its vertices' step halved, up to N times,
+then undone (:mod:`.orientation_guard`), on both solvers and both paths.
+
 Coarse to fine (``coarse_to_fine_levels`` = L > 0, mesh targets): deformed straight toward a
 shape with limbs, the shrinking sphere reaches the limbs' convex hull first and the chamfer's
 nearest-point pull then splits the surface spanning them into membranes and folds.  With levels
@@ -130,6 +134,7 @@ from .feature_size import density_factors, faded_off_target, feature_size
 from . import surface_pull as SP
 from .verlet import ForwardLists, MovingLists
 from .topology import MeshTopology
+from .orientation_guard import clip_reversing_step
 from .untangle import FINAL_PASSES, Untangler
 
 
@@ -166,7 +171,7 @@ class DDKConfig(DDKSection):
     def uses_mesh(self) -> bool:
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
                 or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0
-                or self.lambda_s > 0)
+                or self.lambda_s > 0 or self.orientation_backtracks > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -277,9 +282,9 @@ class DeformationKernel:
             raise ValueError(f"DDK: the compiled path runs on the CPU; the template is on {template.device} "
                              "(pass compiled=None or False there: the torch path)")
         if config.uses_mesh and topology is None:
-            raise ValueError("DDK: lambda_e/lambda_n/lambda_l/lambda_s, solver 'arap', tangential_smoothing and "
-                             "untangle_every need a mesh template (faces); for point clouds set them to 0 "
-                             "and use solver 'gradient'")
+            raise ValueError("DDK: lambda_e/lambda_n/lambda_l/lambda_s, solver 'arap', tangential_smoothing, "
+                             "untangle_every and orientation_backtracks need a mesh template (faces); for point "
+                             "clouds set them to 0 and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
             raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
         if config.laplacian_reference not in ("previous", "template"):
@@ -633,6 +638,7 @@ class DeformationKernel:
         `state` (a dict kept across the steps of one run) carries x*_j and x*_{j-1}: the next solve
         starts from 2 x*_j - x*_{j-1}.
         """
+        start = x
         if self.config.solver == "arap":
             state = {} if state is None else state
             # the solve starts from the last two minimisers extrapolated: they move steadily from
@@ -668,6 +674,8 @@ class DeformationKernel:
         sigma = self.config.noise_std(j)
         if sigma > 0:
             x = x + sigma * _noise(x, generators)
+        if self.config.orientation_backtracks > 0:
+            x, _ = clip_reversing_step(start, x, self.topology.faces, self.config.orientation_backtracks)
         return x
 
     def _surface_pull(self, x: torch.Tensor, targets: Targets, state: dict | None) -> torch.Tensor:
