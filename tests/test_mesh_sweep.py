@@ -38,3 +38,40 @@ def test_drift_from_the_shipped_spec_is_named_field_by_field():
     assert drift_from_shipped(old, {"feature_size_cap": 0.3}) == ["feature_density_ratio: 4.0 (shipped 9.0)"]
     # no shipped spec of that name: nothing to compare with
     assert drift_from_shipped(old.replace("experiment", name="my_own"), {}) == []
+
+
+def test_a_sweep_without_overrides_reproduces_the_stored_trajectories(tmp_path):
+    """`bench.mesh_sweep` is how kernel settings are compared: with no override it must give the
+    final mesh the pipeline stored (here written by two processes, `precompute --jobs 2`), up to
+    the store's rounding, so that a sweep's rows stand for the spec's. The spec uses the surface
+    pull at the centroids, untangling and the orientation guard, the paths that keep state."""
+    import trimesh
+    from typer.testing import CliRunner
+
+    from data_specs import TrajectoryStore
+    from pipeline.cli import app
+
+    text = (SPECS_DIR / "mesh_demo.toml").read_text()
+    for old, new in (('output = "runs/mesh_demo"', f'output = "{tmp_path / "out"}"'), ("count = 12", "count = 3"),
+                     ("n_vertices = 642", "n_vertices = 162"), ("steps = 400", "steps = 60"),
+                     ("batch_size = 4", 'batch_size = 1\nlambda_s = 0.3\nsurface_quadrature = "centroids"\n'
+                                        "untangle_every = 10\norientation_backtracks = 2\nnoise_std_start = 1e-3")):
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    spec_path = tmp_path / "mesh.toml"
+    spec_path.write_text(text)
+    result = CliRunner().invoke(app, ["precompute", str(spec_path), "--device", "cpu", "--jobs", "2"])
+    assert result.exit_code == 0, result.output
+    assert "2 processes" in result.output
+    store = TrajectoryStore(load_spec(spec_path).trajectory_store)
+    ids = list(store.shape_ids)
+    rows = mesh_sweep.sweep_rows(spec_path, ids, {}, save=tmp_path / "sweep")
+    assert [r["shape"] for r in rows] == ids
+    quantum = 2.0 ** -store.info.quantum_bits if store.info.quantum_bits else 0.0
+    for s, name in enumerate(ids):
+        swept = np.asarray(trimesh.load(tmp_path / "sweep" / f"{name}.obj", process=False).vertices)
+        stored = store.frames(s, 0).astype(np.float64)
+        assert np.abs(swept - stored).max() <= quantum + 1e-6, name
+    other = mesh_sweep.sweep_rows(spec_path, ids[:1], {}, base_seed=7, save=tmp_path / "seed7")
+    moved = np.asarray(trimesh.load(tmp_path / "seed7" / f"{ids[0]}.obj", process=False).vertices)
+    assert other and np.abs(moved - store.frames(0, 0)).max() > 10 * quantum  # another seed: other noise
