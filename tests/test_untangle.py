@@ -87,7 +87,7 @@ def test_the_kernel_untangles_every_n_steps_and_after_the_last(monkeypatch):
     diverged[0, 5] = float("nan")
     assert torch.equal(kernel._untangle(diverged, 3).isnan(), diverged.isnan()), \
         "a diverged shape is left for the store writer to refuse (with its fix), not failed here"
-    with pytest.raises(ValueError, match="untangle_every need a mesh template"):
+    with pytest.raises(ValueError, match="untangle_every.* need a mesh template"):
         DeformationKernel(DDKConfig(untangle_every=3), template)
 
 
