@@ -28,6 +28,21 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float((cKDTree(b).query(a)[0] ** 2).mean() + (cKDTree(a).query(b)[0] ** 2).mean())
 
 
+def sphere_and_box_samples(n_vertices: int = 400, n_points: int = 1500):
+    """A small mesh-DDK case: the sphere template (V, 3) float32 with its topology, and samples of
+    a 1 x 0.7 x 0.5 box with their face normals, each (1, M, 3) float32 (seeded)."""
+    import trimesh
+
+    from pipeline.geometry.template import sphere_mesh
+    from pipeline.geometry.topology import topology_from_faces
+
+    v, f = sphere_mesh(n_vertices)
+    box = trimesh.creation.box(extents=(1.0, 0.7, 0.5))
+    pts, face = trimesh.sample.sample_surface(box, n_points, seed=0)
+    return (torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v)),
+            torch.tensor(pts, dtype=torch.float32)[None], torch.tensor(box.face_normals[face], dtype=torch.float32)[None])
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

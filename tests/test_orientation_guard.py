@@ -3,14 +3,12 @@
 import numpy as np
 import pytest
 import torch
-import trimesh
-
 from data_specs import SpecError
 from data_specs.spec import DDKSection
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.orientation_guard import clip_reversing_step, face_normals_unnormalised, reversed_faces
 from pipeline.geometry.template import sphere_mesh
-from pipeline.geometry.topology import topology_from_faces
+from conftest import sphere_and_box_samples
 
 
 def _two_apart():
@@ -58,12 +56,7 @@ def test_no_face_turns_over_after_a_wild_step_and_the_rest_keep_theirs():
 def _kernel_case(backtracks: int, compiled=None):
     """Sphere to box at eta = 1 with noise: a few faces turn over within a step unguarded. Returns
     (faces turned over within a step, summed over the run; the final chamfer)."""
-    v, f = sphere_mesh(400)
-    template, topo = torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v))
-    box = trimesh.creation.box(extents=(1.0, 0.7, 0.5))
-    pts, face = trimesh.sample.sample_surface(box, 1500, seed=0)
-    y = torch.tensor(pts, dtype=torch.float32)[None]
-    normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]
+    template, topo, y, normals = sphere_and_box_samples()
     cfg = DDKConfig(steps=60, interval=30, eta=1.0, lambda_c=1.0, lambda_e=0.6, lambda_n=0.01, lambda_l=0.15,
                     lambda_p=0.01, laplacian_reference="template", noise_std_start=1e-3,
                     orientation_backtracks=backtracks)

@@ -8,8 +8,8 @@ from pipeline.geometry import energies as E
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.surface_pull import (SURFACE_AREA_CLIP, centroid_pull, face_centroids, sample_faces, sample_points,
                                             surface_pull, vertex_areas)
-from pipeline.geometry.template import sphere_mesh
 from pipeline.geometry.topology import topology_from_faces
+from conftest import sphere_and_box_samples
 
 
 def _vertex_areas(x: torch.Tensor, f: np.ndarray) -> torch.Tensor:
@@ -85,14 +85,7 @@ def test_a_web_the_vertex_chamfer_does_not_see():
 
 
 def _kernel_case(lambda_s, compiled=None, steps=60, start=0.0, quadrature="random"):
-    v, f = sphere_mesh(400)
-    template, topo = torch.tensor(v, dtype=torch.float32), topology_from_faces(f, len(v))
-    import trimesh
-
-    box = trimesh.creation.box(extents=(1.0, 0.7, 0.5))
-    pts, face = trimesh.sample.sample_surface(box, 1500, seed=0)
-    y = torch.tensor(pts, dtype=torch.float32)[None]
-    normals = torch.tensor(box.face_normals[face], dtype=torch.float32)[None]
+    template, topo, y, normals = sphere_and_box_samples()
     cfg = DDKConfig(steps=steps, interval=steps // 2, lambda_c=1.0, lambda_e=0.6, lambda_n=0.01, lambda_l=0.15,
                     lambda_p=0.01, laplacian_reference="template", tangential_smoothing=0.2, lambda_s=lambda_s,
                     lambda_s_start_fraction=start, surface_quadrature=quadrature)
