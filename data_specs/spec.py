@@ -228,6 +228,10 @@ class DDKSection:
     # (pipeline.geometry.untangle), before it becomes the reference (0 = off): a fit crosses
     # itself where the rig's weights are slightly off near lips and eyelids that nearly touch
     basis_untangle_passes: int = 0
+    # those passes turn no face against its orientation in the fit (a pass that would has that
+    # face's moves halved, then undone): the rig rolls the lips fully over, and the plain
+    # umbrella unrolls them (false = the passes as first shipped)
+    basis_untangle_keep_orientation: bool = False
     # the reference (and the pull toward it) moves from the template to the fit along the rig's
     # own blend, t + s (fit - t), s rising linearly to 1 over this fraction of the steps (0 = the
     # fit from the first step): the motion spread over the trajectory instead of front-loaded
@@ -551,7 +555,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
-            "orientation_backtracks"),
+            "orientation_backtracks", "basis_untangle_keep_orientation"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -35,6 +35,28 @@ def test_a_reversing_step_is_halved_by_hand():
     assert n == 0 and torch.equal(same, before + 0.01)
 
 
+def test_a_fixed_reference_orientation_is_kept_by_hand():
+    """reference_normals: a face may turn slowly over a series of steps, none of which reverses it
+    against the step before. The face (0,0,0), (1,0,0), c with c = (0, cos a, sin a) has normal
+    (0, -sin a, cos a); c rotates from a = 70 to 130 degrees: against the normal before the step
+    (dot 0.50) it is not reversed, against the reference +z (cos 130 < 0) it is. Half way, c =
+    (0, -0.150, 0.853), still against +z; a quarter of the way, (0, 0.096, 0.896), is not."""
+    def corner(degrees):
+        a = np.radians(degrees)
+        return [0.0, np.cos(a), np.sin(a)]
+
+    before = torch.tensor([[[0.0, 0, 0], [1, 0, 0], corner(70)]], dtype=torch.float64)
+    after = torch.tensor([[[0.0, 0, 0], [1, 0, 0], corner(130)]], dtype=torch.float64)
+    faces = torch.tensor([[0, 1, 2]])
+    unchanged, n = clip_reversing_step(before, after, faces, backtracks=3)
+    assert n == 0 and torch.equal(unchanged, after)
+    reference = torch.tensor([[[0.0, 0.0, 1.0]]], dtype=torch.float64)
+    kept, n = clip_reversing_step(before, after, faces, backtracks=3, reference_normals=reference)
+    assert n == 1
+    assert torch.allclose(kept[0, 2], before[0, 2] + 0.25 * (after[0, 2] - before[0, 2]))
+    assert abs(float(kept[0, 2, 1]) - 0.0959) < 1e-3 and float(face_normals_unnormalised(kept, faces)[0, 0, 2]) > 0
+
+
 def test_no_face_turns_over_after_a_wild_step_and_the_rest_keep_theirs():
     v, f = sphere_mesh(300)
     before = torch.tensor(v, dtype=torch.float64)[None].repeat(2, 1, 1)

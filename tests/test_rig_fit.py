@@ -1,6 +1,8 @@
 """The shape basis (a rig's blendshapes) fitted to unordered samples, and the face kernel that
 measures its ARAP term from that fit (pipeline.geometry.rig_fit, DeformationKernel(basis=))."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -324,7 +326,6 @@ def test_template_stage_names_a_basis_mesh_of_another_topology(tmp_path, monkeyp
 def test_the_shipped_face_spec_s_basis_is_the_rig_s_55_blendshapes():
     """face_ict.toml's patterns, read against the shared faces: every blendshape, no combination,
     not the neutral (the template's own file)."""
-    import dataclasses
 
     from conftest import shared_path
     from data_specs import SPECS_DIR
@@ -344,7 +345,6 @@ def test_a_fit_far_above_the_sampling_floor_is_not_used():
     """The target is a basis shape plus a dent the basis cannot express: the fit gets nearer the
     samples than the template (its bump is right) but stays far above the sampling floor, so the
     kernel runs as without a basis; within [template] basis_max_chamfer_to_floor it is used."""
-    import dataclasses
 
     t, faces = _grid()
     shapes = _sliding_bumps(t)
@@ -528,3 +528,54 @@ def test_an_edited_basis_or_template_file_rebuilds_the_template_store(tmp_path, 
     (tmp_path / "data" / "neutral.obj").write_text((tmp_path / "data" / "neutral.obj").read_text() + "\n# edited\n")
     with pytest.raises(StageError, match="changed since"):
         read_template(spec)
+
+
+def test_untangling_the_fit_keeps_the_rolled_lips_of_a_shared_combination():
+    """basis_untangle_keep_orientation, on the shared combo_023 (a combination of the ICT rig's
+    blendshapes, not one of them): the rig rolls its lips fully over (46 faces against the
+    neutral). The plain untangling passes unroll them: 29 faces of the fit end turned against the
+    true mesh, 5 with the orientation kept (measured 2026-12-24; 28 and 7 on the samples of the
+    40 combinations' store), and the kept fit crosses itself no more than the true mesh does (82
+    faces against 252)."""
+    from conftest import shared_path
+    from data_specs import SPECS_DIR
+    from pipeline.geometry.normalize import normalize_vertices
+    from pipeline.geometry.surface import sample_surface
+    from pipeline.geometry.untangle import self_intersection_mask
+    from pipeline.io.meshes import load_mesh
+
+    folder = shared_path("faces", "neutral.obj").parent
+    neutral, faces = load_mesh(folder / "neutral.obj")
+    template, center, scale = normalize_vertices(neutral, "unit_bbox")
+    truth = (load_mesh(folder / "combo_023.obj")[0] - center) / scale
+    names = sorted(p for p in folder.glob("*.obj") if p.stem != "neutral" and not p.stem.startswith("combo_"))
+    basis = np.stack([(load_mesh(p)[0] - center) / scale for p in names])
+    assert len(basis) == 55
+    points, normals = sample_surface(truth, faces, 10000, seed=3)
+    order = np.random.default_rng(0).permutation(len(points))  # unordered samples
+    points, normals = (torch.tensor(a[order], dtype=torch.float32)[None] for a in (points, normals))
+    spec = load_spec(SPECS_DIR / "face_ict.toml")
+    assert spec.ddk.basis_untangle_keep_orientation, "the shipped face spec keeps the orientation"
+
+    def against_truth(keep: bool) -> tuple[int, int]:
+        cfg = DDKConfig.from_section(dataclasses.replace(spec.ddk, basis_untangle_keep_orientation=keep))
+        kernel = DeformationKernel(cfg, torch.tensor(template, dtype=torch.float32),
+                                   topology_from_faces(faces, len(template)), basis=torch.tensor(basis))
+        reference = kernel.prepare(points, normals).reference[0].double().numpy()
+        turned = int(((_face_normals(reference, faces) * _face_normals(truth, faces)).sum(1) < 0).sum())
+        return turned, int(self_intersection_mask(reference, faces).sum())
+
+    plain, kept = against_truth(False), against_truth(True)
+    truth_crossing = int(self_intersection_mask(truth, faces).sum())
+    assert plain[0] >= 20 and kept[0] <= 10, (plain, kept)
+    assert kept[1] <= truth_crossing and plain[1] <= truth_crossing, (plain, kept, truth_crossing)
+
+
+def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+
+def test_basis_untangle_keep_orientation_must_be_a_bool_and_is_named(tmp_path):
+    with pytest.raises(SpecError, match=r"\[ddk\]\.basis_untangle_keep_orientation"):
+        load_spec(_spec(tmp_path, 'kind = "given"\npath = "n.obj"\nbasis = ["b/*.obj"]',
+                        'solver = "arap"\nlambda_p = 0.0\neta = 0.05\nbasis_untangle_keep_orientation = 1'))

@@ -232,6 +232,10 @@ SURFACE_SEED = 0x5AF
 # nearest target point and fully off beyond the second (the quality report's membranes lie beyond 4)
 OFF_TARGET_SPACINGS = (2.0, 4.0)
 
+# basis_untangle_keep_orientation: halvings of a pass's moves before they are undone (as the
+# orientation guard's 6 on the sphere-to-mesh kernel's steps)
+UNTANGLE_BACKTRACKS = 6
+
 
 @dataclass
 class Targets:
@@ -380,7 +384,9 @@ class DeformationKernel:
         out of the rig: cheekPuff_L's fit reaches 2.3x the floor, 1.30 of its motion wrong,
         where the kernel alone ends at 0.47; fits of expressions the rig holds end within 1.1x).
         With ``basis_untangle_passes`` a used fit's self-intersecting faces are smoothed away
-        first (:mod:`.untangle`): the kernel follows the fit, crossings included."""
+        first (:mod:`.untangle`): the kernel follows the fit, crossings included; with
+        ``basis_untangle_keep_orientation`` those passes turn no face against the fit's own
+        orientation (the rig's rolled lips stay rolled)."""
         if normals is None:
             raise ValueError("DDK: a shape basis needs target normals (its fit matches as the face kernel does)")
         c = self.config
@@ -394,7 +400,9 @@ class DeformationKernel:
             better = fit.chamfer < fit.template_chamfer and fit.chamfer <= c.basis_max_chamfer_to_floor * floor
             reference = fit.vertices
             if better and self._fit_untangler is not None:
-                reference = self._fit_untangler.untangle(fit.vertices, c.basis_untangle_passes, count_left=False)[0]
+                keep = UNTANGLE_BACKTRACKS if c.basis_untangle_keep_orientation else None
+                reference = self._fit_untangler.untangle(fit.vertices, c.basis_untangle_passes, count_left=False,
+                                                           keep_orientation=keep)[0]
             references.append(reference if better else arap.template)
             weights.append(fit.weights if better else np.zeros_like(fit.weights))
             used.append(bool(better))

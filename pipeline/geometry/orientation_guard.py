@@ -38,17 +38,18 @@ def _vertices_of(faces: torch.Tensor, chosen: torch.Tensor, n_vertices: int) -> 
 
 
 def clip_reversing_step(before: torch.Tensor, after: torch.Tensor, faces: torch.Tensor,
-                        backtracks: int) -> tuple[torch.Tensor, int]:
+                        backtracks: int, reference_normals: torch.Tensor | None = None) -> tuple[torch.Tensor, int]:
     """The step before -> after (both (B, V, 3)) with no face turned over.
 
     Each round finds the faces whose normal after the step points against their normal before it
-    and moves their vertices half way back toward `before`; after `backtracks` rounds the
+    (or against `reference_normals` (B, F, 3), when given: a fixed orientation that a series of
+    steps must keep, which `before` must itself agree with) and moves their vertices half way back toward `before`; after `backtracks` rounds the
     vertices of the faces still turned over are put back at `before` (again until none is, which
     ends: a step fully undone turns nothing over). Other vertices keep their whole step.
 
     Returns (the clipped positions (B, V, 3), the number of faces turned over by the unclipped
     step, summed over the batch)."""
-    before_normals = face_normals_unnormalised(before, faces)
+    before_normals = face_normals_unnormalised(before, faces) if reference_normals is None else reference_normals
     bad = reversed_faces(before_normals, after, faces)
     n_reversed = int(bad.sum())
     if n_reversed == 0:

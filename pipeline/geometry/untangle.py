@@ -21,9 +21,11 @@ from __future__ import annotations
 import numpy as np
 import pymeshlab
 import scipy.sparse as sp
+import torch
 
 from .crossings import crossing_faces, require_finite
 from .fused_cpu import csr_neighbours
+from .orientation_guard import clip_reversing_step, face_normals_unnormalised
 from .topology import MeshTopology
 
 UMBRELLA_FRACTION = 0.5  # of the way to the neighbours' mean, per pass (0.5: a fold flattens in a few passes)
@@ -54,13 +56,21 @@ class Untangler:
         self.adjacency = sp.csr_matrix((np.ones(len(neighbours)), neighbours, offsets), shape=(V, V))
 
     def untangle(self, x: np.ndarray, passes: int, fraction: float = UMBRELLA_FRACTION,
-                 count_left: bool = True) -> tuple[np.ndarray, int | None]:
+                 count_left: bool = True, keep_orientation: int | None = None) -> tuple[np.ndarray, int | None]:
         """Up to `passes` passes over x (V, 3) float64: each finds the self-intersecting faces and
         moves their vertices and those vertices' neighbours `fraction` of the way to the mean of
         their neighbours; it stops early when none is left. Returns (x moved (a copy), the number of
         self-intersecting faces left: 0 when a pass found none, else counted after the last pass
-        with `count_left`, None without it, which spares one test)."""
+        with `count_left`, None without it, which spares one test).
+
+        keep_orientation: None, or a number of halvings: then no face may turn against its
+        orientation in the input x. A pass that would turn one has that face's vertices' moves
+        halved up to this many times, then undone (:func:`.orientation_guard.clip_reversing_step`
+        against the input's normals). A face rig rolls the lips inward, fully over; unguarded,
+        the umbrella unrolls them (docs/face_expressions.md, "Flipped faces")."""
         x = np.array(x, dtype=np.float64)
+        faces_t = torch.from_numpy(self.faces)
+        reference = None if keep_orientation is None else face_normals_unnormalised(torch.from_numpy(x)[None], faces_t)
         for _ in range(passes):
             crossing = crossing_faces(x, self.faces)
             if not crossing.any():
@@ -69,5 +79,10 @@ class Untangler:
             active[self.faces[crossing].ravel()] = True
             active |= (self.adjacency @ active.astype(np.float64)) > 0
             umbrella = (self.adjacency @ x) / self.degree[:, None] - x
-            x[active] += fraction * umbrella[active]
+            moved = x.copy()
+            moved[active] += fraction * umbrella[active]
+            if reference is not None:
+                moved = clip_reversing_step(torch.from_numpy(x)[None], torch.from_numpy(moved)[None], faces_t,
+                                            keep_orientation, reference_normals=reference)[0][0].numpy()
+            x = moved
         return x, (int(crossing_faces(x, self.faces).sum()) if count_left else None)
