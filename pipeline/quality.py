@@ -99,7 +99,8 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
     `flipped_against_truth_fraction`: `flipped_fraction` against the true mesh instead of the
     template, the folds the output adds. Against the template a face also counts as flipped where
     the truth itself turned it over (a face rig's lips roll inward: the shared combinations turn
-    up to 3.4% of their faces against the neutral).
+    up to 3.4% of their faces against the neutral); `true_flipped_fraction` is the truth's own
+    `flipped_fraction`, the figure to read the output's against.
 
     The error split by direction (also over the mean true displacement):
     `error_across_to_displacement`, its part along the true mesh's vertex normals (off the
@@ -145,6 +146,7 @@ def mesh_quality(v: np.ndarray, f: np.ndarray, template: np.ndarray, target_poin
         out.update({"vertex_error_mean": float(err.mean()), "vertex_error_p95": float(np.percentile(err, 95)),
                     "true_displacement_mean": float(moved.mean()),
                     "flipped_against_truth_fraction": flipped_fraction(v, f, true_vertices),
+                    "true_flipped_fraction": flipped_fraction(true_vertices, f, template),
                     "error_to_displacement": float(err.mean() / scale), **split})
         for name, idx in (regions or {}).items():
             if len(idx):

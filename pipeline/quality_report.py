@@ -175,7 +175,7 @@ def samples_quality(spec: Spec, samples_npy: Path) -> list[dict]:
 
 def print_quality(rows: list[dict], console: Console, title: str = "mesh quality of the DDK final frames (t = 0)") -> None:
     cols = ["shape_id", "edge_manifold", "watertight", "euler_unchanged", "flipped_fraction",
-            "flipped_against_truth_fraction", "inverted_fraction",
+            "true_flipped_fraction", "flipped_against_truth_fraction", "inverted_fraction",
             "off_target_area_fraction", "self_intersecting_faces", "target_self_intersecting_faces",
             "min_angle_p5", "aspect_p95", "chamfer", "chamfer_floor", "chamfer_to_floor", "normal_consistency", "error_to_displacement",
             "error_across_to_displacement", "error_along_to_displacement", "normal_only_error_to_displacement",

@@ -46,7 +46,10 @@ def test_flips_against_the_truth_count_only_the_outputs_folds():
     assert followed["flipped_fraction"] == 0.5 and followed["flipped_against_truth_fraction"] == 0.0
     stayed = mesh_quality(plane, tris, plane, true_vertices=truth)
     assert stayed["flipped_fraction"] == 0.0 and stayed["flipped_against_truth_fraction"] == 0.5
+    assert followed["true_flipped_fraction"] == stayed["true_flipped_fraction"] == 0.5, "the truth's own, whatever the output"
+    assert mesh_quality(truth, tris, plane, true_vertices=plane)["true_flipped_fraction"] == 0.0
     assert "flipped_against_truth_fraction" not in mesh_quality(plane, tris, plane)
+    assert "true_flipped_fraction" not in mesh_quality(plane, tris, plane)
 
 
 def test_inverted_counts_folds_not_rotations():
