@@ -168,6 +168,12 @@ class DDKSection:
     # proportion to area) or "centroids" (each face's centroid, its pull weighted by the face's
     # area: no sampling noise, and the nearest target points come from Verlet lists)
     surface_quadrature: str = "random"
+    # Mesh templates: weight of the chamfer's reverse half measured on the faces: each target point
+    # also pulls its nearest face (at its centroid), each corner by a third, toward the final
+    # target only (after any coarse-to-fine levels); 0 = off. A point at a hoof or a horn tip pulls
+    # the tip's faces, not one vertex into a spike (data_specs/README.md, "Sphere to mesh, faces
+    # pulled by the target")
+    lambda_s_reverse: float = 0.0
     # Mesh templates: a face whose normal turns against its normal before the step has its
     # vertices' step halved, up to this many times, then undone (0 = off, the paper's kernel): no
     # face turns over within a step (data_specs/README.md, "Sphere to mesh, steps that turn no face over")
@@ -308,6 +314,10 @@ class DDKSection:
         if not 0.0 <= self.lambda_s_start_fraction < 1.0:
             raise SpecError(f"{where}.lambda_s_start_fraction: the share of the steps with the surface samples' pull "
                             f"held off must lie in [0, 1), got {self.lambda_s_start_fraction}")
+        _at_least(where, "lambda_s_reverse", self.lambda_s_reverse, 0.0)
+        if self.lambda_s_reverse > 0 and self.solver != "gradient":
+            raise SpecError(f"{where}.lambda_s_reverse: the faces' pull is a term of solver = 'gradient'; "
+                            f"set lambda_s_reverse = 0 or use solver = 'gradient'")
         if self.lambda_s > 0 and self.solver != "gradient":
             raise SpecError(f"{where}.lambda_s: the surface samples' pull is a term of solver = 'gradient'; "
                             f"set lambda_s = 0 or use solver = 'gradient'")
@@ -555,7 +565,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
-            "orientation_backtracks", "basis_untangle_keep_orientation"),
+            "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse"),
     "template": ("basis", "basis_exclude"),
 }
 

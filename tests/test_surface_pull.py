@@ -148,3 +148,83 @@ def test_the_kernel_with_centroids_is_deterministic_and_agrees_on_both_paths():
     assert not torch.equal(a.frames, _kernel_case(0.3).frames)  # not the random samples
     slow = _kernel_case(0.3, compiled=False, quadrature="centroids")
     assert abs(float(a.final_chamfer[0] - slow.final_chamfer[0])) <= 0.05 * float(slow.final_chamfer[0])
+
+
+def _face_pull_kernel(x: np.ndarray, f: np.ndarray) -> DeformationKernel:
+    cfg = DDKConfig(steps=4, interval=2, lambda_c=1.0, lambda_p=0.0, lambda_s_reverse=1.0)
+    return DeformationKernel(cfg, torch.tensor(x), topology_from_faces(f, len(x)), compiled=False)
+
+
+def test_reverse_face_pull_hand_values():
+    """lambda_s_reverse: the target point q = (2, 2, 1) is nearest to triangle 1's centroid
+    (4/3, 4/3, 0), so its three corners get 2 (c - q) / 3 = (-4/9, -4/9, -2/3) each and triangle
+    0's only corner of its own (vertex 0) nothing; q' = (0.1, 0.1, 0) is nearest to triangle 0's
+    centroid (1/3, 1/3, 0) and adds 2 ((1/3, 1/3, 0) - q') / 3 to vertices 0, 1 and 2."""
+    from pipeline.geometry.ddk import Targets
+    from pipeline.geometry.neighbors import PointIndex
+
+    x, f = _two_triangles()
+    kernel = _face_pull_kernel(x, f)
+    q = torch.tensor([[[2.0, 2.0, 1.0], [0.1, 0.1, 0.0]]], dtype=torch.float64)
+    g = kernel._reverse_face_pull(torch.tensor(x)[None], Targets(q, None, PointIndex(q)))[0].numpy()
+    far = 2.0 * (np.array([4 / 3, 4 / 3, 0.0]) - [2.0, 2.0, 1.0]) / 3.0
+    near = 2.0 * (np.array([1 / 3, 1 / 3, 0.0]) - [0.1, 0.1, 0.0]) / 3.0
+    assert np.allclose(far, [-4 / 9, -4 / 9, -2 / 3])
+    assert np.allclose(g, [near, far + near, far + near, far], atol=1e-12)
+
+
+def test_reverse_face_pull_is_the_gradient_of_its_energy():
+    """Central differences of E(x) = sum_q |c(q) - q|^2, the nearest faces held (the steps are far
+    too small to change them), on a sphere with 300 scattered target points."""
+    from pipeline.geometry.ddk import Targets
+    from pipeline.geometry.neighbors import PointIndex
+    from pipeline.geometry.template import sphere_mesh
+
+    v, f = sphere_mesh(200)
+    rng = np.random.default_rng(4)
+    q = torch.tensor(rng.normal(size=(1, 300, 3)) * 0.6)
+    kernel = _face_pull_kernel(v.astype(np.float64), f)
+    x = torch.tensor(v, dtype=torch.float64)[None]
+    g = kernel._reverse_face_pull(x, Targets(q, None, PointIndex(q)))[0].numpy()
+    faces = torch.tensor(f)
+    _, nearest = PointIndex(face_centroids(x, faces)).query(q, 1, distances=False)
+    nearest = nearest[0, :, 0]
+
+    def energy(y: np.ndarray) -> float:
+        c = face_centroids(torch.tensor(y)[None], faces)[0][nearest]
+        return float(((c - q[0]) ** 2).sum())
+
+    eps = 1e-6
+    for vertex in rng.choice(len(v), 12, replace=False):
+        for axis in range(3):
+            plus, minus = v.astype(np.float64).copy(), v.astype(np.float64).copy()
+            plus[vertex, axis] += eps
+            minus[vertex, axis] -= eps
+            assert (energy(plus) - energy(minus)) / (2 * eps) == pytest.approx(g[vertex, axis], abs=1e-6)
+
+
+def test_reverse_face_pull_acts_toward_the_final_target_only_and_is_validated():
+    """Over two coarse-to-fine levels (the first half of the steps) the run is the plain one, bit
+    for bit; toward the final target it differs, the same on both paths (within 5% of the
+    chamfer). A negative weight or another solver is refused, naming the field."""
+    from data_specs import SpecError
+    from data_specs.spec import DDKSection
+
+    template, topo, y, normals = sphere_and_box_samples()
+    levels = (torch.stack([0.8 * y, 0.9 * y], 1), torch.stack([normals, normals], 1))
+
+    def run(weight, compiled=None):
+        cfg = DDKConfig(steps=60, interval=30, lambda_c=1.0, lambda_e=0.6, lambda_n=0.01, lambda_l=0.15,
+                        lambda_p=0.01, laplacian_reference="template", tangential_smoothing=0.2,
+                        coarse_to_fine_levels=2, coarse_to_fine_fraction=0.5, lambda_s_reverse=weight)
+        return DeformationKernel(cfg, template, topo, compiled=compiled).run(y, normals, [0], levels=levels)
+
+    pulled, plain = run(0.5), run(0.0)
+    assert torch.equal(pulled.frames[:, 1:], plain.frames[:, 1:])  # the template and step 30, the levels' end
+    assert not torch.equal(pulled.frames[:, 0], plain.frames[:, 0])
+    slow = run(0.5, compiled=False)
+    assert abs(float(pulled.final_chamfer[0] - slow.final_chamfer[0])) <= 0.05 * float(slow.final_chamfer[0])
+    with pytest.raises(SpecError, match=r"lambda_s_reverse"):
+        DDKSection(lambda_s_reverse=-1.0).check("[ddk]")
+    with pytest.raises(SpecError, match=r"lambda_s_reverse"):
+        DDKSection(lambda_s_reverse=0.5, solver="arap", lambda_p=0.0, eta=0.05).check("[ddk]")

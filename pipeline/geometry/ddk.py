@@ -65,6 +65,12 @@ both paths draw the same ones. With ``surface_quadrature = "centroids"`` the fac
 are pulled instead, each weighted by its face's area (no sampling noise), and with
 ``lambda_s_start_fraction`` the pull is held off over the first steps.
 
+Faces pulled by the target (``lambda_s_reverse`` > 0, mesh templates, solver 'gradient'): the
+chamfer's reverse half pulls each target point's nearest *vertex*, so the points at a hoof or a
+horn tip all pull the one tip vertex, which ends as a spike short of the target. With it each
+target point also pulls its nearest face (at its centroid), each corner by a third
+(:meth:`DeformationKernel._reverse_face_pull`), toward the final target only.
+
 Steps that turn no face over (``orientation_backtracks`` = N > 0, mesh templates): a face whose
 normal turns against its normal before the step has its vertices' step halved, up to N times,
 then undone (:mod:`.orientation_guard`), on both solvers and both paths.
@@ -171,7 +177,7 @@ class DDKConfig(DDKSection):
     def uses_mesh(self) -> bool:
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
                 or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0
-                or self.lambda_s > 0 or self.orientation_backtracks > 0)
+                or self.lambda_s > 0 or self.lambda_s_reverse > 0 or self.orientation_backtracks > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -666,6 +672,9 @@ class DeformationKernel:
             passes = self.config.smoothing(j) if self._smoothing_graph is not None else 0
             if passes:
                 grad = E.smooth_over_graph(grad, self._smoothing_graph, passes)
+            if self.config.lambda_s_reverse > 0 and self.config.level(j) is None:
+                # after the smoothing: the pull is on whole faces already, and it is to reach the tips
+                grad = grad + (self.config.lambda_s_reverse / self.config.tau) * self._reverse_face_pull(x, targets)
             x = x - self.config.eta * grad
         mu = self.config.tangential(j)
         if mu > 0:
@@ -708,6 +717,19 @@ class DeformationKernel:
         nearest = E.gather_points(targets.points, idx[..., 0].to(x.device))
         return torch.stack([SP.surface_pull(points[b], nearest[b], faces[face[b]], bary[b], SP.vertex_areas(x[b], faces),
                                              SP.SURFACE_AREA_CLIP) for b in range(len(x))])
+
+    def _reverse_face_pull(self, x: torch.Tensor, targets: Targets) -> torch.Tensor:
+        """(B, V, 3) ``lambda_s_reverse``: the gradient of sum_q |c(q) - q|^2 over the target points
+        q, c(q) the centroid of the face of x (B, V, 3) whose centroid is nearest to q: each such
+        face's corners get 2 (c - q) / 3. The nearest centroids come from a fresh index per step
+        (a KD-tree per shape on the CPU)."""
+        faces = self.topology.faces
+        centroids = SP.face_centroids(x, faces)  # (B, F, 3)
+        idx = PointIndex(centroids, self.config.workers).query(targets.points, 1, distances=False)[1][..., 0]
+        idx = idx.to(x.device)
+        pulls = (2.0 / 3.0) * (E.gather_points(centroids, idx) - targets.points)  # (B, M, 3)
+        per_face = pulls.new_zeros(centroids.shape).scatter_add_(1, idx.unsqueeze(-1).expand_as(pulls), pulls)
+        return sum(E.add_rows(per_face, faces[:, k], x.shape[1]) for k in range(3))
 
     def _centroid_pull(self, x: torch.Tensor, targets: Targets, state: dict) -> torch.Tensor:
         """(B, V, 3) ``surface_quadrature = "centroids"``: the pull of the faces' centroids
