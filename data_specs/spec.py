@@ -315,12 +315,10 @@ class DDKSection:
             raise SpecError(f"{where}.lambda_s_start_fraction: the share of the steps with the surface samples' pull "
                             f"held off must lie in [0, 1), got {self.lambda_s_start_fraction}")
         _at_least(where, "lambda_s_reverse", self.lambda_s_reverse, 0.0)
-        if self.lambda_s_reverse > 0 and self.solver != "gradient":
-            raise SpecError(f"{where}.lambda_s_reverse: the faces' pull is a term of solver = 'gradient'; "
-                            f"set lambda_s_reverse = 0 or use solver = 'gradient'")
-        if self.lambda_s > 0 and self.solver != "gradient":
-            raise SpecError(f"{where}.lambda_s: the surface samples' pull is a term of solver = 'gradient'; "
-                            f"set lambda_s = 0 or use solver = 'gradient'")
+        for name, term in (("lambda_s_reverse", "the faces' pull"), ("lambda_s", "the surface samples' pull")):
+            if getattr(self, name) > 0 and self.solver != "gradient":
+                raise SpecError(f"{where}.{name}: {term} is a term of solver = 'gradient'; "
+                                f"set {name} = 0 or use solver = 'gradient'")
         _positive(where, "feature_size_cap", self.feature_size_cap)
         _at_least(where, "feature_density_ratio", self.feature_density_ratio, 1.0)
         if not 0.0 < self.feature_density_fraction <= 1.0:

@@ -543,6 +543,7 @@ def test_untangling_the_fit_keeps_the_rolled_lips_of_a_shared_combination():
     from pipeline.geometry.surface import sample_surface
     from pipeline.geometry.untangle import self_intersection_mask
     from pipeline.io.meshes import load_mesh
+    from pipeline.quality import flipped_fraction
 
     folder = shared_path("faces", "neutral.obj").parent
     neutral, faces = load_mesh(folder / "neutral.obj")
@@ -562,17 +563,13 @@ def test_untangling_the_fit_keeps_the_rolled_lips_of_a_shared_combination():
         kernel = DeformationKernel(cfg, torch.tensor(template, dtype=torch.float32),
                                    topology_from_faces(faces, len(template)), basis=torch.tensor(basis))
         reference = kernel.prepare(points, normals).reference[0].double().numpy()
-        turned = int(((_face_normals(reference, faces) * _face_normals(truth, faces)).sum(1) < 0).sum())
+        turned = round(flipped_fraction(reference, faces, truth) * len(faces))
         return turned, int(self_intersection_mask(reference, faces).sum())
 
     plain, kept = against_truth(False), against_truth(True)
     truth_crossing = int(self_intersection_mask(truth, faces).sum())
     assert plain[0] >= 20 and kept[0] <= 10, (plain, kept)
     assert kept[1] <= truth_crossing and plain[1] <= truth_crossing, (plain, kept, truth_crossing)
-
-
-def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
 
 
 def test_basis_untangle_keep_orientation_must_be_a_bool_and_is_named(tmp_path):
