@@ -183,6 +183,16 @@ class DDKSection:
     # lambda_e times this (1 = lambda_e everywhere, the paper's kernel): a sheet that no target
     # point holds is under less tension (data_specs/README.md, "Sphere to mesh on thin parts")
     lambda_e_off_target: float = 1.0
+    # Mesh templates: every transport_every steps (0 = off, the paper's kernel), from step
+    # TRANSPORT_START on and over the first transport_until of the steps, the vertices also flow
+    # along the surface toward where they are too sparse, by the gradient of one potential solved
+    # over the whole mesh (pipeline/geometry/transport.py): a growing limb gets its vertices from the
+    # whole body, not only from around its root. transport_step: the largest move, in the vertex's
+    # mean edge lengths, at the first step, falling linearly to 0 at transport_until
+    # (data_specs/README.md, "Sphere to mesh, vertices carried into the limbs")
+    transport_every: int = 0
+    transport_step: float = 0.1
+    transport_until: float = 0.6
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -262,6 +272,13 @@ class DDKSection:
         if not 0.0 <= self.lambda_e_off_target <= 1.0:
             raise SpecError(f"{where}.lambda_e_off_target: the factor on lambda_e where an edge leaves the target "
                             f"must lie in [0, 1] (1 = off), got {self.lambda_e_off_target}")
+        _at_least(where, "transport_every", self.transport_every, 0)
+        if not 0.0 < self.transport_step <= 1.0:
+            raise SpecError(f"{where}.transport_step: the largest transport move, in the vertex's mean edge lengths, "
+                            f"must lie in (0, 1], got {self.transport_step}")
+        if not 0.0 < self.transport_until <= 1.0:
+            raise SpecError(f"{where}.transport_until: the share of the steps with the vertex transport must lie "
+                            f"in (0, 1], got {self.transport_until}")
         _at_least(where, "coarse_to_fine_levels", self.coarse_to_fine_levels, 0)
         _positive(where, "coarse_to_fine_dt", self.coarse_to_fine_dt)
         _positive(where, "coarse_to_fine_growth", self.coarse_to_fine_growth)

@@ -142,11 +142,16 @@ from .verlet import ForwardLists, MovingLists
 from .topology import MeshTopology
 from .orientation_guard import clip_reversing_step
 from .untangle import FINAL_PASSES, Untangler
+from .transport import VertexTransport
 
 
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
 # answers; these timed fastest over whole 2,000-step spot runs (nearby values within the noise).
 GRID_CELL = 3.0  # cell side of the grids, in median point spacings
+# [ddk] transport_every: not over the sphere's first steps (its first shrink, whose areas stay even);
+# a transport move that would turn a face over is halved up to this many times, then undone
+TRANSPORT_START = 50
+TRANSPORT_BACKTRACKS = 6
 GRID_LEVELS = 4  # grids over the targets, cells growing 4x (far vertices search coarse cells)
 MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
 
@@ -177,7 +182,8 @@ class DDKConfig(DDKSection):
     def uses_mesh(self) -> bool:
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
                 or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0
-                or self.lambda_s > 0 or self.lambda_s_reverse > 0 or self.orientation_backtracks > 0)
+                or self.lambda_s > 0 or self.lambda_s_reverse > 0 or self.orientation_backtracks > 0
+                or self.transport_every > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -218,6 +224,15 @@ class DDKConfig(DDKSection):
             return None
         row = j // max(int(self.coarse_to_fine_fraction * self.steps) // n, 1)
         return row if row < n else None
+
+    def transport_step_at(self, j: int) -> float:
+        """The vertex transport's largest move at step j, in edge lengths (0 = none this step):
+        every transport_every steps from TRANSPORT_START on, transport_step falling linearly to 0 at
+        transport_until of the steps."""
+        end = self.transport_until * self.steps
+        if self.transport_every <= 0 or j < TRANSPORT_START or j % self.transport_every or j >= end:
+            return 0.0
+        return self.transport_step * (1.0 - j / end)
 
     def noise_std(self, j: int) -> float:
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
@@ -328,6 +343,8 @@ class DeformationKernel:
             _, knn = PointIndex(template.unsqueeze(0)).query(template.unsqueeze(0), k + 1, distances=False)
             self._smoothing_graph = drop_self(knn.to(template.device))[0]  # (V, k)
         self._untangler = Untangler(self.topology) if config.untangle_every > 0 else None
+        self._transport = (VertexTransport(self.topology.edges.cpu().numpy(), self.topology.faces.cpu().numpy(),
+                                           self.topology.n_vertices) if config.transport_every > 0 else None)
         self._slack_edges = self.topology is not None and config.lambda_e > 0 and config.lambda_e_off_target < 1.0
         use_compiled = template.device.type == "cpu" if compiled is None else compiled
         self._fused = FusedTerms(self.topology, self._delta_template) if use_compiled and config.solver == "gradient" else None
@@ -693,7 +710,22 @@ class DeformationKernel:
             x = x + sigma * _noise(x, generators)
         if self.config.orientation_backtracks > 0:
             x, _ = clip_reversing_step(start, x, self.topology.faces, self.config.orientation_backtracks)
+        if self._transport is not None and self.config.transport_step_at(j) > 0:
+            x = self._transported(x, state, j)
         return x
+
+    def _transported(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
+        """x (B, V, 3) after one vertex transport (:mod:`.transport`) of step j toward the density
+        the tangential relaxation asks for (``tangential_weights = "feature"``; even area
+        otherwise), on the CPU in float64; a move that would turn a face over is clipped
+        (TRANSPORT_BACKTRACKS)."""
+        density = self._vertex_density(x, state, j) if self.config.tangential_weights == "feature" else None
+        step = self.config.transport_step_at(j)
+        xs = x.detach().double().cpu().numpy()
+        moved = np.stack([xb + self._transport.moves(xb, step, None if density is None else density[b])
+                          for b, xb in enumerate(xs)])
+        after = torch.from_numpy(moved).to(x.device, x.dtype)
+        return clip_reversing_step(x, after, self.topology.faces, TRANSPORT_BACKTRACKS)[0]
 
     def _surface_pull(self, x: torch.Tensor, targets: Targets, state: dict | None) -> torch.Tensor:
         """(B, V, 3) the pull of ``lambda_s``'s surface samples (:mod:`.surface_pull`) on x (B, V, 3):
