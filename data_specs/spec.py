@@ -192,7 +192,7 @@ class DDKSection:
     # (data_specs/README.md, "Sphere to mesh, vertices carried into the limbs")
     transport_every: int = 0
     transport_step: float = 0.1
-    transport_until: float = 0.6
+    transport_until: float = 0.4
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward

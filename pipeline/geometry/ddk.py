@@ -71,6 +71,14 @@ horn tip all pull the one tip vertex, which ends as a spike short of the target.
 target point also pulls its nearest face (at its centroid), each corner by a third
 (:meth:`DeformationKernel._reverse_face_pull`), toward the final target only.
 
+Vertex transport (``transport_every`` = N > 0, mesh templates): the relaxation above is a
+diffusion, so a limb that grows out of the body stays short of vertices (the deer's legs: 35% of
+its area, 9% of the vertices). Every N steps from step TRANSPORT_START on, the whole mesh also
+flows along the surface toward where its vertices are too sparse for the density the relaxation
+asks for, by the gradient of one potential solved over the mesh (:mod:`.transport`, on the CPU),
+the move falling to none at ``transport_until`` of the steps; a move that would turn a face over
+is clipped (:mod:`.orientation_guard`).
+
 Steps that turn no face over (``orientation_backtracks`` = N > 0, mesh templates): a face whose
 normal turns against its normal before the step has its vertices' step halved, up to N times,
 then undone (:mod:`.orientation_guard`), on both solvers and both paths.
