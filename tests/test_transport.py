@@ -142,3 +142,12 @@ def test_the_transport_schedule():
     assert cfg.transport_step_at(595) == pytest.approx(0.1 * (1 - 595 / 600))
     assert cfg.transport_step_at(600) == 0.0
     assert DDKConfig(steps=1000).transport_step_at(50) == 0.0
+
+
+def test_the_transport_needs_a_mesh_template():
+    import torch
+
+    from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+
+    with pytest.raises(ValueError, match="transport_every need a mesh template"):
+        DeformationKernel(DDKConfig(transport_every=5), torch.zeros(10, 3))

@@ -156,12 +156,12 @@ from .transport import VertexTransport
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
 # answers; these timed fastest over whole 2,000-step spot runs (nearby values within the noise).
 GRID_CELL = 3.0  # cell side of the grids, in median point spacings
+GRID_LEVELS = 4  # grids over the targets, cells growing 4x (far vertices search coarse cells)
+MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
 # [ddk] transport_every: not over the sphere's first steps (its first shrink, whose areas stay even);
 # a transport move that would turn a face over is halved up to this many times, then undone
 TRANSPORT_START = 50
 TRANSPORT_BACKTRACKS = 6
-GRID_LEVELS = 4  # grids over the targets, cells growing 4x (far vertices search coarse cells)
-MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
 
 
 @dataclass(frozen=True)
@@ -316,8 +316,8 @@ class DeformationKernel:
                              "(pass compiled=None or False there: the torch path)")
         if config.uses_mesh and topology is None:
             raise ValueError("DDK: lambda_e/lambda_n/lambda_l/lambda_s, solver 'arap', tangential_smoothing, "
-                             "untangle_every and orientation_backtracks need a mesh template (faces); for point "
-                             "clouds set them to 0 and use solver 'gradient'")
+                             "untangle_every, orientation_backtracks and transport_every need a mesh template "
+                             "(faces); for point clouds set them to 0 and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
             raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
         if config.laplacian_reference not in ("previous", "template"):
