@@ -7,7 +7,8 @@ import trimesh
 
 from data_specs import SpecError
 from data_specs.spec import DDKSection
-from pipeline.geometry.transport import VertexTransport, vertex_normals
+from pipeline.geometry.surface import vertex_normals
+from pipeline.geometry.transport import VertexTransport
 
 
 def _tetrahedron():

@@ -26,6 +26,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from .surface import face_areas, vertex_normals
+
 # L + REGULARISATION * I: L is singular (the constants), the need sums to zero, so this only fixes
 # phi's constant
 REGULARISATION = 1e-6
@@ -46,17 +48,15 @@ class VertexTransport:
         i, j = self.edges[:, 0], self.edges[:, 1]
         adjacency = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
         adjacency = (adjacency + adjacency.T).tocsr()
-        laplacian = sp.diags(np.asarray(adjacency.sum(1)).ravel()) - adjacency
+        self._degree = np.asarray(adjacency.sum(1)).ravel()  # (V,) edges at each vertex
+        laplacian = sp.diags(self._degree) - adjacency
         self._solve = splu((laplacian + REGULARISATION * sp.eye(n_vertices)).tocsc()).solve
 
     def need(self, x: np.ndarray, density: np.ndarray | None = None, held: np.ndarray | None = None) -> np.ndarray:
         """(V,) each vertex's area times `density` (V,) (1 when None) over the mean, less 1, then
         times 1 - held (V,) in [0, 1] (a held vertex neither asks for vertices nor gives them), less
         its mean: positive where the vertices of x (V, 3) are too sparse."""
-        x = np.asarray(x, np.float64)
-        corners = x[self.faces]
-        doubled = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-        area = np.bincount(self.faces.ravel(), np.repeat(doubled / 6.0, 3), minlength=self.n_vertices)
+        area = np.bincount(self.faces.ravel(), np.repeat(face_areas(x, self.faces) / 3.0, 3), minlength=self.n_vertices)
         weighted = area if density is None else area * np.asarray(density, np.float64)
         need = weighted / weighted.mean() - 1.0
         if held is not None:
@@ -81,8 +81,7 @@ class VertexTransport:
         normals = vertex_normals(x, self.faces)
         gradient -= np.einsum("ij,ij->i", gradient, normals)[:, None] * normals
         length = np.sqrt(length2)
-        edge = (np.bincount(i, length, V) + np.bincount(j, length, V)) / np.maximum(
-            np.bincount(i, minlength=V) + np.bincount(j, minlength=V), 1)
+        edge = (np.bincount(i, length, V) + np.bincount(j, length, V)) / np.maximum(self._degree, 1)
         size = np.linalg.norm(gradient, axis=1)
         scale = max(float(np.quantile(size / np.maximum(edge, 1e-300), SCALE_QUANTILE)),
                     FLUX_FLOOR / max(float(np.median(edge)), 1e-300) ** 2)
@@ -91,10 +90,3 @@ class VertexTransport:
         moved = np.linalg.norm(moves, axis=1)
         return moves * np.minimum(1.0, cap / np.maximum(moved, 1e-300))[:, None]
 
-
-def vertex_normals(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals of x (V, 3) on faces (F, 3) (outward for outward faces)."""
-    corners = x[faces]
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normals = np.stack([np.bincount(faces.ravel(), np.repeat(cross[:, k], 3), len(x)) for k in range(3)], 1)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
