@@ -193,6 +193,14 @@ class DDKSection:
     transport_every: int = 0
     transport_step: float = 0.1
     transport_until: float = 0.4
+    # Mesh templates: over the first unzip_until of the steps, the ends of every edge that bridges
+    # a gap of the target (its ends' nearest samples on two parts with empty space between them)
+    # slide unzip_step sample spacings per step along the surface toward the body, down the
+    # distance through the target's inside (pipeline/geometry/unzip.py; 0 = off, the paper's
+    # kernel): the web between two limbs close together is pulled up to the crotch
+    # (data_specs/README.md, "Sphere to mesh, webs unzipped")
+    unzip_step: float = 0.0
+    unzip_until: float = 0.8
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -279,6 +287,12 @@ class DDKSection:
         if not 0.0 < self.transport_until <= 1.0:
             raise SpecError(f"{where}.transport_until: the share of the steps with the vertex transport must lie "
                             f"in (0, 1], got {self.transport_until}")
+        if not (math.isfinite(self.unzip_step) and 0.0 <= self.unzip_step <= 4.0):
+            raise SpecError(f"{where}.unzip_step: the slide of a bridging edge's ends, in target sample spacings "
+                            f"per step, must lie in [0, 4] (0 = off), got {self.unzip_step}")
+        if not 0.0 < self.unzip_until <= 1.0:
+            raise SpecError(f"{where}.unzip_until: the share of the steps that unzip webs must lie in (0, 1], "
+                            f"got {self.unzip_until}")
         _at_least(where, "coarse_to_fine_levels", self.coarse_to_fine_levels, 0)
         _positive(where, "coarse_to_fine_dt", self.coarse_to_fine_dt)
         _positive(where, "coarse_to_fine_growth", self.coarse_to_fine_growth)

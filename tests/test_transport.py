@@ -150,5 +150,5 @@ def test_the_transport_needs_a_mesh_template():
 
     from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 
-    with pytest.raises(ValueError, match="transport_every need a mesh template"):
+    with pytest.raises(ValueError, match="transport_every and unzip_step need a mesh template"):
         DeformationKernel(DDKConfig(transport_every=5), torch.zeros(10, 3))

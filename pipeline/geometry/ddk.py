@@ -79,6 +79,13 @@ asks for, by the gradient of one potential solved over the mesh (:mod:`.transpor
 the move falling to none at ``transport_until`` of the steps; a move that would turn a face over
 is clipped (:mod:`.orientation_guard`).
 
+Webs unzipped (``unzip_step`` > 0, mesh templates): over the first ``unzip_until`` of the steps,
+the ends of every edge that bridges a gap of the final target (its ends' nearest samples on two
+parts with empty space between them: the strip that joins two limbs close together) slide
+``unzip_step`` sample spacings per step along the surface toward the body, down the distance
+through the target's inside (:mod:`.unzip`, on the CPU); a move that would turn a face over is
+clipped.
+
 Steps that turn no face over (``orientation_backtracks`` = N > 0, mesh templates): a face whose
 normal turns against its normal before the step has its vertices' step halved, up to N times,
 then undone (:mod:`.orientation_guard`), on both solvers and both paths.
@@ -151,6 +158,7 @@ from .topology import MeshTopology
 from .orientation_guard import clip_reversing_step
 from .untangle import FINAL_PASSES, Untangler
 from .transport import VertexTransport
+from .unzip import body_directions, bridging_edges, unzip_moves
 
 
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
@@ -191,7 +199,7 @@ class DDKConfig(DDKSection):
         return (self.lambda_e > 0 or self.lambda_n > 0 or self.lambda_l > 0 or self.solver == "arap"
                 or max(self.tangential_smoothing, self.tangential_smoothing_end) > 0 or self.untangle_every > 0
                 or self.lambda_s > 0 or self.lambda_s_reverse > 0 or self.orientation_backtracks > 0
-                or self.transport_every > 0)
+                or self.transport_every > 0 or self.unzip_step > 0)
 
     def arap_weight(self, j: int) -> float:
         """ARAP weight of step j: geometric from arap_weight_start (j = 0) to arap_weight_end."""
@@ -241,6 +249,11 @@ class DDKConfig(DDKSection):
         if self.transport_every <= 0 or j < TRANSPORT_START or j % self.transport_every or j >= end:
             return 0.0
         return self.transport_step * (1.0 - j / end)
+
+    def unzip_step_at(self, j: int) -> float:
+        """The slide of a bridging edge's ends at step j, in sample spacings: unzip_step over the
+        first unzip_until of the steps, 0 after (and when off)."""
+        return self.unzip_step if j < self.unzip_until * self.steps else 0.0
 
     def noise_std(self, j: int) -> float:
         """Standard deviation of the noise added by step j (0-based, j < steps)."""
@@ -316,7 +329,7 @@ class DeformationKernel:
                              "(pass compiled=None or False there: the torch path)")
         if config.uses_mesh and topology is None:
             raise ValueError("DDK: lambda_e/lambda_n/lambda_l/lambda_s, solver 'arap', tangential_smoothing, "
-                             "untangle_every, orientation_backtracks and transport_every need a mesh template "
+                             "untangle_every, orientation_backtracks, transport_every and unzip_step need a mesh template "
                              "(faces); for point clouds set them to 0 and use solver 'gradient'")
         if config.solver not in ("gradient", "arap"):
             raise ValueError(f"DDK: solver must be 'gradient' or 'arap', got {config.solver!r}")
@@ -720,7 +733,39 @@ class DeformationKernel:
             x, _ = clip_reversing_step(start, x, self.topology.faces, self.config.orientation_backtracks)
         if self._transport is not None and self.config.transport_step_at(j) > 0:
             x = self._transported(x, state, j)
+        if self.config.unzip_step_at(j) > 0:
+            x = self._unzipped(x, state, j)
         return x
+
+    def unzip_fields(self, points: torch.Tensor, normals: torch.Tensor | None) -> list[tuple]:
+        """Per target of points (B, M, 3), normals (B, M, 3) (``unzip_step``): its samples and
+        normals (M, 3), a KD-tree over them, their median spacing and their directions toward the
+        body (M, 3) (:func:`.unzip.body_directions`), on the CPU in float64."""
+        if normals is None:
+            raise ValueError("DDK: unzip_step > 0 needs target normals (a bridging edge's midpoint is tested against "
+                             "the samples' tangent planes)")
+        out = []
+        for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
+            tree = cKDTree(y)
+            out.append((y, n, tree, median_spacing(y, tree), body_directions(y, n, tree)))
+        return out
+
+    def _unzipped(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
+        """x (B, V, 3) after step j's unzipping (:mod:`.unzip`): the ends of the edges that bridge
+        a gap of the final target slide toward its body; a move that would turn a face over is
+        clipped (TRANSPORT_BACKTRACKS)."""
+        if state is None or state.get("unzip") is None:
+            raise ValueError("DDK: unzip_step > 0 needs the targets' unzip fields; step through `run`, or pass "
+                             "state={'unzip': kernel.unzip_fields(points, normals)}")
+        edges, faces = self.topology.edges.cpu().numpy(), self.topology.faces.cpu().numpy()
+        moved = []
+        for xb, (y, n, tree, spacing, toward) in zip(x.detach().double().cpu().numpy(), state["unzip"]):
+            _, nearest = tree.query(xb)
+            bridging = bridging_edges(nearest, edges, y, n, tree, spacing)
+            moved.append(xb + unzip_moves(xb, faces, edges, bridging, toward[nearest],
+                                          self.config.unzip_step_at(j) * spacing))
+        after = torch.from_numpy(np.stack(moved)).to(x.device, x.dtype)
+        return clip_reversing_step(x, after, self.topology.faces, TRANSPORT_BACKTRACKS)[0]
 
     def _transported(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
         """x (B, V, 3) after one vertex transport (:mod:`.transport`) of step j toward the density
@@ -866,7 +911,8 @@ class DeformationKernel:
         # lambda_s with random points: one generator per shape for them, kept across the levels
         rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds]
                 if c.lambda_s > 0 and c.surface_quadrature == "random" else None)
-        scope = {"feature_sizes": sizes, "surface_rngs": rngs}
+        scope = {"feature_sizes": sizes, "surface_rngs": rngs,
+                 "unzip": self.unzip_fields(points, normals) if c.unzip_step > 0 else None}
         state: dict = dict(scope)
         row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
