@@ -6,7 +6,8 @@ Runs the DDK of SPEC's [ddk] section (with each --set override, e.g. tangential_
 on the named shapes of SPEC's trajectory store (its template and target samples, so run
 `ddm-pipeline precompute SPEC` first) and prints one quality row per shape: the columns of
 `ddm-pipeline quality` (flipped and inverted faces and the off-target area in %, self-intersecting
-faces next to the target's own, chamfer next to its sampling floor) and the seconds of DDK. Nothing is written to
+faces next to the target's own, chamfer next to its sampling floor), for `bench.thin_parts`' quadrupeds
+the webs between their legs (gap_faces, web_depth: `bench.thin_parts.leg_webs`), and the seconds of DDK. Nothing is written to
 the store: it is for comparing kernel settings on the same targets. --save writes each final mesh
 as DIR/SHAPE.obj (MeshLab, Blender); --frames DIR draws each shape's mesh along the run.
 """
@@ -31,6 +32,8 @@ from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality_report import quality_against_target, target_mesh
 from pipeline.sources import shape_seed
 from pipeline.stages.deform import coarse_to_fine_targets, target_meshes
+
+from .thin_parts import webs_of
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -107,7 +110,8 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
                      "chamfer_e4": round(1e4 * q["chamfer"], 2), "floor_e4": round(1e4 * q["chamfer_floor"], 2),
                      "chamfer_to_floor": round(q["chamfer_to_floor"], 2),
                      "min_angle_p5": round(q["min_angle_p5"], 1),
-                     "valid": bool(q["edge_manifold"] and q["watertight"] and q["euler_unchanged"])})
+                     "valid": bool(q["edge_manifold"] and q["watertight"] and q["euler_unchanged"]),
+                     **webs_of(spec, name, v, faces)})
     return rows
 
 

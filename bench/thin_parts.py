@@ -12,7 +12,9 @@ DIR/<spec name>/ (its `[source] path` and `[experiment] output` replaced, and `[
 that the processes share the two shapes; nothing else changed) and
 `ddm-pipeline quality`'s columns are printed per shape: inverted faces and the off-target area in
 %, self-intersecting faces, the chamfer over its sampling floor, and whether the mesh stayed
-edge-manifold and watertight with its Euler characteristic. Issue #14's goals: under 1% inverted,
+edge-manifold and watertight with its Euler characteristic; then the webs between the legs
+(`leg_webs`: the faces in the empty space between the two legs of a pair, and how far down the
+gap they reach). Issue #14's goals: under 1% inverted,
 no self-intersection beyond the target's own, within 2x of the floor.
 
 The meshes are cached in DIR/meshes (rebuilt when missing); the stores are the pipeline's, so a
@@ -86,6 +88,41 @@ def quadruped_parts(kind: str) -> list[Capsule | Ellipsoid]:
 
 
 KINDS = ("cow", "deer")
+
+
+def leg_gaps(kind: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Boxes (lo (3,), hi (3,)) of empty space between the two legs of each side-by-side pair of
+    quadruped `kind`, in its own coordinates: as long as the leg's diameter along x, the middle of
+    the gap (half its width) across z, from a leg's radius above the hooves' lowest point to a leg's
+    radius below the body's underside at z = 0. No part of the target lies in them: a mesh face
+    there belongs to a web between the legs (`leg_webs`)."""
+    parts = quadruped_parts(kind)
+    body = parts[0]
+    legs = [p for p in parts if isinstance(p, Capsule) and p.a[0] == p.b[0] and p.a[2] == p.b[2] and p.a[1] > p.b[1]]
+    boxes = []
+    for x in sorted({leg.a[0] for leg in legs}):
+        pair = [leg for leg in legs if leg.a[0] == x]
+        r = pair[0].radius
+        inner = min(abs(leg.a[2]) for leg in pair) - r  # half the gap between the two inner walls
+        underside = body.centre[1] - body.axes[1] * np.sqrt(max(0.0, 1 - ((x - body.centre[0]) / body.axes[0]) ** 2))
+        bottom = min(leg.b[1] for leg in pair) - r
+        boxes.append((np.array([x - r, bottom + r, -inner / 2]), np.array([x + r, underside - r, inner / 2])))
+    return boxes
+
+
+def leg_webs(vertices: np.ndarray, faces: np.ndarray, kind: str, center: np.ndarray, scale: float) -> dict:
+    """How far a mesh webs the legs of quadruped `kind`: {"gap_faces": the faces whose centroids lie
+    in one of `leg_gaps(kind)`, "web_depth": how far down the deepest of them reaches, as a share of
+    its gap's height from the top (0 when no face is in a gap; 1: the web reaches the hooves)}. The
+    mesh's vertices (V, 3) are in the normalised frame, x = (raw - center) / scale."""
+    centroids = np.asarray(vertices, np.float64)[np.asarray(faces)].mean(1) * scale + np.asarray(center)
+    count, depth = 0, 0.0
+    for lo, hi in leg_gaps(kind):
+        inside = ((centroids > lo) & (centroids < hi)).all(1)
+        count += int(inside.sum())
+        if inside.any():
+            depth = max(depth, float((hi[1] - centroids[inside, 1].min()) / (hi[1] - lo[1])))
+    return {"gap_faces": count, "web_depth": round(depth, 2)}
 
 
 def quadruped_mesh(kind: str, voxel: float = 0.01, faces: int = FACES) -> tuple[np.ndarray, np.ndarray]:
@@ -186,13 +223,38 @@ def main() -> None:
     for spec_path in args.spec or DEFAULT_SPECS:
         rows, seconds, spec = run_spec(spec_path, args.out / "meshes", args.out / spec_path.stem, args.jobs)
         print(f"{spec_path.name}: {seconds:.0f} s for the stages")
+        webs = _webs(spec)
         for row in rows:
             print(json.dumps({"spec": spec_path.stem, "shape": row["shape_id"],
-                              **{k: (round(row[k], 4) if isinstance(row[k], float) else row[k]) for k in COLUMNS}}))
+                              **{k: (round(row[k], 4) if isinstance(row[k], float) else row[k]) for k in COLUMNS},
+                              **webs.get(row["shape_id"], {})}))
         finals.append((spec_path.stem, spec))
     if args.render is not None:
         _render(meshes, finals, args.render)
         print(f"wrote {args.render}")
+
+
+def webs_of(spec, shape: str, vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """`leg_webs` of a final mesh of shape `shape` (a quadruped kind) of `spec`'s stores, in the frame
+    its normalized store recorded; {} for a shape that is not a quadruped of this bench."""
+    import zarr
+
+    from data_specs import TrajectoryStore
+
+    if shape not in KINDS:
+        return {}
+    norm = zarr.open_group(str(spec.normalized_store), mode="r")
+    s = list(TrajectoryStore(spec.trajectory_store).shape_ids).index(shape)
+    return leg_webs(vertices, faces, shape, norm["center"][s], float(norm["scale"][s]))
+
+
+def _webs(spec) -> dict:
+    """{shape: `leg_webs` of its stored final mesh} over the quadrupeds of spec's trajectory store."""
+    from data_specs import TrajectoryStore
+
+    store = TrajectoryStore(spec.trajectory_store)
+    return {shape: webs_of(spec, shape, np.asarray(store.frames(s)[0], np.float64), store.template_faces)
+            for s, shape in enumerate(store.shape_ids) if shape in KINDS}
 
 
 def _render(meshes: list[Path], finals: list, path: Path) -> None:

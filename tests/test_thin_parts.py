@@ -83,3 +83,40 @@ def test_the_cow_is_a_closed_genus_0_surface_with_thin_legs():
 def test_an_unknown_kind_is_refused():
     with pytest.raises(ValueError, match="cow"):
         quadruped_parts("horse")
+
+
+def test_the_leg_gaps_lie_between_the_legs_of_a_pair_and_hold_no_part():
+    from bench.thin_parts import leg_gaps
+
+    boxes = leg_gaps("cow")
+    assert len(boxes) == 2  # the front pair and the hind pair
+    rng = np.random.default_rng(0)
+    for lo, hi in boxes:
+        # half the 0.15 gap between the inner walls (legs at z = +-0.13, radius 0.055) across z
+        np.testing.assert_allclose([lo[2], hi[2]], [-0.0375, 0.0375])
+        assert abs(hi[0] - lo[0] - 0.11) < 1e-12 and lo[1] < -0.5 and hi[1] < -0.15
+        inside = lo + (hi - lo) * rng.random((2000, 3))
+        distances = [np.asarray(_evaluate(part.expression(), inside)) for part in quadruped_parts("cow")]
+        assert (np.min(distances, axis=0) > 0).all()  # outside every part
+
+
+def test_leg_webs_counts_the_faces_in_a_gap_and_how_deep_they_reach():
+    import trimesh
+
+    from bench.thin_parts import leg_gaps, leg_webs
+
+    lo, hi = leg_gaps("deer")[0]
+    centre = (lo + hi) / 2
+    height = hi[1] - lo[1]
+    full = trimesh.creation.box(extents=[0.02, 0.98 * height, 0.02])
+    full.apply_translation(centre)
+    webs = leg_webs(full.vertices, full.faces, "deer", np.zeros(3), 1.0)
+    assert webs["gap_faces"] == len(full.faces) and webs["web_depth"] > 0.95
+    top = trimesh.creation.box(extents=[0.02, 0.2 * height, 0.02])
+    top.apply_translation([centre[0], hi[1] - 0.15 * height, centre[2]])
+    assert abs(leg_webs(top.vertices, top.faces, "deer", np.zeros(3), 1.0)["web_depth"] - 0.25) < 0.06
+    # in a normalised frame: x = (raw - center) / scale
+    center, scale = np.array([0.1, -0.2, 0.0]), 2.0
+    moved = leg_webs((full.vertices - center) / scale, full.faces, "deer", center, scale)
+    assert moved["gap_faces"] == len(full.faces)
+    assert leg_webs(full.vertices + [0.0, 0.0, 0.3], full.faces, "deer", np.zeros(3), 1.0) == {"gap_faces": 0, "web_depth": 0.0}

@@ -758,14 +758,19 @@ class DeformationKernel:
             raise ValueError("DDK: unzip_step > 0 needs the targets' unzip fields; step through `run`, or pass "
                              "state={'unzip': kernel.unzip_fields(points, normals)}")
         edges, faces = self.topology.edges.cpu().numpy(), self.topology.faces.cpu().numpy()
-        moved = []
+        moves = []
         for xb, (y, n, tree, spacing, toward) in zip(x.detach().double().cpu().numpy(), state["unzip"]):
             _, nearest = tree.query(xb)
             bridging = bridging_edges(nearest, edges, y, n, tree, spacing)
-            moved.append(xb + unzip_moves(xb, faces, edges, bridging, toward[nearest],
-                                          self.config.unzip_step_at(j) * spacing))
-        after = torch.from_numpy(np.stack(moved)).to(x.device, x.dtype)
-        return clip_reversing_step(x, after, self.topology.faces, TRANSPORT_BACKTRACKS)[0]
+            moves.append(unzip_moves(xb, faces, edges, bridging, toward[nearest], self.config.unzip_step_at(j) * spacing))
+        moves = np.stack(moves)
+        moving = np.abs(moves).sum((0, 2)) > 0
+        if not moving.any():
+            return x
+        # only the faces around a moved vertex can turn over: the guard checks those alone
+        near = torch.from_numpy(np.flatnonzero(moving[faces].any(1))).to(x.device)
+        after = x + torch.from_numpy(moves).to(x.device, x.dtype)
+        return clip_reversing_step(x, after, self.topology.faces[near], TRANSPORT_BACKTRACKS)[0]
 
     def _transported(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
         """x (B, V, 3) after one vertex transport (:mod:`.transport`) of step j toward the density

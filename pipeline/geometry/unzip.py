@@ -33,7 +33,7 @@ from .surface import vertex_normals
 FAR_SPACINGS = 2.0  # a bridging edge's midpoint lies this many sample spacings in front of the target
 BRIDGE_DOT = 0.0  # ... and its ends' nearest samples' normals are more than 90 degrees apart
 GRADIENT_NEIGHBOURS = 12  # samples in each least-squares fit of the inside distance's gradient
-MAX_VOXELS = 2_000_000  # the voxel side grows beyond VOXEL_SPACINGS sample spacings to stay under this
+MAX_VOXELS = 500_000  # the voxel side grows beyond VOXEL_SPACINGS sample spacings to stay under this
 
 
 class SampledSolid:
@@ -95,11 +95,13 @@ def bridging_edges(nearest: np.ndarray, edges: np.ndarray, points: np.ndarray, n
     (M, 3), normals (M, 3)) turn against each other (normals' dot under BRIDGE_DOT) and have their midpoint
     in front of the target, farther than `far` x `spacing` from its nearest sample."""
     a, b = nearest[edges[:, 0]], nearest[edges[:, 1]]
-    facing = np.einsum("ij,ij->i", normals[a], normals[b]) < BRIDGE_DOT
-    mid = 0.5 * (points[a] + points[b])
+    out = np.einsum("ij,ij->i", normals[a], normals[b]) < BRIDGE_DOT
+    candidates = np.flatnonzero(out)  # few: only these midpoints are looked up
+    mid = 0.5 * (points[a[candidates]] + points[b[candidates]])
     distance, q = tree.query(mid)
     in_front = np.einsum("ij,ij->i", mid - points[q], normals[q]) > 0
-    return facing & in_front & (distance > far * spacing)
+    out[candidates] = in_front & (distance > far * spacing)
+    return out
 
 
 def unzip_moves(x: np.ndarray, faces: np.ndarray, edges: np.ndarray, bridging: np.ndarray,
