@@ -47,7 +47,8 @@ class SampledSolid:
 
     def depth(self, q: np.ndarray) -> np.ndarray:
         """(N,) the distance of q (N, 3) to its nearest sample, negative outside."""
-        distance, nearest = self.tree.query(np.asarray(q, np.float64))
+        q = np.asarray(q, np.float64)
+        distance, nearest = self.tree.query(q)
         behind = np.einsum("ij,ij->i", q - self.points[nearest], self.normals[nearest]) < 0
         return np.where(behind, distance, -distance)
 
