@@ -214,15 +214,24 @@ def cut_to_inside(level_points: np.ndarray, level_normals: np.ndarray, level_sol
     return pts[pick], nrm[pick]
 
 
+def voxel_centres(lo: np.ndarray, hi: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The voxel grid of side h between corners lo and hi (3,): its shape (3,) int and the voxels'
+    centres (N, 3), N = the product of the shape, in C order (x slowest)."""
+    shape = np.ceil((hi - lo) / h).astype(np.int64) + 1
+    grid = np.stack(np.meshgrid(*[lo[i] + h * np.arange(shape[i]) for i in range(3)], indexing="ij"), -1)
+    return shape, grid.reshape(-1, 3)
+
+
 def inside_distance(solid: SolidTest, lo: np.ndarray, hi: np.ndarray, h: float,
-                    start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    start: np.ndarray, inside: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Distance inside the solid from `start` (3,): the centres (N, 3) of the voxels of side h
     between corners lo and hi (3,) that lie inside, and their shortest-path lengths (N,) over the
     inside voxels' 26 neighbours (steps h, sqrt(2) h, sqrt(3) h: exact along the axes and
-    diagonals, at most about 13% longer than a straight line in other directions), from the voxel nearest `start`; inf where the solid does not connect."""
-    shape = np.ceil((hi - lo) / h).astype(np.int64) + 1
-    grid = np.stack(np.meshgrid(*[lo[i] + h * np.arange(shape[i]) for i in range(3)], indexing="ij"), -1)
-    inside = solid.inside(grid.reshape(-1, 3)).reshape(tuple(shape))
+    diagonals, at most about 13% longer than a straight line in other directions), from the voxel nearest `start`; inf where the solid does not connect.
+    inside: the solid's test on `voxel_centres(lo, hi, h)` (bool, in its order), when the caller
+    has already made it."""
+    shape, grid = voxel_centres(lo, hi, h)
+    inside = (solid.inside(grid) if inside is None else np.asarray(inside, bool)).reshape(tuple(shape))
     cells = np.argwhere(inside)
     index = np.full(tuple(shape), -1, np.int64)
     index[tuple(cells.T)] = np.arange(len(cells))

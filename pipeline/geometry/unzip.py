@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .grid_nn import median_spacing
-from .inside_out import VOXEL_SPACINGS, inside_distance
+from .inside_out import VOXEL_SPACINGS, inside_distance, voxel_centres
 from .surface import vertex_normals
 
 FAR_SPACINGS = 2.0  # a bridging edge's midpoint lies this many sample spacings in front of the target
@@ -67,12 +67,11 @@ def body_directions(points: np.ndarray, normals: np.ndarray, tree: cKDTree | Non
     h = VOXEL_SPACINGS * median_spacing(p, tree)
     h = max(h, float(np.prod(p.max(0) - p.min(0) + 4 * h) / MAX_VOXELS) ** (1 / 3))
     lo, hi = p.min(0) - 2 * h, p.max(0) + 2 * h
-    shape = np.ceil((hi - lo) / h).astype(np.int64) + 1
-    grid = np.stack(np.meshgrid(*[lo[i] + h * np.arange(shape[i]) for i in range(3)], indexing="ij"), -1).reshape(-1, 3)
+    _, grid = voxel_centres(lo, hi, h)
     depth = solid.depth(grid)
     if not (depth > 0).any():
         raise ValueError("body_directions: no voxel lies inside the samples (are their normals outward?)")
-    voxels, distance = inside_distance(solid, lo, hi, h, grid[int(np.argmax(depth))])
+    voxels, distance = inside_distance(solid, lo, hi, h, grid[int(np.argmax(depth))], inside=depth > 0)
     reached = np.isfinite(distance)
     gap, nearest = cKDTree(voxels[reached]).query(p)
     d = distance[reached][nearest] + gap
