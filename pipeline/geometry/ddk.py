@@ -741,14 +741,9 @@ class DeformationKernel:
         """Per target of points (B, M, 3), normals (B, M, 3) (``unzip_step``): its samples and
         normals (M, 3), a KD-tree over them, their median spacing and their directions toward the
         body (M, 3) (:func:`.unzip.body_directions`), on the CPU in float64."""
-        if normals is None:
-            raise ValueError("DDK: unzip_step > 0 needs target normals (a bridging edge's midpoint is tested against "
-                             "the samples' tangent planes)")
-        out = []
-        for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
-            tree = cKDTree(y)
-            out.append((y, n, tree, median_spacing(y, tree), body_directions(y, n, tree)))
-        return out
+        return [(y, n, tree, median_spacing(y, tree), body_directions(y, n, tree))
+                for y, n, tree in _samples_on_cpu(points, normals, "unzip_step > 0 needs target normals (a bridging "
+                                                  "edge's midpoint is tested against the samples' tangent planes)")]
 
     def _unzipped(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
         """x (B, V, 3) after step j's unzipping (:mod:`.unzip`): the ends of the edges that bridge
@@ -850,14 +845,9 @@ class DeformationKernel:
         """Per target of points (B, M, 3), normals (B, M, 3): a KD-tree over its samples and their
         feature sizes (M,) (``tangential_weights = "feature"``: :func:`.feature_size.feature_size`),
         on the CPU in float64."""
-        if normals is None:
-            raise ValueError("DDK: tangential_weights = 'feature' needs target normals (the feature size looks for "
-                             "samples facing against each other)")
-        out = []
-        for y, n in zip(points.detach().double().cpu().numpy(), normals.detach().double().cpu().numpy()):
-            tree = cKDTree(y)
-            out.append((tree, feature_size(y, n, self.config.feature_size_cap, tree)))
-        return out
+        return [(tree, feature_size(y, n, self.config.feature_size_cap, tree))
+                for y, n, tree in _samples_on_cpu(points, normals, "tangential_weights = 'feature' needs target normals "
+                                                  "(the feature size looks for samples facing against each other)")]
 
     def _vertex_density(self, x: torch.Tensor, state: dict | None, j: int) -> np.ndarray | None:
         """(B, V) the vertex density asked for at each vertex of x (B, V, 3) in step j: the
@@ -936,6 +926,16 @@ class DeformationKernel:
         _, final_cd = self.gradient(x, targets, state=state)
         frames = torch.stack(kept[::-1], dim=1)  # (B, K, V, 3), t = 0 first
         return KernelResult(frames=frames, final_chamfer=final_cd, basis_weights=targets.basis_weights)
+
+
+def _samples_on_cpu(points: torch.Tensor, normals: torch.Tensor | None,
+                    missing: str) -> list[tuple[np.ndarray, np.ndarray, cKDTree]]:
+    """Per target of points (B, M, 3), normals (B, M, 3): its samples and normals (M, 3) float64 on
+    the CPU and a KD-tree over the samples. Raises ValueError("DDK: " + missing) without normals."""
+    if normals is None:
+        raise ValueError(f"DDK: {missing}")
+    return [(y, n, cKDTree(y)) for y, n in zip(points.detach().double().cpu().numpy(),
+                                               normals.detach().double().cpu().numpy())]
 
 
 def _add_anchors(q, w, rows, q_more, w_more) -> None:
