@@ -594,7 +594,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "coarse_to_fine_inside_kind", "lambda_e_off_target",
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
-            "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse"),
+            "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse",
+            "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until"),
     "template": ("basis", "basis_exclude"),
 }
 

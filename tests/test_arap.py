@@ -175,6 +175,39 @@ def test_new_ddk_fields_at_their_defaults_keep_the_spec_hash(tmp_path):
     assert changed.precompute_sha256() != old
 
 
+# The [ddk] and [template] fields of the first stores (schema 1): every later field must be listed
+# in FIELDS_ADDED_LATER, or every spec's hash changes and every existing store is refused
+FIRST_STORE_FIELDS = {
+    "ddk": {"batch_size", "eta", "interval", "lambda_c", "lambda_e", "lambda_l", "lambda_n", "lambda_p",
+            "laplacian_reference", "noise_std_end", "noise_std_start", "potential_k", "relaxation_steps", "steps"},
+    "template": {"average_batch", "average_eta", "average_lambda_p", "average_steps", "gaussian_std", "kind",
+                 "n_vertices", "path"},
+}
+
+
+def test_every_field_added_after_the_first_stores_is_registered():
+    import dataclasses
+
+    from data_specs.spec import FIELDS_ADDED_LATER, SECTIONS
+
+    for section, first in FIRST_STORE_FIELDS.items():
+        later = set(FIELDS_ADDED_LATER[section])
+        unregistered = {f.name for f in dataclasses.fields(SECTIONS[section])} - first - later
+        assert not unregistered, f"add {sorted(unregistered)} to FIELDS_ADDED_LATER[{section!r}] (data_specs/spec.py)"
+
+
+def test_the_shipped_specs_keep_the_hash_of_their_stores_before_the_transport_fields():
+    """The hashes the shipped specs had before `transport_every` (commit c5379c3) was added: the
+    fields added since, at their defaults, leave them as they were."""
+    from data_specs import SPECS_DIR
+
+    before = {"demo": "98bc10492b5f", "mesh_shared": "e0639cdd803a", "face_ict": "5936b79ebe9c",
+              "pointcloud_pottery": "841f9a143b3d"}
+    now = {name: load_spec(SPECS_DIR / f"{name}.toml").precompute_sha256()[:12] for name in before}
+    assert now == before, ("a shipped spec's hash changed: if a value in it changed on purpose (its old stores are "
+                           "then refused), update this table; otherwise register the new field in FIELDS_ADDED_LATER")
+
+
 def test_normal_weighted_matches_keep_a_thin_slab_s_layers_apart():
     """A slab 0.04 thick moved up by 0.05: by position alone the top layer's vertices match the
     moved slab's bottom (nearer, facing the other way) and the fit lags; matched in (position,
