@@ -201,6 +201,10 @@ class DDKSection:
     # (data_specs/README.md, "Sphere to mesh, webs unzipped")
     unzip_step: float = 0.0
     unzip_until: float = 0.8
+    # ... an edge bridges only where the midpoint of its ends' nearest samples lies more than
+    # unzip_gap sample spacings in front of the target: the narrower creases (an arm against the
+    # body) are left alone (4: cheburashka 1.35% -> 0.46% inverted at 3, the cow's fit 1.83x -> 1.46x)
+    unzip_gap: float = 4.0
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -290,6 +294,9 @@ class DDKSection:
         if not (math.isfinite(self.unzip_step) and 0.0 <= self.unzip_step <= 4.0):
             raise SpecError(f"{where}.unzip_step: the slide of a bridging edge's ends, in target sample spacings "
                             f"per step, must lie in [0, 4] (0 = off), got {self.unzip_step}")
+        if not (math.isfinite(self.unzip_gap) and 0.0 < self.unzip_gap <= 50.0):
+            raise SpecError(f"{where}.unzip_gap: how far in front of the target a bridging edge's midpoint lies, in "
+                            f"target sample spacings, must lie in (0, 50], got {self.unzip_gap}")
         if not 0.0 < self.unzip_until <= 1.0:
             raise SpecError(f"{where}.unzip_until: the share of the steps that unzip webs must lie in (0, 1], "
                             f"got {self.unzip_until}")
@@ -595,7 +602,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
             "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse",
-            "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until"),
+            "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until", "unzip_gap"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -2,6 +2,8 @@
 oriented samples, the direction along a limb, bridging edges across a gap, the moves' size and
 plane, the schedule, the spec's checks and the kernel with it on."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -90,6 +92,15 @@ def test_edges_that_bridge_a_gap():
     gap, q = corner_tree.query(mid)
     assert gap > FAR_SPACINGS * 0.01 and (mid - corner[q]) @ corner_n[q] > 0
     assert not bridging_edges(near_c, np.array([[0, 1]]), corner, corner_n, corner_tree, 0.01).any()
+    # plates 0.06 apart, a crease: the midpoint lies 0.03 in front, 3 spacings: it bridges only
+    # where the gap asked for (unzip_gap) is narrower than that
+    near = np.concatenate([low, np.c_[g, np.full(len(g), 0.06)]])
+    near_tree = cKDTree(near)
+    _, near_i = near_tree.query(np.array([[0.0, 0.0, 0.005], [0.0, 0.0, 0.055]]))
+    crease = np.array([[0, 1]])
+    assert bridging_edges(near_i, crease, near, normals, near_tree, 0.01, far=2.0).tolist() == [True]
+    assert bridging_edges(near_i, crease, near, normals, near_tree, 0.01, far=4.0).tolist() == [False]
+    assert bridging_edges(near_i, crease, near, normals, near_tree, 0.01).tolist() == [False]  # FAR_SPACINGS = 4
 
 
 def test_unzip_moves_are_tangential_of_the_length_asked_and_only_at_bridging_ends():
@@ -112,10 +123,12 @@ def test_unzip_moves_are_tangential_of_the_length_asked_and_only_at_bridging_end
 
 def test_spec_checks_the_unzip_fields():
     for field, value in (("unzip_step", -0.1), ("unzip_step", 5.0), ("unzip_step", float("nan")),
-                         ("unzip_until", 0.0), ("unzip_until", 1.5)):
+                         ("unzip_until", 0.0), ("unzip_until", 1.5), ("unzip_gap", 0.0), ("unzip_gap", -1.0),
+                         ("unzip_gap", float("inf")), ("unzip_gap", 60.0)):
         with pytest.raises(SpecError, match=field):
             DDKSection(**{field: value}).check("ddk")
-    DDKSection(unzip_step=1.0, unzip_until=1.0).check("ddk")
+    DDKSection(unzip_step=1.0, unzip_until=1.0, unzip_gap=2.5).check("ddk")
+    assert DDKSection().unzip_gap == FAR_SPACINGS
 
 
 def test_the_unzip_schedule():
@@ -172,3 +185,7 @@ def test_the_kernel_step_slides_only_the_bridging_ends():
     for i in (0, 1, 2, 3):  # 0.5 x 0.01 along the tangent part of +y
         assert moved[i, 1] > 0 and abs(np.linalg.norm(moved[i]) - 0.005) < 1e-9, (i, moved[i])
     np.testing.assert_array_equal(moved[4], 0.0)
+    # the gap is 0.2, its midpoint 10 spacings in front: with unzip_gap 12 nothing bridges
+    wide = DeformationKernel(dataclasses.replace(cfg, unzip_gap=12.0), torch.tensor(x), topology_from_faces(faces, len(x)))
+    still = wide.step(torch.tensor(x)[None], targets, 0, [torch.Generator().manual_seed(0)], state)[0].numpy()
+    np.testing.assert_array_equal(still, x)

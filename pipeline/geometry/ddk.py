@@ -81,7 +81,8 @@ is clipped (:mod:`.orientation_guard`).
 
 Webs unzipped (``unzip_step`` > 0, mesh templates): over the first ``unzip_until`` of the steps,
 the ends of every edge that bridges a gap of the final target (its ends' nearest samples on two
-parts with empty space between them: the strip that joins two limbs close together) slide
+parts with empty space between them, their midpoint more than ``unzip_gap`` sample spacings in
+front of the target: the strip that joins two limbs close together) slide
 ``unzip_step`` sample spacings per step along the surface toward the body, down the distance
 through the target's inside (:mod:`.unzip`, on the CPU); a move that would turn a face over is
 clipped.
@@ -756,7 +757,7 @@ class DeformationKernel:
         moves = []
         for xb, (y, n, tree, spacing, toward) in zip(x.detach().double().cpu().numpy(), state["unzip"]):
             _, nearest = tree.query(xb)
-            bridging = bridging_edges(nearest, edges, y, n, tree, spacing)
+            bridging = bridging_edges(nearest, edges, y, n, tree, spacing, self.config.unzip_gap)
             moves.append(unzip_moves(xb, faces, edges, bridging, toward[nearest], self.config.unzip_step_at(j) * spacing))
         moves = np.stack(moves)
         moving = np.abs(moves).sum((0, 2)) > 0

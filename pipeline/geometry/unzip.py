@@ -8,8 +8,11 @@ can only go if those vertices slide up the limbs.
 
 An edge *bridges* a gap when its two ends' nearest target samples turn against each other
 (normals more than 90 degrees apart: BRIDGE_DOT) and their midpoint lies in front of the target
-surface (on the side its normal points to), farther than FAR_SPACINGS sample spacings from it: its
-ends sit on two walls of the target with empty space between them. (Without the normals' test,
+surface (on the side its normal points to), farther than `far` sample spacings from it (``[ddk]
+unzip_gap``, FAR_SPACINGS by default): its ends sit on two walls of the target with empty space
+between them. (At 2 spacings the edges across a crease where an arm lies against the body bridge
+too, and their vertices, slid up the crease and pulled back by the chamfer every step, fold:
+cheburashka 1.35% inverted, 0.46% at 3.) (Without the normals' test,
 every long edge across a concave corner, where a leg meets the belly, bridges too, and the legs
 are drained of vertices; at 120 degrees, as :mod:`.feature_size` counts a gap, the webs stay.) Each step
 the ends of every bridging edge slide `length` along their tangent plane toward the body: down the
@@ -30,7 +33,7 @@ from .grid_nn import median_spacing
 from .inside_out import VOXEL_SPACINGS, inside_distance, voxel_centres
 from .surface import vertex_normals
 
-FAR_SPACINGS = 2.0  # a bridging edge's midpoint lies this many sample spacings in front of the target
+FAR_SPACINGS = 4.0  # a bridging edge's midpoint lies this many sample spacings in front of the target
 BRIDGE_DOT = 0.0  # ... and its ends' nearest samples' normals are more than 90 degrees apart
 GRADIENT_NEIGHBOURS = 12  # samples in each least-squares fit of the inside distance's gradient
 MAX_VOXELS = 500_000  # the voxel side grows beyond VOXEL_SPACINGS sample spacings to stay under this
