@@ -205,6 +205,10 @@ class DDKSection:
     # unzip_gap sample spacings in front of the target: the narrower creases (an arm against the
     # body) are left alone (4: cheburashka 1.35% -> 0.46% inverted at 3, the cow's fit 1.83x -> 1.46x)
     unzip_gap: float = 4.0
+    # With unzip_step > 0 and transport_every > 0: the ends of the bridging edges and their one-ring
+    # neither ask the transport for vertices nor give them, so the web's stretched faces do not
+    # draw vertices back into the gap (the deer 2.52x -> 2.23x and 2.01x on two seeds)
+    transport_hold_webs: bool = False
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -297,6 +301,10 @@ class DDKSection:
         if not (math.isfinite(self.unzip_gap) and 0.0 < self.unzip_gap <= 50.0):
             raise SpecError(f"{where}.unzip_gap: how far in front of the target a bridging edge's midpoint lies, in "
                             f"target sample spacings, must lie in (0, 50], got {self.unzip_gap}")
+        if self.transport_hold_webs and not (self.unzip_step > 0 and self.transport_every > 0):
+            raise SpecError(f"{where}.transport_hold_webs: holds the webs the unzipping finds out of the vertex "
+                            f"transport, so it needs unzip_step > 0 and transport_every > 0 (got {self.unzip_step} "
+                            f"and {self.transport_every}); set both, or set transport_hold_webs = false")
         if not 0.0 < self.unzip_until <= 1.0:
             raise SpecError(f"{where}.unzip_until: the share of the steps that unzip webs must lie in (0, 1], "
                             f"got {self.unzip_until}")
@@ -602,7 +610,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "feature_size_cap", "feature_density_ratio", "feature_density_fraction", "lambda_s",
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
             "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse",
-            "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until", "unzip_gap"),
+            "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until", "unzip_gap",
+            "transport_hold_webs"),
     "template": ("basis", "basis_exclude"),
 }
 

@@ -189,3 +189,61 @@ def test_the_kernel_step_slides_only_the_bridging_ends():
     wide = DeformationKernel(dataclasses.replace(cfg, unzip_gap=12.0), torch.tensor(x), topology_from_faces(faces, len(x)))
     still = wide.step(torch.tensor(x)[None], targets, 0, [torch.Generator().manual_seed(0)], state)[0].numpy()
     np.testing.assert_array_equal(still, x)
+
+
+def test_web_vertices_are_the_bridging_ends_and_their_ring():
+    from pipeline.geometry.unzip import web_vertices
+
+    # a path 0-1-2-3-4-5: edge 2-3 bridges
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5]])
+    bridging = np.array([False, False, True, False, False])
+    assert np.flatnonzero(web_vertices(bridging, edges, 6, rings=0)).tolist() == [2, 3]
+    assert np.flatnonzero(web_vertices(bridging, edges, 6)).tolist() == [1, 2, 3, 4]
+    assert np.flatnonzero(web_vertices(bridging, edges, 6, rings=2)).tolist() == [0, 1, 2, 3, 4, 5]
+    assert not web_vertices(np.zeros(5, bool), edges, 6).any()
+
+
+def test_spec_checks_transport_hold_webs():
+    with pytest.raises(SpecError, match="transport_hold_webs.*unzip_step > 0 and transport_every > 0"):
+        DDKSection(transport_hold_webs=True, transport_every=5).check("ddk")
+    with pytest.raises(SpecError, match="transport_hold_webs"):
+        DDKSection(transport_hold_webs=True, unzip_step=1.0).check("ddk")
+    DDKSection(transport_hold_webs=True, unzip_step=1.0, transport_every=5).check("ddk")
+
+
+def test_held_webs_ask_the_transport_for_nothing():
+    """The kernel's transport with transport_hold_webs: the moves are those of
+    VertexTransport.moves with the web vertices held, and they differ from the moves without it.
+    A sphere squeezed flat between two plates (z = +-0.1, facing each other: the gap between them
+    bridged by every edge from the top half to the bottom half, at the rim)."""
+    import torch
+
+    from pipeline.geometry.ddk import DDKConfig, DeformationKernel
+    from pipeline.geometry.topology import topology_from_faces
+    from pipeline.geometry.unzip import web_vertices
+
+    mesh = trimesh.creation.icosphere(3)
+    x = mesh.vertices * np.array([1.0, 1.0, 0.1])
+    x[:, 0] *= 1.0 + 0.5 * (x[:, 0] > 0)  # uneven areas: the transport has work to do
+    faces = mesh.faces
+    g = np.stack(np.meshgrid(np.arange(-1.6, 1.6, 0.02), np.arange(-1.1, 1.1, 0.02), indexing="ij"), -1).reshape(-1, 2)
+    points = np.concatenate([np.c_[g, np.full(len(g), -0.1)], np.c_[g, np.full(len(g), 0.1)]])
+    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(g), 1)), np.tile([0.0, 0.0, -1.0], (len(g), 1))])
+    tree = cKDTree(points)
+    state = {"unzip": [(points, normals, tree, 0.02, np.zeros_like(points))]}
+    cfg = DDKConfig(steps=1000, transport_every=5, unzip_step=1.0, unzip_gap=2.0, transport_hold_webs=True)
+    topo = topology_from_faces(faces, len(x))
+    kernel = DeformationKernel(cfg, torch.tensor(x), topo)
+    held = kernel._webs(x[None], state)[0]
+    edges = topo.edges.numpy()
+    _, nearest = tree.query(x)
+    bridging = bridging_edges(nearest, edges, points, normals, tree, 0.02, 2.0)
+    assert 0 < held.sum() < len(x)
+    np.testing.assert_array_equal(held > 0, web_vertices(bridging, edges, len(x)))
+    j = 60  # a transport step: every 5th from TRANSPORT_START = 50
+    assert cfg.transport_step_at(j) > 0
+    after = kernel._transported(torch.tensor(x)[None], state, j)[0].numpy()
+    expected = x + kernel._transport.moves(x, cfg.transport_step_at(j), None, held)
+    plain = x + kernel._transport.moves(x, cfg.transport_step_at(j))
+    np.testing.assert_allclose(after, expected, atol=1e-12)
+    assert np.abs(expected - plain).max() > 1e-6

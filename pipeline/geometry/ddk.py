@@ -85,7 +85,8 @@ parts with empty space between them, their midpoint more than ``unzip_gap`` samp
 front of the target: the strip that joins two limbs close together) slide
 ``unzip_step`` sample spacings per step along the surface toward the body, down the distance
 through the target's inside (:mod:`.unzip`, on the CPU); a move that would turn a face over is
-clipped.
+clipped. With ``transport_hold_webs`` the ends of the bridging edges and their one-ring are also
+held out of the vertex transport's need (they neither ask for vertices nor give them).
 
 Steps that turn no face over (``orientation_backtracks`` = N > 0, mesh templates): a face whose
 normal turns against its normal before the step has its vertices' step halved, up to N times,
@@ -159,7 +160,7 @@ from .topology import MeshTopology
 from .orientation_guard import clip_reversing_step
 from .untangle import FINAL_PASSES, Untangler
 from .transport import VertexTransport
-from .unzip import body_directions, bridging_edges, unzip_moves
+from .unzip import body_directions, bridging_edges, unzip_moves, web_vertices
 
 
 # The compiled CPU path's neighbour search (.grid_nn, .verlet). Every value gives the same exact
@@ -768,6 +769,21 @@ class DeformationKernel:
         after = x + torch.from_numpy(moves).to(x.device, x.dtype)
         return clip_reversing_step(x, after, self.topology.faces[near], TRANSPORT_BACKTRACKS)[0]
 
+    def _webs(self, xs: np.ndarray, state: dict | None) -> list[np.ndarray]:
+        """Per shape of xs (B, V, 3) float64: (V,) 1.0 at the ends of the edges that bridge a gap of
+        its final target and their one-ring (:func:`.unzip.web_vertices`), else 0.0: the vertices
+        ``transport_hold_webs`` holds out of the transport's need."""
+        if state is None or state.get("unzip") is None:
+            raise ValueError("DDK: transport_hold_webs needs the targets' unzip fields; step through `run`, or pass "
+                             "state={'unzip': kernel.unzip_fields(points, normals)}")
+        edges = self.topology.edges.cpu().numpy()
+        held = []
+        for xb, (y, n, tree, spacing, _) in zip(xs, state["unzip"]):
+            _, nearest = tree.query(xb)
+            bridging = bridging_edges(nearest, edges, y, n, tree, spacing, self.config.unzip_gap)
+            held.append(web_vertices(bridging, edges, len(xb)).astype(np.float64))
+        return held
+
     def _transported(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
         """x (B, V, 3) after one vertex transport (:mod:`.transport`) of step j toward the density
         the tangential relaxation asks for (``tangential_weights = "feature"``; even area
@@ -776,7 +792,8 @@ class DeformationKernel:
         density = self._vertex_density(x, state, j) if self.config.tangential_weights == "feature" else None
         step = self.config.transport_step_at(j)
         xs = x.detach().double().cpu().numpy()
-        moved = np.stack([xb + self._transport.moves(xb, step, None if density is None else density[b])
+        held = self._webs(xs, state) if self.config.transport_hold_webs else [None] * len(xs)
+        moved = np.stack([xb + self._transport.moves(xb, step, None if density is None else density[b], held[b])
                           for b, xb in enumerate(xs)])
         after = torch.from_numpy(moved).to(x.device, x.dtype)
         return clip_reversing_step(x, after, self.topology.faces, TRANSPORT_BACKTRACKS)[0]

@@ -107,6 +107,17 @@ def bridging_edges(nearest: np.ndarray, edges: np.ndarray, points: np.ndarray, n
     return out
 
 
+def web_vertices(bridging: np.ndarray, edges: np.ndarray, n_vertices: int, rings: int = 1) -> np.ndarray:
+    """(V,) bool: the ends of the bridging edges (bridging (E,) bool over edges (E, 2)) and the
+    vertices within `rings` edges of them (``[ddk] transport_hold_webs``: the web's stretched faces
+    would otherwise ask the transport for vertices, and it would carry them back into the gap)."""
+    web = np.zeros(n_vertices, bool)
+    web[edges[bridging].ravel()] = True
+    for _ in range(rings):
+        web[edges[web[edges].any(1)].ravel()] = True
+    return web
+
+
 def unzip_moves(x: np.ndarray, faces: np.ndarray, edges: np.ndarray, bridging: np.ndarray,
                 toward_body: np.ndarray, length: float) -> np.ndarray:
     """(V, 3) moves of x (V, 3): every end of a bridging edge (bridging (E,) bool over edges (E, 2))
