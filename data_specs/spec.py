@@ -203,7 +203,7 @@ class DDKSection:
     unzip_until: float = 0.8
     # ... an edge bridges only where the midpoint of its ends' nearest samples lies more than
     # unzip_gap sample spacings in front of the target: the narrower creases (an arm against the
-    # body) are left alone (4: cheburashka 1.35% -> 0.46% inverted at 3, the cow's fit 1.83x -> 1.46x)
+    # body) are left alone (4, against 2: cheburashka 1.35% -> 0.17% inverted, the cow's fit 1.83x -> 1.46x)
     unzip_gap: float = 4.0
     # With unzip_step > 0 and transport_every > 0: the ends of the bridging edges and their one-ring
     # neither ask the transport for vertices nor give them, so the web's stretched faces do not

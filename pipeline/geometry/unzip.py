@@ -10,9 +10,9 @@ An edge *bridges* a gap when its two ends' nearest target samples turn against e
 (normals more than 90 degrees apart: BRIDGE_DOT) and their midpoint lies in front of the target
 surface (on the side its normal points to), farther than `far` sample spacings from it (``[ddk]
 unzip_gap``, FAR_SPACINGS by default): its ends sit on two walls of the target with empty space
-between them. (At 2 spacings the edges across a crease where an arm lies against the body bridge
-too, and their vertices, slid up the crease and pulled back by the chamfer every step, fold:
-cheburashka 1.35% inverted, 0.46% at 3.) (Without the normals' test,
+between them. At 2 spacings the edges across a crease where an arm lies against the body bridge
+too, and their vertices, slid up the crease and pulled back by the chamfer every step, fold
+(cheburashka 1.35% inverted; 0.17% at 4). (Without the normals' test,
 every long edge across a concave corner, where a leg meets the belly, bridges too, and the legs
 are drained of vertices; at 120 degrees, as :mod:`.feature_size` counts a gap, the webs stay.) Each step
 the ends of every bridging edge slide `length` along their tangent plane toward the body: down the
