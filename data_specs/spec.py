@@ -205,9 +205,9 @@ class DDKSection:
     # unzip_gap sample spacings in front of the target: the narrower creases (an arm against the
     # body) are left alone (4, against 2: cheburashka 1.35% -> 0.17% inverted, the cow's fit 1.83x -> 1.46x)
     unzip_gap: float = 4.0
-    # With unzip_step > 0 and transport_every > 0: the ends of the bridging edges and their one-ring
-    # neither ask the transport for vertices nor give them, so the web's stretched faces do not
-    # draw vertices back into the gap (the deer 2.52x -> 2.23x and 2.01x on two seeds)
+    # With unzip_step > 0 and transport_every > 0: the ends of the bridging edges and the vertices
+    # within two edges of them neither ask the transport for vertices nor give them, so the web's
+    # stretched faces do not draw vertices back into the gap (the deer, seed 0: 2.52x -> 1.86x)
     transport_hold_webs: bool = False
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit

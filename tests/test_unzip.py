@@ -198,8 +198,11 @@ def test_web_vertices_are_the_bridging_ends_and_their_ring():
     edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5]])
     bridging = np.array([False, False, True, False, False])
     assert np.flatnonzero(web_vertices(bridging, edges, 6, rings=0)).tolist() == [2, 3]
-    assert np.flatnonzero(web_vertices(bridging, edges, 6)).tolist() == [1, 2, 3, 4]
+    assert np.flatnonzero(web_vertices(bridging, edges, 6, rings=1)).tolist() == [1, 2, 3, 4]
     assert np.flatnonzero(web_vertices(bridging, edges, 6, rings=2)).tolist() == [0, 1, 2, 3, 4, 5]
+    longer = np.array([[i, i + 1] for i in range(9)])  # 0-1-...-9, edge 4-5 bridges
+    across = np.arange(9) == 4
+    assert np.flatnonzero(web_vertices(across, longer, 10)).tolist() == [2, 3, 4, 5, 6, 7]  # WEB_RINGS = 2
     assert not web_vertices(np.zeros(5, bool), edges, 6).any()
 
 

@@ -85,7 +85,7 @@ parts with empty space between them, their midpoint more than ``unzip_gap`` samp
 front of the target: the strip that joins two limbs close together) slide
 ``unzip_step`` sample spacings per step along the surface toward the body, down the distance
 through the target's inside (:mod:`.unzip`, on the CPU); a move that would turn a face over is
-clipped. With ``transport_hold_webs`` the ends of the bridging edges and their one-ring are also
+clipped. With ``transport_hold_webs`` the ends of the bridging edges and their two-ring are also
 held out of the vertex transport's need (they neither ask for vertices nor give them).
 
 Steps that turn no face over (``orientation_backtracks`` = N > 0, mesh templates): a face whose
@@ -771,7 +771,7 @@ class DeformationKernel:
 
     def _webs(self, xs: np.ndarray, state: dict | None) -> list[np.ndarray]:
         """Per shape of xs (B, V, 3) float64: (V,) 1.0 at the ends of the edges that bridge a gap of
-        its final target and their one-ring (:func:`.unzip.web_vertices`), else 0.0: the vertices
+        its final target and within WEB_RINGS edges of them (:func:`.unzip.web_vertices`), else 0.0: the vertices
         ``transport_hold_webs`` holds out of the transport's need."""
         if state is None or state.get("unzip") is None:
             raise ValueError("DDK: transport_hold_webs needs the targets' unzip fields; step through `run`, or pass "

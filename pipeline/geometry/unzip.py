@@ -37,6 +37,9 @@ FAR_SPACINGS = 4.0  # a bridging edge's midpoint lies this many sample spacings 
 BRIDGE_DOT = 0.0  # ... and its ends' nearest samples' normals are more than 90 degrees apart
 GRADIENT_NEIGHBOURS = 12  # samples in each least-squares fit of the inside distance's gradient
 MAX_VOXELS = 500_000  # the voxel side grows beyond VOXEL_SPACINGS sample spacings to stay under this
+# transport_hold_webs holds the bridging ends and the vertices within this many edges of them (the
+# deer, seed 0: 2.23x the floor with 1, 1.86x with 2)
+WEB_RINGS = 2
 
 
 class SampledSolid:
@@ -107,7 +110,7 @@ def bridging_edges(nearest: np.ndarray, edges: np.ndarray, points: np.ndarray, n
     return out
 
 
-def web_vertices(bridging: np.ndarray, edges: np.ndarray, n_vertices: int, rings: int = 1) -> np.ndarray:
+def web_vertices(bridging: np.ndarray, edges: np.ndarray, n_vertices: int, rings: int = WEB_RINGS) -> np.ndarray:
     """(V,) bool: the ends of the bridging edges (bridging (E,) bool over edges (E, 2)) and the
     vertices within `rings` edges of them (``[ddk] transport_hold_webs``: the web's stretched faces
     would otherwise ask the transport for vertices, and it would carry them back into the gap)."""
