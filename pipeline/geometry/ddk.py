@@ -751,14 +751,12 @@ class DeformationKernel:
         """x (B, V, 3) after step j's unzipping (:mod:`.unzip`): the ends of the edges that bridge
         a gap of the final target slide toward its body; a move that would turn a face over is
         clipped (TRANSPORT_BACKTRACKS)."""
-        if state is None or state.get("unzip") is None:
-            raise ValueError("DDK: unzip_step > 0 needs the targets' unzip fields; step through `run`, or pass "
-                             "state={'unzip': kernel.unzip_fields(points, normals)}")
+        fields = _unzip_state(state, "unzip_step > 0")
         edges, faces = self.topology.edges.cpu().numpy(), self.topology.faces.cpu().numpy()
         moves = []
-        for xb, (y, n, tree, spacing, toward) in zip(x.detach().double().cpu().numpy(), state["unzip"]):
-            _, nearest = tree.query(xb)
-            bridging = bridging_edges(nearest, edges, y, n, tree, spacing, self.config.unzip_gap)
+        for xb, field in zip(x.detach().double().cpu().numpy(), fields):
+            _, _, _, spacing, toward = field
+            nearest, bridging = self._bridging(xb, edges, field)
             moves.append(unzip_moves(xb, faces, edges, bridging, toward[nearest], self.config.unzip_step_at(j) * spacing))
         moves = np.stack(moves)
         moving = np.abs(moves).sum((0, 2)) > 0
@@ -773,16 +771,17 @@ class DeformationKernel:
         """Per shape of xs (B, V, 3) float64: (V,) 1.0 at the ends of the edges that bridge a gap of
         its final target and within WEB_RINGS edges of them (:func:`.unzip.web_vertices`), else 0.0: the vertices
         ``transport_hold_webs`` holds out of the transport's need."""
-        if state is None or state.get("unzip") is None:
-            raise ValueError("DDK: transport_hold_webs needs the targets' unzip fields; step through `run`, or pass "
-                             "state={'unzip': kernel.unzip_fields(points, normals)}")
         edges = self.topology.edges.cpu().numpy()
-        held = []
-        for xb, (y, n, tree, spacing, _) in zip(xs, state["unzip"]):
-            _, nearest = tree.query(xb)
-            bridging = bridging_edges(nearest, edges, y, n, tree, spacing, self.config.unzip_gap)
-            held.append(web_vertices(bridging, edges, len(xb)).astype(np.float64))
-        return held
+        return [web_vertices(self._bridging(xb, edges, field)[1], edges, len(xb)).astype(np.float64)
+                for xb, field in zip(xs, _unzip_state(state, "transport_hold_webs"))]
+
+    def _bridging(self, xb: np.ndarray, edges: np.ndarray, field: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """One shape's vertices xb (V, 3) float64 against its unzip field (:meth:`unzip_fields`):
+        each vertex's nearest target sample (V,) and which edges (E, 2) bridge a gap of the target
+        (E,) bool (:func:`.unzip.bridging_edges` at ``unzip_gap``)."""
+        y, n, tree, spacing, _ = field
+        _, nearest = tree.query(xb)
+        return nearest, bridging_edges(nearest, edges, y, n, tree, spacing, self.config.unzip_gap)
 
     def _transported(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
         """x (B, V, 3) after one vertex transport (:mod:`.transport`) of step j toward the density
@@ -944,6 +943,15 @@ class DeformationKernel:
         _, final_cd = self.gradient(x, targets, state=state)
         frames = torch.stack(kept[::-1], dim=1)  # (B, K, V, 3), t = 0 first
         return KernelResult(frames=frames, final_chamfer=final_cd, basis_weights=targets.basis_weights)
+
+
+def _unzip_state(state: dict | None, needed_by: str) -> list[tuple]:
+    """The targets' unzip fields (:meth:`DeformationKernel.unzip_fields`) that `run` keeps in
+    state["unzip"]; ValueError naming `needed_by` (the field that asked) when they are not there."""
+    if state is None or state.get("unzip") is None:
+        raise ValueError(f"DDK: {needed_by} needs the targets' unzip fields; step through `run`, or pass "
+                         "state={'unzip': kernel.unzip_fields(points, normals)}")
+    return state["unzip"]
 
 
 def _samples_on_cpu(points: torch.Tensor, normals: torch.Tensor | None,
