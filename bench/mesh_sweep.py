@@ -8,7 +8,9 @@ on the named shapes of SPEC's trajectory store (its template and target samples,
 `ddm-pipeline quality` (flipped and inverted faces and the off-target area in %, self-intersecting
 faces next to the target's own, chamfer next to its sampling floor), for `bench.thin_parts`' quadrupeds
 the webs between their legs (gap_faces, web_depth: `bench.thin_parts.leg_webs`), and the seconds of DDK. Nothing is written to
-the store: it is for comparing kernel settings on the same targets. --save writes each final mesh
+the store: it is for comparing kernel settings on the same targets. With `[ddk] retry_with` a shape
+whose first run misses a goal is run again as the deform stage does (`pipeline.retry`), and the
+row says which run was kept ("kept": "first" or "retry"; ddk_s counts both). --save writes each final mesh
 as DIR/SHAPE.obj (MeshLab, Blender); --frames DIR draws each shape's mesh along the run.
 """
 
@@ -26,14 +28,18 @@ import torch
 import trimesh
 import zarr
 
-from data_specs import SPECS_DIR, Spec, TrajectoryStore, load_spec
+from data_specs import SPECS_DIR, DDKSection, Spec, TrajectoryStore, load_spec
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality_report import quality_against_target, target_mesh
+from pipeline.retry import Goals, judge, keep_retry
 from pipeline.sources import shape_seed
 from pipeline.stages.deform import coarse_to_fine_targets, target_meshes
 
 from .thin_parts import webs_of
+
+
+CTF_FIELDS = tuple(f.name for f in dataclasses.fields(DDKSection) if f.name.startswith("coarse_to_fine"))
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -74,7 +80,12 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
     norm = zarr.open_group(str(spec.normalized_store), mode="r")
     template = torch.tensor(store.template_vertices)
     faces = store.template_faces
-    kernel = DeformationKernel(DDKConfig.from_section(ddk), template, topology_from_faces(faces, len(template)))
+    topology = topology_from_faces(faces, len(template))
+    kernel = DeformationKernel(DDKConfig.from_section(ddk), template, topology)
+    # [ddk] retry_with: the stage's second kernel for the shapes the first misses (pipeline.retry)
+    retry_spec = dataclasses.replace(spec, ddk=ddk.retry_section()) if ddk.retry_with else None
+    retry_kernel = (DeformationKernel(DDKConfig.from_section(retry_spec.ddk), template, topology)
+                    if retry_spec is not None else None)
     ids = list(store.shape_ids)
     meshes = target_meshes(spec) if ddk.coarse_to_fine_levels else None  # read once, not per shape
     rows = []
@@ -90,6 +101,23 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
                                          torch.tensor(points)[None], torch.tensor(normals)[None])
                   if meshes is not None else None)
         result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed], levels=levels)
+        mesh = target_mesh(norm, s)
+        if mesh is None:
+            raise SystemExit(f"{spec.normalized_store}: no normalised mesh of {name!r} (rerun `ddm-pipeline normalize`)")
+        kept = "first" if retry_kernel is not None else ""
+        if retry_kernel is not None:
+            goals, run_template = Goals.from_section(ddk), template.double().numpy()
+            first = judge(result.frames[0, 0].double().numpy(), faces, run_template, points, normals, mesh, s, goals)
+            if first.missed:
+                retry_levels = (levels if levels is None or all(getattr(ddk, f) == getattr(retry_spec.ddk, f)
+                                                                  for f in CTF_FIELDS)
+                                else coarse_to_fine_targets(retry_spec, meshes, [s], [seed], len(points), torch.device("cpu"),
+                                                            torch.tensor(points)[None], torch.tensor(normals)[None]))
+                again = retry_kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed],
+                                         levels=retry_levels)
+                second = judge(again.frames[0, 0].double().numpy(), faces, run_template, points, normals, mesh, s, goals)
+                if keep_retry(first, second):
+                    result, kept = again, "retry"
         seconds = time.perf_counter() - t0
         v = result.frames[0, 0].double().numpy()
         if frames is not None:
@@ -97,9 +125,6 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         if save is not None:
             save.mkdir(parents=True, exist_ok=True)
             trimesh.Trimesh(v, faces, process=False).export(save / f"{name}.obj")
-        mesh = target_mesh(norm, s)
-        if mesh is None:
-            raise SystemExit(f"{spec.normalized_store}: no normalised mesh of {name!r} (rerun `ddm-pipeline normalize`)")
         q = quality_against_target(v, faces, template.double().numpy(), points, normals, mesh, seed=s)
         rows.append({"shape": name, "ddk_s": round(seconds, 1),
                      "flipped_%": round(100 * q["flipped_fraction"], 2),
@@ -111,7 +136,7 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
                      "chamfer_to_floor": round(q["chamfer_to_floor"], 2),
                      "min_angle_p5": round(q["min_angle_p5"], 1),
                      "valid": bool(q["edge_manifold"] and q["watertight"] and q["euler_unchanged"]),
-                     **webs_of(spec, name, v, faces)})
+                     **webs_of(spec, name, v, faces), **({"kept": kept} if kept else {})})
     return rows
 
 

@@ -209,6 +209,18 @@ class DDKSection:
     # within two edges of them neither ask the transport for vertices nor give them, so the web's
     # stretched faces do not draw vertices back into the gap (the deer, seed 0: 2.52x -> 1.86x)
     transport_hold_webs: bool = False
+    # Mesh templates: "FIELD = VALUE" overrides of this section (TOML values, e.g. "unzip_step = 1.0")
+    # for a second run of the kernel on a shape whose first run misses one of the goals below; the
+    # run that misses fewer is kept, the first on a tie (() = off). The goals: inverted faces (turned
+    # against the nearest target normal) at most retry_inverted_above, chamfer at most
+    # retry_chamfer_above times the target's sampling floor, the area off the target (4 sample
+    # spacings from every target point: webs, membranes) at most retry_off_target_above, and no more
+    # self-intersecting faces than the target's own (pipeline/retry.py, data_specs/README.md,
+    # "One kernel for all ten")
+    retry_with: tuple[str, ...] = ()
+    retry_inverted_above: float = 0.01
+    retry_chamfer_above: float = 2.0
+    retry_off_target_above: float = 0.02
     # Mesh targets: deform toward this many levels of the target's conformalized mean-curvature
     # flow first (roundest first; flow step k has time step coarse_to_fine_dt * growth^k at unit
     # area), one after another over the first coarse_to_fine_fraction of the steps, then toward
@@ -391,6 +403,44 @@ class DDKSection:
                 raise SpecError(f"{where}.{unused[0]}: solver = 'arap' replaces the edge, normal, Laplacian and "
                                 f"potential terms by the ARAP term; set {', '.join(unused)} to 0 or use solver = 'gradient'")
         _at_least(where, "batch_size", self.batch_size, 1)
+        if self.retry_with:
+            self.retry_section(where)
+        for name in ("retry_inverted_above", "retry_off_target_above"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise SpecError(f"{where}.{name}: a share of the faces or of the area, in [0, 1], got {getattr(self, name)}")
+        _at_least(where, "retry_chamfer_above", self.retry_chamfer_above, 1.0)
+
+    def retry_section(self, where: str = "[ddk]") -> "DDKSection":
+        """This section with `retry_with`'s overrides applied and no retry of its own (validated).
+        SpecError naming the entry: not "FIELD = VALUE", an unknown field, a field that sets the
+        store's layout or the retry itself (RETRY_FIXED), a value of the wrong type, or a section
+        the override makes invalid."""
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        hints = typing.get_type_hints(DDKSection)
+        changes: dict[str, Any] = {}
+        for i, text in enumerate(self.retry_with):
+            at = f"{where}.retry_with[{i}]"
+            try:
+                parsed = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as exc:
+                raise SpecError(f"{at}: {text!r} is not \"FIELD = VALUE\" (a TOML value, e.g. \"unzip_step = 1.0\"): {exc}") from exc
+            if len(parsed) != 1:
+                raise SpecError(f"{at}: {text!r} must set exactly one field, e.g. \"unzip_step = 1.0\"")
+            (name, value), = parsed.items()
+            if name not in fields:
+                raise SpecError(f"{at}: {name!r} is not a [ddk] field")
+            if name in RETRY_FIXED or name.startswith("retry_"):
+                raise SpecError(f"{at}: {name!r} cannot differ in the retry (it sets the store's frames, the batches or "
+                                f"the retry itself); remove it from retry_with")
+            if name in changes:
+                raise SpecError(f"{at}: {name!r} is set twice in retry_with")
+            changes[name] = _coerce(hints[name], value, at)
+        retry = dataclasses.replace(self, retry_with=(), **changes)
+        try:
+            retry.check(f"{where}.retry_with")
+        except SpecError as exc:
+            raise SpecError(f"{exc} (with retry_with's overrides applied)") from exc
+        return retry
 
     @property
     def n_frames(self) -> int:
@@ -599,6 +649,10 @@ def check_finite(where: str, section: Any) -> None:
 # behaviour; a new such field goes here, so that adding it does not orphan every store.
 # store_quantum_bits is here too although its default (13) is not the old lossless storage: a
 # store records its own precision (StoreInfo.quantum_bits), and a lossless one is within any bound.
+# [ddk] fields a retry (retry_with) may not change: the frames' count and spacing, their precision
+# and the batches
+RETRY_FIXED = ("steps", "interval", "store_quantum_bits", "batch_size")
+
 FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
             "smoothing_passes_end", "smoothing_k", "store_quantum_bits", "tangential_smoothing",
@@ -611,7 +665,8 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
             "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse",
             "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until", "unzip_gap",
-            "transport_hold_webs"),
+            "transport_hold_webs", "retry_with", "retry_inverted_above", "retry_chamfer_above",
+            "retry_off_target_above"),
     "template": ("basis", "basis_exclude"),
 }
 

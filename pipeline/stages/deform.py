@@ -16,6 +16,7 @@ jobs), so `torchrun --nproc_per_node N -m pipeline ddk SPEC` and `sbatch --array
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import shutil
@@ -30,13 +31,14 @@ import torch
 import zarr
 from rich.console import Console
 
-from data_specs import Spec, StoreError, create_store, load_spec, snap_to_quantum, validate_store, write_shape
+from data_specs import DDKSection, Spec, StoreError, create_store, load_spec, snap_to_quantum, validate_store, write_shape
 
 from ..geometry.ddk import DDKConfig, DeformationKernel
 from ..geometry.inside_out import grown_levels, inside_out_levels
 from ..geometry.scale_space import conformal_flow, level_targets
 from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
+from ..retry import Goals, judge, keep_retry
 from ..sources import shape_seed
 from ..version import pipeline_version
 from .interim import StageError, content_sha256
@@ -271,7 +273,8 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
-    meshes = target_meshes(spec) if spec.ddk.coarse_to_fine_levels and todo else None
+    meshes = target_meshes(spec) if (spec.ddk.coarse_to_fine_levels or spec.ddk.retry_with) and todo else None
+    retry = _Retry(group, spec, dev, workers, meshes) if spec.ddk.retry_with and todo else None
     checked_grid = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
@@ -282,15 +285,17 @@ def run_ddk(
             members = pending if limit else members
             points = _rows(group["target_points"], members)
             # the normal term, and the ARAP solver's point-to-plane pull and normal-weighted matches
-            normals = _rows(group["target_normals"], members) if spec.ddk.lambda_n > 0 or spec.ddk.solver == "arap" else None
+            normals = _rows(group["target_normals"], members) if _needs_normals(spec) else None
             seeds = [shape_seed(spec.experiment.seed, shape_ids[m]) for m in members]
             cut_normals = (_rows(group["target_normals"], members) if normals is None and spec.ddk.coarse_to_fine_inside
                            else normals)  # the cut to the target's inside needs them
             levels = (coarse_to_fine_targets(spec, meshes, members, seeds, points.shape[1], dev, points, cut_normals)
-                      if meshes is not None else None)
+                      if spec.ddk.coarse_to_fine_levels else None)
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds, levels=levels)
             frames = result.frames.cpu().numpy()
             chamfer = result.final_chamfer.cpu().numpy()
+            if retry is not None:
+                retry.improve(frames, chamfer, members, pending, seeds, points, normals, cut_normals, levels, console)
             if not checked_grid:  # the first batch tells: a spec's trajectories all move alike
                 _warn_if_quantum_too_coarse(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), console)
                 checked_grid = True
@@ -301,6 +306,72 @@ def run_ddk(
     seconds = time.perf_counter() - t0
     console.print(f"ddk: wrote {n_todo} shapes in {seconds:.1f} s -> {spec.trajectory_store}")
     return DeformReport(spec.trajectory_store, n_todo, n_mine - n_todo, seconds)
+
+
+class _Retry:
+    """``[ddk] retry_with``: the shapes of a batch whose first run misses a goal (:mod:`pipeline.retry`)
+    are run again with the retry's kernel, and the run that misses fewer goals is kept."""
+
+    def __init__(self, group: zarr.Group, spec: Spec, dev: torch.device, workers: int, meshes: zarr.Group):
+        if np.asarray(group["template_faces"]).size == 0:
+            raise StageError(f"ddk: [ddk] retry_with judges the final meshes, but {spec.trajectory_store}'s template "
+                             f"is a point cloud; use template.kind = sphere/given or set retry_with = []")
+        self.spec = spec
+        self.retry_spec = dataclasses.replace(spec, ddk=spec.ddk.retry_section(f"{spec.path or 'spec'}: [ddk]"))
+        self.kernel = _kernel(group, self.retry_spec, dev, workers)
+        self.dev, self.meshes, self.goals = dev, meshes, Goals.from_section(spec.ddk)
+        self.faces = np.asarray(group["template_faces"][:], np.int64)
+        self.template = np.asarray(group["template_vertices"][:], np.float64)
+        self.targets = group["target_points"], group["target_normals"]
+        self.shape_ids = list(group["shape_id"][:])
+        # the levels are the first run's unless the retry changes how they are made
+        self.same_levels = all(getattr(spec.ddk, f) == getattr(self.retry_spec.ddk, f)
+                               for f in DDKSection.__dataclass_fields__ if f.startswith("coarse_to_fine"))
+
+    def _verdict(self, vertices: np.ndarray, m: int):
+        return judge(vertices, self.faces, self.template, np.asarray(self.targets[0][m], np.float64),
+                     np.asarray(self.targets[1][m], np.float64), _mesh_of(self.meshes, m, self.spec), m, self.goals)
+
+    def improve(self, frames: np.ndarray, chamfer: np.ndarray, members: list[int], pending: list[int],
+                seeds: list[int], points: torch.Tensor, normals: torch.Tensor | None, cut_normals: torch.Tensor | None,
+                levels: tuple[torch.Tensor, torch.Tensor] | None, console: Console) -> None:
+        """Replace, in place, the frames (B, K, V, 3) and final chamfers (B,) of the pending members
+        whose first run misses a goal by the retry's where it misses fewer."""
+        first = {row: self._verdict(frames[row, 0], m) for row, m in enumerate(members) if m in pending}
+        rows = [row for row, verdict in first.items() if verdict.missed]
+        if not rows:
+            return
+        sub = [members[r] for r in rows]
+        if levels is not None and self.same_levels:
+            sub_levels = tuple(a[rows] for a in levels)
+        elif self.retry_spec.ddk.coarse_to_fine_levels:
+            sub_levels = coarse_to_fine_targets(self.retry_spec, self.meshes, sub, [seeds[r] for r in rows],
+                                                points.shape[1], self.dev, points[rows],
+                                                None if cut_normals is None else cut_normals[rows])
+        else:
+            sub_levels = None
+        retry_normals = normals
+        if retry_normals is None and _needs_normals(self.retry_spec):
+            retry_normals = _rows(self.targets[1], members)
+        result = self.kernel.run(points[rows].to(self.dev), None if retry_normals is None else retry_normals[rows].to(self.dev),
+                                 [seeds[r] for r in rows], levels=sub_levels)
+        again = result.frames.cpu().numpy()
+        for k, row in enumerate(rows):
+            second = self._verdict(again[k, 0], members[row])
+            kept = keep_retry(first[row], second)
+            name = self.shape_ids[members[row]]
+            console.print(f"ddk: retry of {name}: first run {first[row].summary()} (misses {', '.join(first[row].missed)}); "
+                          f"retry {second.summary()} (misses {', '.join(second.missed) or 'none'}): "
+                          f"{'retry kept' if kept else 'first run kept'}")
+            if kept:
+                frames[row] = again[k]
+                chamfer[row] = float(result.final_chamfer[k])
+
+
+def _needs_normals(spec: Spec) -> bool:
+    """Whether a spec's kernel reads the target normals (the normal term, the face kernel, the
+    unzipping of webs)."""
+    return spec.ddk.lambda_n > 0 or spec.ddk.solver == "arap" or spec.ddk.unzip_step > 0
 
 
 def _warn_if_quantum_too_coarse(frames: np.ndarray, quantum_bits: int, console: Console) -> bool:

@@ -1,0 +1,78 @@
+"""A second kernel for the shapes the first one fails (mesh DDK, ``[ddk] retry_with``).
+
+No one setting of the sphere-to-mesh kernel meets #14's goals on every mesh: the quadrupeds' legs
+need the webs unzipped and a strong vertex transport, and that transport folds beast, ogre and
+cheburashka, which the plain kernel fits (data_specs/README.md, "One kernel for all ten"). The
+target is the kernel's input, so whether a run met the goals can be told before it is stored: the
+deform stage measures each final mesh against its target's samples and mesh, runs the spec's
+retry kernel on the shapes that miss a goal, and keeps whichever run misses fewer (the first on a
+tie, so a retry never replaces a run with a worse one). Rig fits do the same with their restarts.
+
+The goals are :func:`pipeline.quality.mesh_quality`'s and :func:`pipeline.quality.target_reference`'s
+columns, the ones `ddm-pipeline quality` prints, at the thresholds of the spec's ``retry_*`` fields.
+Letters: V vertices, F faces, M target samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from data_specs.spec import DDKSection
+
+from .quality import mesh_quality, target_reference
+
+
+@dataclass(frozen=True)
+class Goals:
+    """The largest inverted share of the faces, chamfer over the sampling floor and share of the
+    area off the target a run may have and still count as met; self-intersections may not exceed
+    the target's own."""
+
+    inverted: float = 0.01
+    chamfer_to_floor: float = 2.0
+    off_target: float = 0.02
+
+    @classmethod
+    def from_section(cls, ddk: DDKSection) -> "Goals":
+        return cls(ddk.retry_inverted_above, ddk.retry_chamfer_above, ddk.retry_off_target_above)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One final mesh against the goals: the measured values and the names of the goals missed."""
+
+    inverted: float
+    chamfer_to_floor: float
+    off_target: float
+    self_intersecting: int
+    target_self_intersecting: int
+    missed: tuple[str, ...]
+
+    def summary(self) -> str:
+        return (f"{100 * self.inverted:.2f}% inverted, {self.chamfer_to_floor:.2f}x the floor, "
+                f"{100 * self.off_target:.2f}% off the target, {self.self_intersecting} self-intersecting "
+                f"(target {self.target_self_intersecting})")
+
+
+def judge(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray, target_points: np.ndarray,
+          target_normals: np.ndarray, target_mesh: tuple[np.ndarray, np.ndarray], seed: int, goals: Goals) -> Verdict:
+    """A final mesh (vertices (V, 3), the template's faces (F, 3) and vertices (V, 3)) against its
+    target: samples (M, 3) with normals (M, 3) and mesh (vertices, faces); `seed` draws the
+    floor's fresh samples (`ddm-pipeline quality` uses the shape's row)."""
+    v = np.asarray(vertices, np.float64)
+    q = mesh_quality(v, faces, np.asarray(template, np.float64), target_points, target_normals)
+    reference = target_reference(target_mesh[0], target_mesh[1], target_points, v.shape[0], seed=seed)
+    fit = q["chamfer"] / max(reference["chamfer_floor"], 1e-300)
+    crossings, own = int(q["self_intersecting_faces"]), int(reference["target_self_intersecting_faces"])
+    missed = tuple(name for name, bad in (("inverted", q["inverted_fraction"] > goals.inverted),
+                                          ("chamfer", fit > goals.chamfer_to_floor),
+                                          ("off_target", q["off_target_area_fraction"] > goals.off_target),
+                                          ("self_intersecting", crossings > own)) if bad)
+    return Verdict(float(q["inverted_fraction"]), float(fit), float(q["off_target_area_fraction"]), crossings, own, missed)
+
+
+def keep_retry(first: Verdict, retry: Verdict) -> bool:
+    """Whether the retry's run replaces the first: it misses fewer goals (a tie keeps the first)."""
+    return len(retry.missed) < len(first.missed)

@@ -1,0 +1,175 @@
+"""[ddk] retry_with: a second kernel for the meshes the first misses a goal on (pipeline/retry.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+import zarr
+from typer.testing import CliRunner
+
+from data_specs import SpecError
+from data_specs.spec import DDKSection
+from pipeline.cli import app
+from pipeline.geometry.surface import sample_surface
+from pipeline.geometry.template import sphere_mesh
+from pipeline.retry import Goals, Verdict, judge, keep_retry
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize("entries, message", [
+    (("steps = 100",), "'steps' cannot differ in the retry"),
+    (("batch_size = 2",), "'batch_size' cannot differ"),
+    (("retry_inverted_above = 0.5",), "'retry_inverted_above' cannot differ"),
+    (("no_such_field = 1",), "'no_such_field' is not a [ddk] field"),
+    (("unzip_step 1.0",), "is not \"FIELD = VALUE\""),
+    (("unzip_step = 1.0\neta = 0.5",), "must set exactly one field"),
+    (("unzip_step = \"fast\"",), "retry_with[0]: expected a number"),
+    (("eta = 0.5", "eta = 0.4"), "retry_with[1]: 'eta' is set twice"),
+    (("unzip_step = 9.0",), "unzip_step: the slide of a bridging edge's ends"),
+    (("transport_hold_webs = true",), "with retry_with's overrides applied"),
+])
+def test_retry_with_refuses_what_it_cannot_run_naming_the_entry(entries, message):
+    with pytest.raises(SpecError) as caught:
+        DDKSection(retry_with=entries).check("[ddk]")
+    assert message in str(caught.value)
+    assert "[ddk].retry_with" in str(caught.value)
+
+
+def test_retry_section_applies_the_overrides_and_has_no_retry_of_its_own():
+    first = DDKSection(lambda_e=0.6, retry_with=("unzip_step = 1.0", "transport_every = 5", "transport_hold_webs = true"))
+    first.check("[ddk]")
+    retry = first.retry_section()
+    assert (retry.unzip_step, retry.transport_every, retry.transport_hold_webs, retry.lambda_e) == (1.0, 5, True, 0.6)
+    assert retry.retry_with == ()
+    assert (first.unzip_step, first.transport_every) == (0.0, 0)  # the first run is untouched
+
+
+@pytest.mark.parametrize("name, value", [("retry_inverted_above", 1.5), ("retry_off_target_above", -0.1),
+                                         ("retry_chamfer_above", 0.5)])
+def test_retry_thresholds_are_checked(name, value):
+    with pytest.raises(SpecError, match=name):
+        DDKSection(**{name: value}).check("[ddk]")
+
+
+def _ball_target(n_points=3000):
+    """A unit-radius icosphere as the target mesh, its samples and normals, and a 642-vertex sphere
+    template of the same radius."""
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    points, normals = sample_surface(np.asarray(ball.vertices), np.asarray(ball.faces), n_points, seed=1)
+    v, f = sphere_mesh(642)
+    return (np.asarray(ball.vertices), np.asarray(ball.faces)), points, normals, np.asarray(v, np.float64), np.asarray(f)
+
+
+def test_judge_names_the_goals_a_mesh_misses():
+    mesh, points, normals, template, faces = _ball_target()
+    goals = Goals()
+    on_target = judge(template, faces, template, points, normals, mesh, 0, goals)
+    assert on_target.missed == () and on_target.inverted == 0.0 and on_target.off_target == 0.0
+    assert 0.5 < on_target.chamfer_to_floor < 1.5  # a sample of the same surface scores near the floor
+    # turned inside out: every face against the target's normals
+    inside_out = judge(template, faces[:, ::-1], template, points, normals, mesh, 0, goals)
+    assert "inverted" in inside_out.missed and inside_out.inverted == 1.0
+    # shrunk to half the size: far from the samples, all of the area off the target
+    shrunk = judge(0.5 * template, faces, template, points, normals, mesh, 0, goals)
+    assert set(shrunk.missed) == {"chamfer", "off_target"} and shrunk.off_target == 1.0
+    # a loose goal passes what a strict one refuses
+    assert judge(1.05 * template, faces, template, points, normals, mesh, 0, Goals(chamfer_to_floor=1.0)).missed == ("chamfer",)
+    assert judge(1.05 * template, faces, template, points, normals, mesh, 0, Goals(chamfer_to_floor=50.0)).missed == ()
+
+
+def _verdict(*missed):
+    return Verdict(0.0, 1.0, 0.0, 0, 0, tuple(missed))
+
+
+def test_the_retry_is_kept_only_when_it_misses_fewer_goals():
+    assert keep_retry(_verdict("inverted", "chamfer"), _verdict("inverted"))
+    assert keep_retry(_verdict("chamfer"), _verdict())
+    assert not keep_retry(_verdict("chamfer"), _verdict("inverted"))  # a tie keeps the first
+    assert not keep_retry(_verdict("chamfer"), _verdict("chamfer", "off_target"))
+
+
+SPEC = """
+[experiment]
+name = "retry"
+task = "mesh"
+output = "{out}"
+[source]
+path = "{meshes}/*.obj"
+split_fractions = [1.0, 0.0, 0.0]
+[normalize]
+convention = "unit_sphere"
+n_points = 600
+[template]
+kind = "sphere"
+n_vertices = 200
+[ddk]
+steps = 30
+interval = 10
+batch_size = 2
+eta = {eta}
+lambda_e = 0.5
+lambda_n = 0.01
+lambda_l = 0.1
+untangle_every = 10
+retry_with = {retry}
+"""
+
+
+def _store(tmp_path, name, eta, retry):
+    """Precompute a ball (the first run meets the goals) and a slab (at eta 0.3 the first run
+    folds) with the given first eta and retry_with: (the CLI's output, the frames by shape id)."""
+    meshes = tmp_path / "meshes"
+    if not meshes.exists():
+        meshes.mkdir()
+        trimesh.creation.icosphere(subdivisions=3, radius=0.6).export(meshes / "a_ball.obj")
+        trimesh.creation.box(extents=(0.3, 1.2, 0.5)).export(meshes / "b_slab.obj")
+    spec = tmp_path / f"{name}.toml"
+    spec.write_text(SPEC.format(out=tmp_path / name, meshes=meshes, eta=eta, retry=retry))
+    result = runner.invoke(app, ["precompute", str(spec)])
+    assert result.exit_code == 0, result.output
+    g = zarr.open_group(str(tmp_path / name / "trajectories.zarr"), mode="r")
+    return result.output, dict(zip(g["shape_id"][:], np.asarray(g["frames"][:])))
+
+
+def test_the_stage_stores_the_run_that_misses_fewer_goals(tmp_path):
+    out, retried = _store(tmp_path, "retried", 0.3, '["eta = 1.0"]')
+    _, plain = _store(tmp_path, "plain", 0.3, "[]")
+    _, strong = _store(tmp_path, "strong", 1.0, "[]")
+    # the ball meets the goals at once: not run again, its first run stored
+    np.testing.assert_array_equal(retried["a_ball"], plain["a_ball"])
+    assert "retry of a_ball" not in out
+    # the slab folds at eta 0.3 and not at 1.0: the retry's run is stored, the same as a first run at 1.0
+    np.testing.assert_array_equal(retried["b_slab"], strong["b_slab"])
+    assert not np.array_equal(retried["b_slab"], plain["b_slab"])
+    assert "retry of b_slab" in out and "retry kept" in out and "misses inverted" in out
+    # a retry that misses as many or more is dropped: the first run stays
+    out, worse = _store(tmp_path, "worse", 0.3, '["eta = 0.01"]')
+    assert "retry of b_slab" in out and "first run kept" in out
+    np.testing.assert_array_equal(worse["b_slab"], plain["b_slab"])
+
+
+def test_retry_with_needs_a_mesh_template(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(f"""
+[experiment]
+name = "t"
+output = "{tmp_path / 'out'}"
+[source]
+path = "synthetic:blobs"
+count = 2
+[normalize]
+n_points = 64
+[template]
+kind = "average"
+n_vertices = 64
+average_steps = 5
+[ddk]
+steps = 4
+interval = 2
+retry_with = ["eta = 0.5"]
+""")
+    result = runner.invoke(app, ["precompute", str(spec)])
+    assert result.exit_code != 0
+    assert "retry_with judges the final meshes" in result.output and "point cloud" in result.output
