@@ -83,6 +83,14 @@ class TrajectoryStore:
         """(S,) float32, NaN for shapes not complete."""
         return np.asarray(self.group["final_chamfer"][:])
 
+    @property
+    def kernel_runs(self) -> np.ndarray:
+        """(S,) uint8: which kernel wrote each shape, 0 the spec's [ddk], 1 its retry_with (all 0 in
+        a store without the optional kernel_run array)."""
+        if "kernel_run" not in self.group.array_keys():
+            return np.zeros(int(self.attrs["n_shapes"]), np.uint8)
+        return np.asarray(self.group["kernel_run"][:], np.uint8)
+
     def row(self, name: str) -> int:
         """The store row of a shape given by its id (or its index, as text); ValueError otherwise."""
         ids = self.shape_ids

@@ -43,6 +43,13 @@ final_chamfer         float32    (S,)          (1,)  CD(frame t=0, target), mean
 complete              bool       (S,)          (1,)  written last, per shape
 ====================  =========  ============  =====================================
 
+Optional arrays (a reader takes an absent one as all zeros):
+
+====================  =========  ============  =====================================
+kernel_run            uint8      (S,)          (1,)  which kernel wrote the shape: 0 the spec's
+                                                     [ddk], 1 its ``retry_with`` (mesh DDK)
+====================  =========  ============  =====================================
+
 `final_chamfer` and `complete` are chunked one shape per chunk so that parallel writers
 (`--shard I/N`) never share a chunk.  A shape counts only once `complete[s]` is true; the
 writer sets it after its frames are on disk, so a killed run never leaves a half shape counted.
@@ -366,6 +373,7 @@ def create_store(
     group.create_array("split", data=np.asarray(split, np.uint8))
     group.create_array("final_chamfer", shape=(S,), chunks=(1,), dtype="float32", fill_value=np.nan)
     group.create_array("complete", shape=(S,), chunks=(1,), dtype="bool", fill_value=False)
+    group.create_array("kernel_run", shape=(S,), chunks=(1,), dtype="uint8", fill_value=0)
     group.attrs.update({
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "task": task,
         "n_shapes": int(S), "n_frames": int(K), "n_vertices": int(V), "n_target_points": int(M),
@@ -384,12 +392,18 @@ def _check_range(x: np.ndarray, quantum_bits: int, what: str) -> None:
                          "(lower ddk.eta) or the shapes are not normalised")
 
 
-def write_shape(group: zarr.Group, index: int, frames: np.ndarray, final_chamfer: float) -> None:
-    """Write one shape's (K, V, 3) frames, then its chamfer, then (last) its completion flag."""
+def write_shape(group: zarr.Group, index: int, frames: np.ndarray, final_chamfer: float, kernel_run: int = 0) -> None:
+    """Write one shape's (K, V, 3) frames, then its chamfer and which kernel ran it (`kernel_run`,
+    where the store has that array), then (last) its completion flag."""
     frames = np.asarray(frames, np.float32)
     if not np.isfinite(frames).all():
         raise StoreError(f"shape {index}: refusing to write non-finite frames (the deformation diverged; lower ddk.eta)")
     _check_range(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), f"shape {index}")
     group["frames"][index] = frames
     group["final_chamfer"][index] = np.float32(final_chamfer)
+    if "kernel_run" in group.array_keys():
+        group["kernel_run"][index] = np.uint8(kernel_run)
+    elif kernel_run:
+        raise StoreError(f"shape {index}: this store predates the kernel_run array and cannot record a retry's run; "
+                         "rebuild it with `ddm-pipeline ddk SPEC --force`")
     group["complete"][index] = True

@@ -8,7 +8,7 @@ import trimesh
 import zarr
 from typer.testing import CliRunner
 
-from data_specs import SpecError
+from data_specs import SpecError, TrajectoryStore
 from data_specs.spec import DDKSection
 from pipeline.cli import app
 from pipeline.geometry.surface import sample_surface
@@ -129,14 +129,19 @@ def _store(tmp_path, name, eta, retry):
     spec.write_text(SPEC.format(out=tmp_path / name, meshes=meshes, eta=eta, retry=retry))
     result = runner.invoke(app, ["precompute", str(spec)])
     assert result.exit_code == 0, result.output
-    g = zarr.open_group(str(tmp_path / name / "trajectories.zarr"), mode="r")
-    return result.output, dict(zip(g["shape_id"][:], np.asarray(g["frames"][:])))
+    store = TrajectoryStore(tmp_path / name / "trajectories.zarr")
+    frames = {sid: store.frames(s) for s, sid in enumerate(store.shape_ids)}
+    return result.output, frames, dict(zip(store.shape_ids, store.kernel_runs.tolist()))
 
 
 def test_the_stage_stores_the_run_that_misses_fewer_goals(tmp_path):
-    out, retried = _store(tmp_path, "retried", 0.3, '["eta = 1.0"]')
-    _, plain = _store(tmp_path, "plain", 0.3, "[]")
-    _, strong = _store(tmp_path, "strong", 1.0, "[]")
+    out, retried, runs = _store(tmp_path, "retried", 0.3, '["eta = 1.0"]')
+    _, plain, plain_runs = _store(tmp_path, "plain", 0.3, "[]")
+    _, strong, _ = _store(tmp_path, "strong", 1.0, "[]")
+    # the store records which kernel wrote each shape, and `inspect` names the retried ones
+    assert runs == {"a_ball": 0, "b_slab": 1} and plain_runs == {"a_ball": 0, "b_slab": 0}
+    shown = runner.invoke(app, ["inspect", str(tmp_path / "retried" / "trajectories.zarr")])
+    assert shown.exit_code == 0 and "retry_with" in shown.output and "b_slab" in shown.output
     # the ball meets the goals at once: not run again, its first run stored
     np.testing.assert_array_equal(retried["a_ball"], plain["a_ball"])
     assert "retry of a_ball" not in out
@@ -145,8 +150,8 @@ def test_the_stage_stores_the_run_that_misses_fewer_goals(tmp_path):
     assert not np.array_equal(retried["b_slab"], plain["b_slab"])
     assert "retry of b_slab" in out and "retry kept" in out and "misses inverted" in out
     # a retry that misses as many or more is dropped: the first run stays
-    out, worse = _store(tmp_path, "worse", 0.3, '["eta = 0.01"]')
-    assert "retry of b_slab" in out and "first run kept" in out
+    out, worse, worse_runs = _store(tmp_path, "worse", 0.3, '["eta = 0.01"]')
+    assert "retry of b_slab" in out and "first run kept" in out and worse_runs["b_slab"] == 0
     np.testing.assert_array_equal(worse["b_slab"], plain["b_slab"])
 
 
@@ -173,3 +178,20 @@ retry_with = ["eta = 0.5"]
     result = runner.invoke(app, ["precompute", str(spec)])
     assert result.exit_code != 0
     assert "retry_with judges the final meshes" in result.output and "point cloud" in result.output
+
+
+def test_a_store_without_kernel_run_reads_as_first_runs_and_refuses_to_record_a_retry(tmp_path):
+    from data_specs import StoreError, write_shape
+    from data_specs.mock import mock_trajectory_store
+
+    path = tmp_path / "old.zarr"
+    mock_trajectory_store(path)
+    group = zarr.open_group(str(path), mode="r+")
+    assert "kernel_run" in group.array_keys()
+    del group["kernel_run"]  # as a store written before the array existed
+    store = TrajectoryStore(path)
+    assert store.kernel_runs.tolist() == [0] * len(store.shape_ids)
+    frames = store.frames(0)
+    write_shape(group, 0, frames, 0.0)  # a first run is written as before
+    with pytest.raises(StoreError, match="predates the kernel_run array"):
+        write_shape(group, 0, frames, 0.0, kernel_run=1)

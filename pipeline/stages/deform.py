@@ -294,14 +294,15 @@ def run_ddk(
             result = kernel.run(points.to(dev), None if normals is None else normals.to(dev), seeds, levels=levels)
             frames = result.frames.cpu().numpy()
             chamfer = result.final_chamfer.cpu().numpy()
+            runs = np.zeros(len(members), np.uint8)
             if retry is not None:
-                retry.improve(frames, chamfer, members, pending, seeds, points, normals, cut_normals, levels, console)
+                runs = retry.improve(frames, chamfer, members, pending, seeds, points, normals, cut_normals, levels, console)
             if not checked_grid:  # the first batch tells: a spec's trajectories all move alike
                 _warn_if_quantum_too_coarse(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), console)
                 checked_grid = True
             for row, m in enumerate(members):
                 if m in pending:
-                    write_shape(group, m, frames[row], float(chamfer[row]))
+                    write_shape(group, m, frames[row], float(chamfer[row]), int(runs[row]))
                     bar.advance(task)
     seconds = time.perf_counter() - t0
     console.print(f"ddk: wrote {n_todo} shapes in {seconds:.1f} s -> {spec.trajectory_store}")
@@ -334,13 +335,15 @@ class _Retry:
 
     def improve(self, frames: np.ndarray, chamfer: np.ndarray, members: list[int], pending: list[int],
                 seeds: list[int], points: torch.Tensor, normals: torch.Tensor | None, cut_normals: torch.Tensor | None,
-                levels: tuple[torch.Tensor, torch.Tensor] | None, console: Console) -> None:
+                levels: tuple[torch.Tensor, torch.Tensor] | None, console: Console) -> np.ndarray:
         """Replace, in place, the frames (B, K, V, 3) and final chamfers (B,) of the pending members
-        whose first run misses a goal by the retry's where it misses fewer."""
+        whose first run misses a goal by the retry's where it misses fewer; (B,) uint8, 1 where the
+        retry's run was kept (the store's kernel_run)."""
+        runs = np.zeros(len(members), np.uint8)
         first = {row: self._verdict(frames[row, 0], m) for row, m in enumerate(members) if m in pending}
         rows = [row for row, verdict in first.items() if verdict.missed]
         if not rows:
-            return
+            return runs
         sub = [members[r] for r in rows]
         if levels is not None and self.same_levels:
             sub_levels = tuple(a[rows] for a in levels)
@@ -366,6 +369,8 @@ class _Retry:
             if kept:
                 frames[row] = again[k]
                 chamfer[row] = float(result.final_chamfer[k])
+                runs[row] = 1
+        return runs
 
 
 def _needs_normals(spec: Spec) -> bool:
