@@ -8,9 +8,10 @@ on the named shapes of SPEC's trajectory store (its template and target samples,
 `ddm-pipeline quality` (flipped and inverted faces and the off-target area in %, self-intersecting
 faces next to the target's own, chamfer next to its sampling floor), for `bench.thin_parts`' quadrupeds
 the webs between their legs (gap_faces, web_depth: `bench.thin_parts.leg_webs`), and the seconds of DDK. Nothing is written to
-the store: it is for comparing kernel settings on the same targets. With `[ddk] retry_with` a shape
-whose first run misses a goal is run again as the deform stage does (`pipeline.retry`), and the
-row says which run was kept ("kept": "first" or "retry"; ddk_s counts both). --save writes each final mesh
+the store: it is for comparing kernel settings on the same targets. With `[ddk] retry_with` or `retry_seeds`
+a shape whose first run misses a goal is run again as the deform stage does (`pipeline.retry`,
+`pipeline.stages.deform.Retries`, its log lines printed), and the row says which run was kept
+("kept": "first", "retry", ...; ddk_s counts every run). --save writes each final mesh
 as DIR/SHAPE.obj (MeshLab, Blender); --frames DIR draws each shape's mesh along the run.
 """
 
@@ -27,19 +28,17 @@ from pathlib import Path
 import torch
 import trimesh
 import zarr
+from rich.console import Console
 
-from data_specs import SPECS_DIR, DDKSection, Spec, TrajectoryStore, load_spec
+from data_specs import SPECS_DIR, Spec, TrajectoryStore, load_spec
 from pipeline.geometry.ddk import DDKConfig, DeformationKernel
 from pipeline.geometry.topology import topology_from_faces
 from pipeline.quality_report import quality_against_target, target_mesh
-from pipeline.retry import Goals, judge, keep_retry
+from pipeline.retry import run_label
 from pipeline.sources import shape_seed
-from pipeline.stages.deform import coarse_to_fine_targets, target_meshes
+from pipeline.stages.deform import Retries, coarse_to_fine_targets, target_meshes
 
 from .thin_parts import webs_of
-
-
-CTF_FIELDS = tuple(f.name for f in dataclasses.fields(DDKSection) if f.name.startswith("coarse_to_fine"))
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -82,12 +81,12 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
     faces = store.template_faces
     topology = topology_from_faces(faces, len(template))
     kernel = DeformationKernel(DDKConfig.from_section(ddk), template, topology)
-    # [ddk] retry_with: the stage's second kernel for the shapes the first misses (pipeline.retry)
-    retry_spec = dataclasses.replace(spec, ddk=ddk.retry_section()) if ddk.retry_with else None
-    retry_kernel = (DeformationKernel(DDKConfig.from_section(retry_spec.ddk), template, topology)
-                    if retry_spec is not None else None)
+    meshes = target_meshes(spec) if ddk.coarse_to_fine_levels or ddk.retry_with or ddk.retry_seeds else None
+    # [ddk] retry_with / retry_seeds: the stage's further tries for the shapes the first run misses a goal on
+    seeded = spec if base_seed is None else spec.replace("experiment", seed=base_seed)  # the retries' noise seeds
+    retries = (Retries(zarr.open_group(str(spec.trajectory_store), mode="r"), seeded, torch.device("cpu"), 1, meshes, kernel)
+               if ddk.retry_with or ddk.retry_seeds else None)
     ids = list(store.shape_ids)
-    meshes = target_meshes(spec) if ddk.coarse_to_fine_levels else None  # read once, not per shape
     rows = []
     for name in shapes:
         if name not in ids:
@@ -99,25 +98,18 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
         seed = shape_seed(spec.experiment.seed if base_seed is None else base_seed, name)
         levels = (coarse_to_fine_targets(spec, meshes, [s], [seed], len(points), torch.device("cpu"),
                                          torch.tensor(points)[None], torch.tensor(normals)[None])
-                  if meshes is not None else None)
+                  if ddk.coarse_to_fine_levels else None)
         result = kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed], levels=levels)
         mesh = target_mesh(norm, s)
         if mesh is None:
             raise SystemExit(f"{spec.normalized_store}: no normalised mesh of {name!r} (rerun `ddm-pipeline normalize`)")
-        kept = "first" if retry_kernel is not None else ""
-        if retry_kernel is not None:
-            goals, run_template = Goals.from_section(ddk), template.double().numpy()
-            first = judge(result.frames[0, 0].double().numpy(), faces, run_template, points, normals, mesh, s, goals)
-            if first.missed:
-                retry_levels = (levels if levels is None or all(getattr(ddk, f) == getattr(retry_spec.ddk, f)
-                                                                  for f in CTF_FIELDS)
-                                else coarse_to_fine_targets(retry_spec, meshes, [s], [seed], len(points), torch.device("cpu"),
-                                                            torch.tensor(points)[None], torch.tensor(normals)[None]))
-                again = retry_kernel.run(torch.tensor(points)[None], torch.tensor(normals)[None], seeds=[seed],
-                                         levels=retry_levels)
-                second = judge(again.frames[0, 0].double().numpy(), faces, run_template, points, normals, mesh, s, goals)
-                if keep_retry(first, second):
-                    result, kept = again, "retry"
+        kept = ""
+        if retries is not None:
+            # the stage's own tries (pipeline.stages.deform.Retries), on this one shape
+            frames_np, chamfer_np = result.frames.numpy().copy(), result.final_chamfer.numpy().copy()
+            run = retries.improve(frames_np, chamfer_np, [s], [s], torch.tensor(points)[None], levels, Console())[0]
+            result = dataclasses.replace(result, frames=torch.from_numpy(frames_np), final_chamfer=torch.from_numpy(chamfer_np))
+            kept = run_label(run)
         seconds = time.perf_counter() - t0
         v = result.frames[0, 0].double().numpy()
         if frames is not None:

@@ -85,8 +85,9 @@ class TrajectoryStore:
 
     @property
     def kernel_runs(self) -> np.ndarray:
-        """(S,) uint8: which kernel wrote each shape, 0 the spec's [ddk], 1 its retry_with (all 0 in
-        a store without the optional kernel_run array)."""
+        """(S,) uint8: which try wrote each shape, 2 k + r: r = 0 the spec's [ddk], 1 its retry_with,
+        k its noise restart (0 = the shape's own seed; all 0 in a store without the optional
+        kernel_run array)."""
         if "kernel_run" not in self.group.array_keys():
             return np.zeros(int(self.attrs["n_shapes"]), np.uint8)
         return np.asarray(self.group["kernel_run"][:], np.uint8)

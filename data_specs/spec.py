@@ -218,6 +218,9 @@ class DDKSection:
     # self-intersecting faces than the target's own (pipeline/retry.py, data_specs/README.md,
     # "One kernel for all ten")
     retry_with: tuple[str, ...] = ()
+    # ... and while a shape still misses a goal, both kernels (the section's, then the retry's) run
+    # again on another noise seed (and level samples), up to this many times (0 = none)
+    retry_seeds: int = 0
     retry_inverted_above: float = 0.01
     retry_chamfer_above: float = 2.0
     retry_off_target_above: float = 0.02
@@ -409,6 +412,9 @@ class DDKSection:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise SpecError(f"{where}.{name}: a share of the faces or of the area, in [0, 1], got {getattr(self, name)}")
         _at_least(where, "retry_chamfer_above", self.retry_chamfer_above, 1.0)
+        if not 0 <= self.retry_seeds <= MAX_RETRY_SEEDS:
+            raise SpecError(f"{where}.retry_seeds: the noise restarts of a shape that misses a goal must lie in "
+                            f"[0, {MAX_RETRY_SEEDS}] (each costs up to two runs of the kernel), got {self.retry_seeds}")
 
     def retry_section(self, where: str = "[ddk]") -> "DDKSection":
         """This section with `retry_with`'s overrides applied and no retry of its own (validated).
@@ -652,6 +658,7 @@ def check_finite(where: str, section: Any) -> None:
 # [ddk] fields a retry (retry_with) may not change: the frames' count and spacing, their precision
 # and the batches
 RETRY_FIXED = ("steps", "interval", "store_quantum_bits", "batch_size")
+MAX_RETRY_SEEDS = 7  # kernel_run (uint8) holds 2 x restart + 1
 
 FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
     "ddk": ("solver", "arap_weight_start", "arap_weight_end", "point_to_plane", "reverse_weight", "smoothing_passes",
@@ -665,7 +672,7 @@ FIELDS_ADDED_LATER: dict[str, tuple[str, ...]] = {
             "surface_samples", "lambda_s_start_fraction", "surface_quadrature",
             "orientation_backtracks", "basis_untangle_keep_orientation", "lambda_s_reverse",
             "transport_every", "transport_step", "transport_until", "unzip_step", "unzip_until", "unzip_gap",
-            "transport_hold_webs", "retry_with", "retry_inverted_above", "retry_chamfer_above",
+            "transport_hold_webs", "retry_with", "retry_seeds", "retry_inverted_above", "retry_chamfer_above",
             "retry_off_target_above"),
     "template": ("basis", "basis_exclude"),
 }

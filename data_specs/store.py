@@ -46,8 +46,10 @@ complete              bool       (S,)          (1,)  written last, per shape
 Optional arrays (a reader takes an absent one as all zeros):
 
 ====================  =========  ============  =====================================
-kernel_run            uint8      (S,)          (1,)  which kernel wrote the shape: 0 the spec's
-                                                     [ddk], 1 its ``retry_with`` (mesh DDK)
+kernel_run            uint8      (S,)          (1,)  which try wrote the shape (mesh DDK):
+                                                     2 k + r, r = 0 the spec's [ddk], 1 its
+                                                     ``retry_with``, k its noise restart
+                                                     (``retry_seeds``; 0 = the shape's own seed)
 ====================  =========  ============  =====================================
 
 `final_chamfer` and `complete` are chunked one shape per chunk so that parallel writers

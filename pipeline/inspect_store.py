@@ -10,6 +10,8 @@ from rich.table import Table
 
 from data_specs import TrajectoryStore
 
+from .retry import run_label
+
 
 def _disk_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
@@ -36,7 +38,7 @@ def describe(path: str | Path) -> dict:
         "quantum_bits": info.quantum_bits, "coordinate_max_abs_error": info.max_abs_error,
         "final_chamfer": None if cd.size == 0 else {
             "min": float(cd.min()), "median": float(np.median(cd)), "mean": float(cd.mean()), "max": float(cd.max())},
-        "retry_runs": [ids[i] for i in np.flatnonzero(info.complete & (store.kernel_runs == 1))],
+        "retry_runs": {ids[i]: run_label(int(store.kernel_runs[i])) for i in np.flatnonzero(info.complete & (store.kernel_runs > 0))},
         "spec_sha256": info.spec_sha256, "pipeline_version": store.attrs.get("pipeline_version"),
         "splits": {name: int((info.split == code).sum()) for name, code in (("train", 0), ("val", 1), ("test", 2))},
     }
@@ -64,7 +66,7 @@ def print_description(d: dict, console: Console) -> None:
         ("final chamfer (mean-reduced)", "-" if cd is None else
          f"min {cd['min']:.3g}  median {cd['median']:.3g}  mean {cd['mean']:.3g}  max {cd['max']:.3g}"),
         ("incomplete shapes", ", ".join(d["incomplete_ids"]) or "none"),
-        ("written by [ddk] retry_with", ", ".join(d["retry_runs"]) or "none"),
+        ("kept a later try (retry_with, retry_seeds)", ", ".join(f"{k} ({v})" for k, v in d["retry_runs"].items()) or "none"),
         ("spec sha256", d["spec_sha256"][:16]),
         ("written by", str(d["pipeline_version"])),
     ]

@@ -76,3 +76,12 @@ def judge(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray, target_
 def keep_retry(first: Verdict, retry: Verdict) -> bool:
     """Whether the retry's run replaces the first: it misses fewer goals (a tie keeps the first)."""
     return len(retry.missed) < len(first.missed)
+
+
+def run_label(run: int) -> str:
+    """A store's kernel_run in words: 0 "first run", 1 "retry", then 2 k "first kernel, noise
+    restart k" and 2 k + 1 "retry, noise restart k" (``[ddk] retry_seeds``)."""
+    if run == 0:
+        return "first run"
+    restart, retry = divmod(int(run), 2)
+    return ("retry" if retry else "first kernel") + (f", noise restart {restart}" if restart else "")

@@ -114,10 +114,11 @@ lambda_n = 0.01
 lambda_l = 0.1
 untangle_every = 10
 retry_with = {retry}
+{extra}
 """
 
 
-def _store(tmp_path, name, eta, retry):
+def _store(tmp_path, name, eta, retry, extra=""):
     """Precompute a ball (the first run meets the goals) and a slab (at eta 0.3 the first run
     folds) with the given first eta and retry_with: (the CLI's output, the frames by shape id)."""
     meshes = tmp_path / "meshes"
@@ -126,7 +127,7 @@ def _store(tmp_path, name, eta, retry):
         trimesh.creation.icosphere(subdivisions=3, radius=0.6).export(meshes / "a_ball.obj")
         trimesh.creation.box(extents=(0.3, 1.2, 0.5)).export(meshes / "b_slab.obj")
     spec = tmp_path / f"{name}.toml"
-    spec.write_text(SPEC.format(out=tmp_path / name, meshes=meshes, eta=eta, retry=retry))
+    spec.write_text(SPEC.format(out=tmp_path / name, meshes=meshes, eta=eta, retry=retry, extra=extra))
     result = runner.invoke(app, ["precompute", str(spec)])
     assert result.exit_code == 0, result.output
     store = TrajectoryStore(tmp_path / name / "trajectories.zarr")
@@ -141,17 +142,17 @@ def test_the_stage_stores_the_run_that_misses_fewer_goals(tmp_path):
     # the store records which kernel wrote each shape, and `inspect` names the retried ones
     assert runs == {"a_ball": 0, "b_slab": 1} and plain_runs == {"a_ball": 0, "b_slab": 0}
     shown = runner.invoke(app, ["inspect", str(tmp_path / "retried" / "trajectories.zarr")])
-    assert shown.exit_code == 0 and "retry_with" in shown.output and "b_slab" in shown.output
+    assert shown.exit_code == 0 and "kept a later try" in shown.output and "b_slab (retry)" in shown.output
     # the ball meets the goals at once: not run again, its first run stored
     np.testing.assert_array_equal(retried["a_ball"], plain["a_ball"])
-    assert "retry of a_ball" not in out
+    assert "a_ball:" not in out
     # the slab folds at eta 0.3 and not at 1.0: the retry's run is stored, the same as a first run at 1.0
     np.testing.assert_array_equal(retried["b_slab"], strong["b_slab"])
     assert not np.array_equal(retried["b_slab"], plain["b_slab"])
-    assert "retry of b_slab" in out and "retry kept" in out and "misses inverted" in out
+    assert "b_slab: first run" in out and "misses inverted" in out and "misses none: kept" in out
     # a retry that misses as many or more is dropped: the first run stays
     out, worse, worse_runs = _store(tmp_path, "worse", 0.3, '["eta = 0.01"]')
-    assert "retry of b_slab" in out and "first run kept" in out and worse_runs["b_slab"] == 0
+    assert "b_slab: retry" in out and "dropped" in out and worse_runs["b_slab"] == 0
     np.testing.assert_array_equal(worse["b_slab"], plain["b_slab"])
 
 
@@ -177,7 +178,7 @@ retry_with = ["eta = 0.5"]
 """)
     result = runner.invoke(app, ["precompute", str(spec)])
     assert result.exit_code != 0
-    assert "retry_with judges the final meshes" in result.output and "point cloud" in result.output
+    assert "retry_with and retry_seeds judge the final meshes" in result.output and "point cloud" in result.output
 
 
 def test_a_store_without_kernel_run_reads_as_first_runs_and_refuses_to_record_a_retry(tmp_path):
@@ -195,3 +196,51 @@ def test_a_store_without_kernel_run_reads_as_first_runs_and_refuses_to_record_a_
     write_shape(group, 0, frames, 0.0)  # a first run is written as before
     with pytest.raises(StoreError, match="predates the kernel_run array"):
         write_shape(group, 0, frames, 0.0, kernel_run=1)
+
+
+def test_noise_restarts_store_the_try_that_misses_fewest_and_say_which(tmp_path):
+    """retry_seeds = 1 with a goal only the slab's last try meets (under 0.5% inverted): every try
+    runs on it, the ball meets the goals at once, and each shape's stored frames are those of the try its
+    kernel_run names, rerun by hand with that try's kernel and noise seed."""
+    import dataclasses
+
+    import torch
+
+    from data_specs import load_spec, snap_to_quantum
+    from pipeline.stages.deform import Retries, _kernel
+
+    extra = "retry_seeds = 1\nretry_inverted_above = 0.005\nnoise_std_start = 0.01"
+    out, frames, runs = _store(tmp_path, "seeds", 0.3, '["eta = 1.0"]', extra)
+    assert "a_ball:" not in out and runs["a_ball"] == 0
+    for label in ("first run", "retry", "first kernel, noise restart 1", "retry, noise restart 1"):
+        assert f"b_slab: {label} " in out
+    # on the slab only the last try folds under 0.5% (0.25%, against 1.01-4.04%): it is the one kept
+    assert runs["b_slab"] == 3 and "b_slab: retry, noise restart 1" in out and "misses none: kept" in out
+    spec = load_spec(tmp_path / "seeds.toml")
+    group = zarr.open_group(str(spec.trajectory_store), mode="r")
+    store = TrajectoryStore(spec.trajectory_store)
+    retries = Retries(group, spec, torch.device("cpu"), 1, zarr.open_group(str(spec.normalized_store))["meshes"],
+                      _kernel(group, spec, torch.device("cpu"), 1))
+    for m, shape in enumerate(store.shape_ids):
+        restart, which = divmod(runs[shape], 2)
+        _, kernel = retries.kernels[which]
+        points = torch.from_numpy(store.target_points(m))[None]
+        normals = torch.from_numpy(store.target_normals(m))[None]
+        again = kernel.run(points, normals, [retries.seed(m, restart)]).frames[0].numpy()
+        np.testing.assert_array_equal(frames[shape], snap_to_quantum(again, 13))
+        # another try's frames differ: the record is not trivially true
+        other_restart, other_which = divmod((runs[shape] + 1) % 4, 2)
+        other = retries.kernels[other_which][1].run(points, normals, [retries.seed(m, other_restart)]).frames[0].numpy()
+        assert not np.array_equal(frames[shape], snap_to_quantum(other, 13))
+
+
+def test_a_sweep_of_a_spec_with_a_retry_stores_what_the_stage_stored(tmp_path):
+    """`bench.mesh_sweep` runs the stage's tries too: its rows stand for the spec's store."""
+    from bench import mesh_sweep
+
+    _, frames, runs = _store(tmp_path, "retried", 0.3, '["eta = 1.0"]')
+    rows = mesh_sweep.sweep_rows(tmp_path / "retried.toml", ["a_ball", "b_slab"], {}, save=tmp_path / "sweep")
+    assert [(r["shape"], r["kept"]) for r in rows] == [("a_ball", "first run"), ("b_slab", "retry")]
+    for shape in ("a_ball", "b_slab"):
+        swept = np.asarray(trimesh.load(tmp_path / "sweep" / f"{shape}.obj", process=False).vertices)
+        assert np.abs(swept - frames[shape][0]).max() <= 2.0 ** -13 + 1e-6, shape

@@ -38,7 +38,7 @@ from ..geometry.inside_out import grown_levels, inside_out_levels
 from ..geometry.scale_space import conformal_flow, level_targets
 from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
-from ..retry import Goals, judge, keep_retry
+from ..retry import Goals, judge, keep_retry, run_label
 from ..sources import shape_seed
 from ..version import pipeline_version
 from .interim import StageError, content_sha256
@@ -273,8 +273,10 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
-    meshes = target_meshes(spec) if (spec.ddk.coarse_to_fine_levels or spec.ddk.retry_with) and todo else None
-    retry = _Retry(group, spec, dev, workers, meshes) if spec.ddk.retry_with and todo else None
+    meshes = (target_meshes(spec) if (spec.ddk.coarse_to_fine_levels or spec.ddk.retry_with or spec.ddk.retry_seeds)
+              and todo else None)
+    retry = (Retries(group, spec, dev, workers, meshes, kernel)
+             if (spec.ddk.retry_with or spec.ddk.retry_seeds) and todo else None)
     checked_grid = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
@@ -296,7 +298,7 @@ def run_ddk(
             chamfer = result.final_chamfer.cpu().numpy()
             runs = np.zeros(len(members), np.uint8)
             if retry is not None:
-                runs = retry.improve(frames, chamfer, members, pending, seeds, points, normals, cut_normals, levels, console)
+                runs = retry.improve(frames, chamfer, members, pending, points, levels, console)
             if not checked_grid:  # the first batch tells: a spec's trajectories all move alike
                 _warn_if_quantum_too_coarse(frames, int(group.attrs.get("coordinate_quantum_bits", 0)), console)
                 checked_grid = True
@@ -309,68 +311,87 @@ def run_ddk(
     return DeformReport(spec.trajectory_store, n_todo, n_mine - n_todo, seconds)
 
 
-class _Retry:
-    """``[ddk] retry_with``: the shapes of a batch whose first run misses a goal (:mod:`pipeline.retry`)
-    are run again with the retry's kernel, and the run that misses fewer goals is kept."""
+class Retries:
+    """``[ddk] retry_with`` and ``retry_seeds``: the shapes of a batch whose first run misses a goal
+    (:mod:`pipeline.retry`) are run again, with the retry's kernel, then with both kernels on other
+    noise seeds, until a run misses none; the run that misses the fewest goals is kept (the earliest
+    on a tie)."""
 
-    def __init__(self, group: zarr.Group, spec: Spec, dev: torch.device, workers: int, meshes: zarr.Group):
+    def __init__(self, group: zarr.Group, spec: Spec, dev: torch.device, workers: int, meshes: zarr.Group,
+                 first: DeformationKernel):
         if np.asarray(group["template_faces"]).size == 0:
-            raise StageError(f"ddk: [ddk] retry_with judges the final meshes, but {spec.trajectory_store}'s template "
-                             f"is a point cloud; use template.kind = sphere/given or set retry_with = []")
+            raise StageError(f"ddk: [ddk] retry_with and retry_seeds judge the final meshes, but {spec.trajectory_store}'s "
+                             f"template is a point cloud; use template.kind = sphere/given or set retry_with = [] and "
+                             f"retry_seeds = 0")
         self.spec = spec
-        self.retry_spec = dataclasses.replace(spec, ddk=spec.ddk.retry_section(f"{spec.path or 'spec'}: [ddk]"))
-        self.kernel = _kernel(group, self.retry_spec, dev, workers)
+        retry_spec = (dataclasses.replace(spec, ddk=spec.ddk.retry_section(f"{spec.path or 'spec'}: [ddk]"))
+                      if spec.ddk.retry_with else None)
+        # (spec, kernel) by kernel_run's low bit: 0 the spec's own, 1 its retry
+        self.kernels = {0: (spec, first)}
+        if retry_spec is not None:
+            self.kernels[1] = (retry_spec, _kernel(group, retry_spec, dev, workers))
+        # the tries after the first run, in order: (kernel, noise restart)
+        self.tries = ([(1, 0)] if retry_spec is not None else []) + [
+            (r, k) for k in range(1, spec.ddk.retry_seeds + 1) for r in sorted(self.kernels)]
         self.dev, self.meshes, self.goals = dev, meshes, Goals.from_section(spec.ddk)
         self.faces = np.asarray(group["template_faces"][:], np.int64)
         self.template = np.asarray(group["template_vertices"][:], np.float64)
         self.targets = group["target_points"], group["target_normals"]
         self.shape_ids = list(group["shape_id"][:])
-        # the levels are the first run's unless the retry changes how they are made
-        self.same_levels = all(getattr(spec.ddk, f) == getattr(self.retry_spec.ddk, f)
-                               for f in DDKSection.__dataclass_fields__ if f.startswith("coarse_to_fine"))
 
     def _verdict(self, vertices: np.ndarray, m: int):
         return judge(vertices, self.faces, self.template, np.asarray(self.targets[0][m], np.float64),
                      np.asarray(self.targets[1][m], np.float64), _mesh_of(self.meshes, m, self.spec), m, self.goals)
 
+    def seed(self, m: int, restart: int) -> int:
+        """The noise seed of store row m on noise restart `restart` (0: the shape's own)."""
+        shape_id = self.shape_ids[m]
+        return shape_seed(self.spec.experiment.seed, shape_id if restart == 0 else f"{shape_id}#{restart}")
+
     def improve(self, frames: np.ndarray, chamfer: np.ndarray, members: list[int], pending: list[int],
-                seeds: list[int], points: torch.Tensor, normals: torch.Tensor | None, cut_normals: torch.Tensor | None,
-                levels: tuple[torch.Tensor, torch.Tensor] | None, console: Console) -> np.ndarray:
+                points: torch.Tensor, levels: tuple[torch.Tensor, torch.Tensor] | None, console: Console) -> np.ndarray:
         """Replace, in place, the frames (B, K, V, 3) and final chamfers (B,) of the pending members
-        whose first run misses a goal by the retry's where it misses fewer; (B,) uint8, 1 where the
-        retry's run was kept (the store's kernel_run)."""
+        whose first run misses a goal by a later try's where it misses fewer; (B,) uint8, the kept
+        try's kernel_run (2 x noise restart + 1 for the retry's kernel; 0 = the first run)."""
         runs = np.zeros(len(members), np.uint8)
-        first = {row: self._verdict(frames[row, 0], m) for row, m in enumerate(members) if m in pending}
-        rows = [row for row, verdict in first.items() if verdict.missed]
-        if not rows:
-            return runs
-        sub = [members[r] for r in rows]
-        if levels is not None and self.same_levels:
-            sub_levels = tuple(a[rows] for a in levels)
-        elif self.retry_spec.ddk.coarse_to_fine_levels:
-            sub_levels = coarse_to_fine_targets(self.retry_spec, self.meshes, sub, [seeds[r] for r in rows],
-                                                points.shape[1], self.dev, points[rows],
-                                                None if cut_normals is None else cut_normals[rows])
-        else:
-            sub_levels = None
-        retry_normals = normals
-        if retry_normals is None and _needs_normals(self.retry_spec):
-            retry_normals = _rows(self.targets[1], members)
-        result = self.kernel.run(points[rows].to(self.dev), None if retry_normals is None else retry_normals[rows].to(self.dev),
-                                 [seeds[r] for r in rows], levels=sub_levels)
-        again = result.frames.cpu().numpy()
-        for k, row in enumerate(rows):
-            second = self._verdict(again[k, 0], members[row])
-            kept = keep_retry(first[row], second)
-            name = self.shape_ids[members[row]]
-            console.print(f"ddk: retry of {name}: first run {first[row].summary()} (misses {', '.join(first[row].missed)}); "
-                          f"retry {second.summary()} (misses {', '.join(second.missed) or 'none'}): "
-                          f"{'retry kept' if kept else 'first run kept'}")
-            if kept:
-                frames[row] = again[k]
-                chamfer[row] = float(result.final_chamfer[k])
-                runs[row] = 1
+        best = {row: self._verdict(frames[row, 0], m) for row, m in enumerate(members) if m in pending}
+        for row, verdict in best.items():
+            if verdict.missed:
+                console.print(f"ddk: {self.shape_ids[members[row]]}: first run {verdict.summary()}, misses "
+                              f"{', '.join(verdict.missed)}")
+        all_normals = _rows(self.targets[1], members)
+        for which, restart in self.tries:
+            rows = [row for row, verdict in best.items() if verdict.missed]
+            if not rows:
+                break
+            spec, kernel = self.kernels[which]
+            seeds = [self.seed(members[r], restart) for r in rows]
+            if levels is not None and restart == 0 and all(
+                    getattr(spec.ddk, f) == getattr(self.spec.ddk, f) for f in CTF_FIELDS):
+                run_levels = tuple(a[rows] for a in levels)  # the first run's own
+            elif spec.ddk.coarse_to_fine_levels:
+                run_levels = coarse_to_fine_targets(spec, self.meshes, [members[r] for r in rows], seeds, points.shape[1],
+                                                    self.dev, points[rows], all_normals[rows])
+            else:
+                run_levels = None
+            normals = all_normals[rows].to(self.dev) if _needs_normals(spec) else None
+            result = kernel.run(points[rows].to(self.dev), normals, seeds, levels=run_levels)
+            again = result.frames.cpu().numpy()
+            label = run_label(2 * restart + which)
+            for k, row in enumerate(rows):
+                verdict = self._verdict(again[k, 0], members[row])
+                kept = keep_retry(best[row], verdict)
+                console.print(f"ddk: {self.shape_ids[members[row]]}: {label} {verdict.summary()}, misses "
+                              f"{', '.join(verdict.missed) or 'none'}: {'kept' if kept else 'dropped'}")
+                if kept:
+                    best[row] = verdict
+                    frames[row] = again[k]
+                    chamfer[row] = float(result.final_chamfer[k])
+                    runs[row] = 2 * restart + which
         return runs
+
+
+CTF_FIELDS = tuple(f for f in DDKSection.__dataclass_fields__ if f.startswith("coarse_to_fine"))
 
 
 def _needs_normals(spec: Spec) -> bool:
