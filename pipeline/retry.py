@@ -5,8 +5,8 @@ need the webs unzipped and a strong vertex transport, and that transport folds b
 cheburashka, which the plain kernel fits (data_specs/README.md, "One kernel for all ten"). The
 target is the kernel's input, so whether a run met the goals can be told before it is stored: the
 deform stage measures each final mesh against its target's samples and mesh, runs the spec's
-retry kernel on the shapes that miss a goal, and keeps whichever run misses fewer (the first on a
-tie, so a retry never replaces a run with a worse one). Rig fits do the same with their restarts.
+retry kernel on the shapes that miss a goal, and keeps whichever run misses fewer, or as many by
+less (the first on a full tie, so a retry never replaces a run with a worse one). Rig fits do the same with their restarts.
 
 The goals are :func:`pipeline.quality.mesh_quality`'s and :func:`pipeline.quality.target_reference`'s
 columns, the ones `ddm-pipeline quality` prints, at the thresholds of the spec's ``retry_*`` fields.
@@ -49,6 +49,9 @@ class Verdict:
     self_intersecting: int
     target_self_intersecting: int
     missed: tuple[str, ...]
+    # how far past the goals: the sum, over the goals missed, of the value over its threshold
+    # (self-intersections over the target's own, at least 1); 0 when none is missed
+    excess: float = 0.0
 
     def summary(self) -> str:
         return (f"{100 * self.inverted:.2f}% inverted, {self.chamfer_to_floor:.2f}x the floor, "
@@ -66,16 +69,21 @@ def judge(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray, target_
     reference = target_reference(target_mesh[0], target_mesh[1], target_points, v.shape[0], seed=seed)
     fit = q["chamfer"] / max(reference["chamfer_floor"], 1e-300)
     crossings, own = int(q["self_intersecting_faces"]), int(reference["target_self_intersecting_faces"])
-    missed = tuple(name for name, bad in (("inverted", q["inverted_fraction"] > goals.inverted),
-                                          ("chamfer", fit > goals.chamfer_to_floor),
-                                          ("off_target", q["off_target_area_fraction"] > goals.off_target),
-                                          ("self_intersecting", crossings > own)) if bad)
-    return Verdict(float(q["inverted_fraction"]), float(fit), float(q["off_target_area_fraction"]), crossings, own, missed)
+    measured = (("inverted", float(q["inverted_fraction"]), goals.inverted),
+                ("chamfer", float(fit), goals.chamfer_to_floor),
+                ("off_target", float(q["off_target_area_fraction"]), goals.off_target),
+                ("self_intersecting", float(crossings), float(own)))
+    missed = tuple(name for name, value, limit in measured if value > limit)
+    excess = sum(value / max(limit, 1.0 if name == "self_intersecting" else 1e-300)
+                 for name, value, limit in measured if name in missed)
+    return Verdict(measured[0][1], measured[1][1], measured[2][1], crossings, own, missed, float(excess))
 
 
 def keep_retry(first: Verdict, retry: Verdict) -> bool:
-    """Whether the retry's run replaces the first: it misses fewer goals (a tie keeps the first)."""
-    return len(retry.missed) < len(first.missed)
+    """Whether a later run replaces the one kept so far: it misses fewer goals, or as many by less
+    (a smaller `excess`: a deer whose legs are apart at 2.2x the floor over one webbed at 2.9x,
+    but not a beast folded 2.7% over one at 2.01x); a full tie keeps the earlier run."""
+    return (len(retry.missed), retry.excess) < (len(first.missed), first.excess)
 
 
 def run_label(run: int) -> str:

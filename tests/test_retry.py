@@ -79,15 +79,28 @@ def test_judge_names_the_goals_a_mesh_misses():
     assert judge(1.05 * template, faces, template, points, normals, mesh, 0, Goals(chamfer_to_floor=50.0)).missed == ()
 
 
-def _verdict(*missed):
-    return Verdict(0.0, 1.0, 0.0, 0, 0, tuple(missed))
+def _verdict(*missed, excess=None):
+    return Verdict(0.0, 1.0, 0.0, 0, 0, tuple(missed), float(len(missed)) * 1.5 if excess is None else excess)
 
 
-def test_the_retry_is_kept_only_when_it_misses_fewer_goals():
+def test_a_later_run_is_kept_when_it_misses_fewer_goals_or_as_many_by_less():
     assert keep_retry(_verdict("inverted", "chamfer"), _verdict("inverted"))
     assert keep_retry(_verdict("chamfer"), _verdict())
-    assert not keep_retry(_verdict("chamfer"), _verdict("inverted"))  # a tie keeps the first
+    assert keep_retry(_verdict("chamfer", excess=1.5), _verdict("off_target", excess=200.0)) is False
     assert not keep_retry(_verdict("chamfer"), _verdict("chamfer", "off_target"))
+    # as many goals missed: the smaller excess wins, a full tie keeps the earlier run
+    assert keep_retry(_verdict("chamfer", "off_target", excess=5.08), _verdict("chamfer", "off_target", excess=2.71))
+    assert not keep_retry(_verdict("chamfer", "off_target", excess=2.95), _verdict("inverted", "off_target", excess=4.47))
+    assert not keep_retry(_verdict("inverted", excess=2.0), _verdict("chamfer", excess=2.0))
+
+
+def test_the_excess_sums_each_missed_goal_over_its_threshold():
+    mesh, points, normals, template, faces = _ball_target()
+    inside_out = judge(template, faces[:, ::-1], template, points, normals, mesh, 0, Goals())
+    assert inside_out.missed == ("inverted",) and inside_out.excess == pytest.approx(1.0 / 0.01)
+    shrunk = judge(0.5 * template, faces, template, points, normals, mesh, 0, Goals())
+    assert shrunk.excess == pytest.approx(shrunk.chamfer_to_floor / 2.0 + 1.0 / 0.02)
+    assert judge(template, faces, template, points, normals, mesh, 0, Goals()).excess == 0.0
 
 
 SPEC = """
