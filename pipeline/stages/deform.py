@@ -359,6 +359,8 @@ class Retries:
             if verdict.missed:
                 console.print(f"ddk: {self.shape_ids[members[row]]}: first run {verdict.summary()}, misses "
                               f"{', '.join(verdict.missed)}")
+        if not any(verdict.missed for verdict in best.values()):
+            return runs
         all_normals = _rows(self.targets[1], members)
         for which, restart in self.tries:
             rows = [row for row, verdict in best.items() if verdict.missed]
@@ -475,12 +477,16 @@ def coarse_to_fine_targets(spec: Spec, meshes: zarr.Group | None, members: list[
 
 
 def target_meshes(spec: Spec) -> zarr.Group:
-    """The normalised target meshes that coarse_to_fine_levels smooths (normalized.zarr/meshes);
-    `read_normalized` names a missing or stale store and the command that rebuilds it."""
+    """The normalised target meshes that coarse_to_fine_levels smooths and retry_with / retry_seeds
+    judge against (normalized.zarr/meshes); `read_normalized` names a missing or stale store and
+    the command that rebuilds it."""
     norm = read_normalized(spec)
     if "meshes" not in norm:
-        raise StageError(f"ddk: [ddk] coarse_to_fine_levels smooths the target meshes, but {spec.normalized_store} "
-                         f"holds point clouds only; set coarse_to_fine_levels = 0 for this source")
+        field, use = (("coarse_to_fine_levels", "smooths") if spec.ddk.coarse_to_fine_levels else
+                      ("retry_with" if spec.ddk.retry_with else "retry_seeds", "judges the final meshes against"))
+        off = "coarse_to_fine_levels = 0" if field == "coarse_to_fine_levels" else "retry_with = [] and retry_seeds = 0"
+        raise StageError(f"ddk: [ddk] {field} {use} the target meshes, but {spec.normalized_store} "
+                         f"holds point clouds only; set {off} for this source")
     return norm["meshes"]
 
 
