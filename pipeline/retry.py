@@ -63,8 +63,12 @@ def judge(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray, target_
           target_normals: np.ndarray, target_mesh: tuple[np.ndarray, np.ndarray], seed: int, goals: Goals) -> Verdict:
     """A final mesh (vertices (V, 3), the template's faces (F, 3) and vertices (V, 3)) against its
     target: samples (M, 3) with normals (M, 3) and mesh (vertices, faces); `seed` draws the
-    floor's fresh samples (`ddm-pipeline quality` uses the shape's row)."""
+    floor's fresh samples (`ddm-pipeline quality` uses the shape's row). A mesh with a NaN or inf
+    coordinate (a diverged run) misses every goal, with an infinite excess."""
     v = np.asarray(vertices, np.float64)
+    if not np.isfinite(v).all():  # a diverged run misses everything; a later try may still fit
+        nan = float("nan")
+        return Verdict(nan, nan, nan, 0, 0, ("inverted", "chamfer", "off_target", "self_intersecting"), float("inf"))
     q = mesh_quality(v, faces, np.asarray(template, np.float64), target_points, target_normals)
     reference = target_reference(target_mesh[0], target_mesh[1], target_points, v.shape[0], seed=seed)
     fit = q["chamfer"] / max(reference["chamfer_floor"], 1e-300)

@@ -94,6 +94,17 @@ def test_a_later_run_is_kept_when_it_misses_fewer_goals_or_as_many_by_less():
     assert not keep_retry(_verdict("inverted", excess=2.0), _verdict("chamfer", excess=2.0))
 
 
+def test_a_diverged_run_misses_every_goal_and_any_finite_run_replaces_it():
+    mesh, points, normals, template, faces = _ball_target()
+    broken = template.copy()
+    broken[3] = np.nan
+    diverged = judge(broken, faces, template, points, normals, mesh, 0, Goals())
+    assert len(diverged.missed) == 4 and diverged.excess == float("inf")
+    shrunk = judge(0.5 * template, faces, template, points, normals, mesh, 0, Goals())
+    assert keep_retry(diverged, shrunk) and not keep_retry(shrunk, diverged)
+    assert not keep_retry(diverged, diverged)
+
+
 def test_the_excess_sums_each_missed_goal_over_its_threshold():
     mesh, points, normals, template, faces = _ball_target()
     inside_out = judge(template, faces[:, ::-1], template, points, normals, mesh, 0, Goals())

@@ -314,8 +314,8 @@ def run_ddk(
 class Retries:
     """``[ddk] retry_with`` and ``retry_seeds``: the shapes of a batch whose first run misses a goal
     (:mod:`pipeline.retry`) are run again, with the retry's kernel, then with both kernels on other
-    noise seeds, until a run misses none; the run that misses the fewest goals is kept (the earliest
-    on a tie)."""
+    noise seeds, until a run misses none; the run that misses the fewest goals, by the least, is
+    kept (the earliest on a full tie). A diverged first run misses every goal, so a try may rescue it."""
 
     def __init__(self, group: zarr.Group, spec: Spec, dev: torch.device, workers: int, meshes: zarr.Group,
                  first: DeformationKernel):
@@ -351,7 +351,8 @@ class Retries:
     def improve(self, frames: np.ndarray, chamfer: np.ndarray, members: list[int], pending: list[int],
                 points: torch.Tensor, levels: tuple[torch.Tensor, torch.Tensor] | None, console: Console) -> np.ndarray:
         """Replace, in place, the frames (B, K, V, 3) and final chamfers (B,) of the pending members
-        whose first run misses a goal by a later try's where it misses fewer; (B,) uint8, the kept
+        whose first run misses a goal by a later try's where it misses fewer, or as many by less
+        (:func:`pipeline.retry.keep_retry`); (B,) uint8, the kept
         try's kernel_run (2 x noise restart + 1 for the retry's kernel; 0 = the first run)."""
         runs = np.zeros(len(members), np.uint8)
         best = {row: self._verdict(frames[row, 0], m) for row, m in enumerate(members) if m in pending}
