@@ -81,11 +81,11 @@ def sweep_rows(spec: str | Spec, shapes: list[str], overrides: dict, save: Path 
     faces = store.template_faces
     topology = topology_from_faces(faces, len(template))
     kernel = DeformationKernel(DDKConfig.from_section(ddk), template, topology)
-    meshes = target_meshes(spec) if ddk.coarse_to_fine_levels or ddk.retry_with or ddk.retry_seeds else None
+    meshes = target_meshes(spec) if ddk.coarse_to_fine_levels or ddk.retries else None
     # [ddk] retry_with / retry_seeds: the stage's further tries for the shapes the first run misses a goal on
     seeded = spec if base_seed is None else spec.replace("experiment", seed=base_seed)  # the retries' noise seeds
     retries = (Retries(zarr.open_group(str(spec.trajectory_store), mode="r"), seeded, torch.device("cpu"), 1, meshes, kernel)
-               if ddk.retry_with or ddk.retry_seeds else None)
+               if ddk.retries else None)
     ids = list(store.shape_ids)
     rows = []
     for name in shapes:

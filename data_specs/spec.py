@@ -449,6 +449,11 @@ class DDKSection:
         return retry
 
     @property
+    def retries(self) -> bool:
+        """Whether a shape that misses a goal is run again (`retry_with` or `retry_seeds` set)."""
+        return bool(self.retry_with) or self.retry_seeds > 0
+
+    @property
     def n_frames(self) -> int:
         """K: kept frames t = 0, interval, ..., steps."""
         return self.steps // self.interval + 1

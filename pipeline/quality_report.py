@@ -125,12 +125,15 @@ def target_mesh(norm: zarr.Group | None, s: int) -> tuple[np.ndarray, np.ndarray
 
 def quality_against_target(v: np.ndarray, faces: np.ndarray, template: np.ndarray, target_points: np.ndarray,
                            target_normals: np.ndarray | None, mesh: tuple[np.ndarray, np.ndarray] | None, seed: int,
-                           true_vertices: np.ndarray | None = None, regions: dict | None = None) -> dict:
+                           true_vertices: np.ndarray | None = None, regions: dict | None = None,
+                           reference: dict | None = None) -> dict:
     """`mesh_quality` of the output v, plus, when the target's mesh (vertices, faces) is known,
-    `target_reference` (seeded with `seed`) and `chamfer_to_floor`."""
+    `target_reference` (seeded with `seed`; or `reference`, that dict computed before for the
+    same target, seed and vertex count) and `chamfer_to_floor`."""
     q = mesh_quality(v, faces, template, target_points, target_normals, true_vertices=true_vertices, regions=regions)
     if mesh is not None and mesh[1].size:
-        reference = target_reference(mesh[0], mesh[1], target_points, v.shape[0], seed=seed)
+        if reference is None:
+            reference = target_reference(mesh[0], mesh[1], target_points, v.shape[0], seed=seed)
         q.update(reference, chamfer_to_floor=q["chamfer"] / max(reference["chamfer_floor"], 1e-300))
     return q
 

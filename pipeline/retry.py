@@ -8,8 +8,8 @@ deform stage measures each final mesh against its target's samples and mesh, run
 retry kernel on the shapes that miss a goal, and keeps whichever run misses fewer, or as many by
 less (the first on a full tie, so a retry never replaces a run with a worse one). Rig fits do the same with their restarts.
 
-The goals are :func:`pipeline.quality.mesh_quality`'s and :func:`pipeline.quality.target_reference`'s
-columns, the ones `ddm-pipeline quality` prints, at the thresholds of the spec's ``retry_*`` fields.
+The goals are :func:`pipeline.quality_report.quality_against_target`'s columns, the ones
+`ddm-pipeline quality` prints, at the thresholds of the spec's ``retry_*`` fields.
 Letters: V vertices, F faces, M target samples.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 
 from data_specs.spec import DDKSection
 
-from .quality import mesh_quality, target_reference
+from .quality_report import quality_against_target
 
 
 @dataclass(frozen=True)
@@ -60,19 +60,22 @@ class Verdict:
 
 
 def judge(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray, target_points: np.ndarray,
-          target_normals: np.ndarray, target_mesh: tuple[np.ndarray, np.ndarray], seed: int, goals: Goals) -> Verdict:
+          target_normals: np.ndarray, target_mesh: tuple[np.ndarray, np.ndarray], seed: int, goals: Goals,
+          reference: dict | None = None) -> Verdict:
     """A final mesh (vertices (V, 3), the template's faces (F, 3) and vertices (V, 3)) against its
     target: samples (M, 3) with normals (M, 3) and mesh (vertices, faces); `seed` draws the
-    floor's fresh samples (`ddm-pipeline quality` uses the shape's row). A mesh with a NaN or inf
+    floor's fresh samples (`ddm-pipeline quality` uses the shape's row). `reference`: the
+    target's :func:`pipeline.quality.target_reference` for that seed and vertex count, when
+    already computed (it depends on the target only, not on the run). A mesh with a NaN or inf
     coordinate (a diverged run) misses every goal, with an infinite excess."""
     v = np.asarray(vertices, np.float64)
     if not np.isfinite(v).all():  # a diverged run misses everything; a later try may still fit
         nan = float("nan")
         return Verdict(nan, nan, nan, 0, 0, ("inverted", "chamfer", "off_target", "self_intersecting"), float("inf"))
-    q = mesh_quality(v, faces, np.asarray(template, np.float64), target_points, target_normals)
-    reference = target_reference(target_mesh[0], target_mesh[1], target_points, v.shape[0], seed=seed)
-    fit = q["chamfer"] / max(reference["chamfer_floor"], 1e-300)
-    crossings, own = int(q["self_intersecting_faces"]), int(reference["target_self_intersecting_faces"])
+    q = quality_against_target(v, faces, np.asarray(template, np.float64), target_points, target_normals, target_mesh,
+                               seed, reference=reference)
+    fit = q["chamfer_to_floor"]
+    crossings, own = int(q["self_intersecting_faces"]), int(q["target_self_intersecting_faces"])
     measured = (("inverted", float(q["inverted_fraction"]), goals.inverted),
                 ("chamfer", float(fit), goals.chamfer_to_floor),
                 ("off_target", float(q["off_target_area_fraction"]), goals.off_target),

@@ -38,6 +38,7 @@ from ..geometry.inside_out import grown_levels, inside_out_levels
 from ..geometry.scale_space import conformal_flow, level_targets
 from ..geometry.topology import topology_from_faces
 from ..progress import progress_bar
+from ..quality import target_reference
 from ..retry import Goals, judge, keep_retry, run_label
 from ..sources import shape_seed
 from ..version import pipeline_version
@@ -273,10 +274,8 @@ def run_ddk(
     t0 = time.perf_counter()
     kernel = _kernel(group, spec, dev, workers)
     shape_ids = list(group["shape_id"][:])
-    meshes = (target_meshes(spec) if (spec.ddk.coarse_to_fine_levels or spec.ddk.retry_with or spec.ddk.retry_seeds)
-              and todo else None)
-    retry = (Retries(group, spec, dev, workers, meshes, kernel)
-             if (spec.ddk.retry_with or spec.ddk.retry_seeds) and todo else None)
+    meshes = target_meshes(spec) if (spec.ddk.coarse_to_fine_levels or spec.ddk.retries) and todo else None
+    retry = Retries(group, spec, dev, workers, meshes, kernel) if spec.ddk.retries and todo else None
     checked_grid = False
     with progress_bar(console) as bar:
         task = bar.add_task("ddk", total=n_todo)
@@ -319,7 +318,8 @@ class Retries:
 
     def __init__(self, group: zarr.Group, spec: Spec, dev: torch.device, workers: int, meshes: zarr.Group,
                  first: DeformationKernel):
-        if np.asarray(group["template_faces"]).size == 0:
+        self.faces = np.asarray(group["template_faces"][:], np.int64)
+        if self.faces.size == 0:
             raise StageError(f"ddk: [ddk] retry_with and retry_seeds judge the final meshes, but {spec.trajectory_store}'s "
                              f"template is a point cloud; use template.kind = sphere/given or set retry_with = [] and "
                              f"retry_seeds = 0")
@@ -334,14 +334,20 @@ class Retries:
         self.tries = ([(1, 0)] if retry_spec is not None else []) + [
             (r, k) for k in range(1, spec.ddk.retry_seeds + 1) for r in sorted(self.kernels)]
         self.dev, self.meshes, self.goals = dev, meshes, Goals.from_section(spec.ddk)
-        self.faces = np.asarray(group["template_faces"][:], np.int64)
         self.template = np.asarray(group["template_vertices"][:], np.float64)
         self.targets = group["target_points"], group["target_normals"]
         self.shape_ids = list(group["shape_id"][:])
 
-    def _verdict(self, vertices: np.ndarray, m: int):
-        return judge(vertices, self.faces, self.template, np.asarray(self.targets[0][m], np.float64),
-                     np.asarray(self.targets[1][m], np.float64), _mesh_of(self.meshes, m, self.spec), m, self.goals)
+    def _verdict(self, vertices: np.ndarray, m: int, known: dict[int, tuple]):
+        """Store row m's final mesh `vertices` against its target. `known` keeps, per row, the
+        target's samples, normals, mesh and target_reference, read and computed once for all the
+        row's tries (the reference samples the mesh and tests its self-intersections)."""
+        if m not in known:
+            points, normals = (np.asarray(a[m], np.float64) for a in self.targets)
+            mesh = _mesh_of(self.meshes, m, self.spec)
+            known[m] = (points, normals, mesh, target_reference(mesh[0], mesh[1], points, len(self.template), seed=m))
+        points, normals, mesh, reference = known[m]
+        return judge(vertices, self.faces, self.template, points, normals, mesh, m, self.goals, reference=reference)
 
     def seed(self, m: int, restart: int) -> int:
         """The noise seed of store row m on noise restart `restart` (0: the shape's own)."""
@@ -355,7 +361,8 @@ class Retries:
         (:func:`pipeline.retry.keep_retry`); (B,) uint8, the kept
         try's kernel_run (2 x noise restart + 1 for the retry's kernel; 0 = the first run)."""
         runs = np.zeros(len(members), np.uint8)
-        best = {row: self._verdict(frames[row, 0], m) for row, m in enumerate(members) if m in pending}
+        known: dict[int, tuple] = {}  # the batch's targets, for _verdict
+        best = {row: self._verdict(frames[row, 0], m, known) for row, m in enumerate(members) if m in pending}
         for row, verdict in best.items():
             if verdict.missed:
                 console.print(f"ddk: {self.shape_ids[members[row]]}: first run {verdict.summary()}, misses "
@@ -382,7 +389,7 @@ class Retries:
             again = result.frames.cpu().numpy()
             label = run_label(2 * restart + which)
             for k, row in enumerate(rows):
-                verdict = self._verdict(again[k, 0], members[row])
+                verdict = self._verdict(again[k, 0], members[row], known)
                 kept = keep_retry(best[row], verdict)
                 console.print(f"ddk: {self.shape_ids[members[row]]}: {label} {verdict.summary()}, misses "
                               f"{', '.join(verdict.missed) or 'none'}: {'kept' if kept else 'dropped'}")
