@@ -13,7 +13,7 @@ from pipeline.geometry.fused_cpu import FusedTerms, csr_neighbours
 from pipeline.geometry.grid_nn import UniformGrid, median_spacing
 from pipeline.geometry.template import sphere_mesh
 from pipeline.geometry.topology import topology_from_faces
-from pipeline.geometry.verlet import ForwardLists, MovingLists
+from pipeline.geometry.verlet import FAST_STEPS, ForwardLists, MovingLists, RowLists
 
 MESH = dict(lambda_c=1.0, lambda_e=0.8, lambda_n=0.01, lambda_l=0.15, lambda_p=0.01, laplacian_reference="template")
 
@@ -205,6 +205,62 @@ def test_verlet_lists_stay_exact_along_a_random_motion(clouds):
     # the lists were reused, not rebuilt every step
     assert forward.rows_built < 0.5 * 61 * len(x)
     assert moving.resets < 60
+
+
+def test_row_lists_replace_rows_and_pack():
+    """Rows replaced a few at a time (appended to the buffer) read back as the lists last given,
+    through the packings that drop the old entries; a row replaced by an empty list reads empty."""
+    rng = np.random.default_rng(7)
+    n = 300
+    model = [list(rng.integers(0, 1000, rng.integers(0, 12))) for _ in range(n)]
+    offsets = np.concatenate([[0], np.cumsum([len(r) for r in model])])
+    lists = RowLists(offsets, np.concatenate([np.asarray(r, np.int64) for r in model]))
+    packed = 0
+    for _ in range(400):
+        rows = rng.choice(n, rng.integers(1, 20), replace=False)
+        new = [list(rng.integers(0, 1000, rng.integers(0, 30))) for _ in rows]
+        new_offsets = np.concatenate([[0], np.cumsum([len(r) for r in new])])
+        before = len(lists.buf)
+        lists.replace(rows, new_offsets, np.asarray(sum(new, []), np.int64))
+        packed += lists.used < before and lists.used == lists.live
+        for r, entries in zip(rows, new):
+            model[r] = entries
+    assert packed > 0  # the garbage was dropped at least once
+    assert lists.live == sum(len(r) for r in model) and lists.used <= 2 * lists.live + 4096
+    for i in range(n):
+        assert lists.row(i).tolist() == model[i]
+
+
+def test_forward_lists_exact_for_rows_faster_than_any_margin(clouds):
+    """Points that first rush in from far away (each step longer than the widest margin lasts:
+    no lists, the nearest searched every step) and then crawl (lists kept) get the exact nearest
+    target at every step, and the slow steps reuse their lists."""
+    surface, _ = clouds
+    rng = np.random.default_rng(8)
+    targets = surface[:2000]
+    spacing = median_spacing(targets)
+    levels = [UniformGrid(targets, 3 * spacing * 4**lv) for lv in range(3)]
+    forward = ForwardLists(levels, 0.05 * spacing, 2 * spacing)
+    directions = surface[2000:2600]
+    x = 4.0 * directions
+    previous = x.copy()
+    built = []
+    for step in range(50):
+        # 10 steps of 0.2 (over 5 spacings) toward the sphere, then steps of 0.001
+        radius = 4.0 - 0.2 * (step + 1) if step < 10 else 2.0 - 0.001 * (step - 9)
+        x = radius * directions + rng.normal(0, 1e-4, directions.shape)
+        speed = np.linalg.norm(x - previous, axis=1)
+        previous = x.copy()
+        if step < 10:
+            assert (speed * FAST_STEPS > 2 * spacing).all()  # every row outruns the widest margin
+        rows_before = forward.rows_built
+        idx, d2 = forward.query(x, speed)
+        built.append(forward.rows_built - rows_before)
+        ref_d2, ref_idx = kd_knn(targets, x, 1)
+        np.testing.assert_allclose(d2, ref_d2[:, 0], rtol=1e-12, atol=1e-15)
+        assert (idx == ref_idx[:, 0]).mean() > 0.999  # up to exact ties
+    assert min(built[1:10]) == len(x)  # the fast rows had no list to keep
+    assert sum(built[20:]) < 0.2 * 30 * len(x)  # the slow ones kept theirs
 
 
 @pytest.fixture

@@ -167,6 +167,9 @@ from .unzip import body_directions, bridging_edges, unzip_moves, web_vertices
 # answers; these timed fastest over whole 2,000-step spot runs (nearby values within the noise).
 GRID_CELL = 3.0  # cell side of the grids, in median point spacings
 GRID_LEVELS = 4  # grids over the targets, cells growing 4x (far vertices search coarse cells)
+# The positions of the last step the compiled path keeps in a run's state (a step's motion sizes
+# the margins of the lists it builds); they outlive a change of chamfer target, the lists do not.
+MOTION_KEYS = ("previous_x", "previous_centroids")
 MIN_SKIN, MAX_SKIN = 0.05, 2.0  # bounds of a Verlet-list margin, in point spacings
 # [ddk] transport_every: not over the sphere's first steps (its first shrink, whose areas stay even);
 # a transport move that would turn a face over is halved up to this many times, then undone
@@ -515,7 +518,7 @@ class DeformationKernel:
                               MovingLists(y, c.potential_k if c.lambda_p > 0 else 0, GRID_CELL * self._template_spacing,
                                           MIN_SKIN * self._template_spacing, MAX_SKIN / 4 * self._template_spacing)))
             state["lists"] = lists
-            state["previous_x"] = xs.copy()
+            state.setdefault("previous_x", xs.copy())  # kept from the last level: its speeds size the margins
         if c.lambda_n > 0 and state["normals_np"] is None:
             raise ValueError("DDK: lambda_n > 0 needs target normals")
         grads, cds = [], []
@@ -845,7 +848,7 @@ class DeformationKernel:
             if "centroid_lists" not in state:
                 state["centroid_lists"] = [ForwardLists(forward.levels, forward.min_skin, forward.max_skin)
                                            for forward, _ in state["lists"]]
-                state["previous_centroids"] = cs.copy()
+                state.setdefault("previous_centroids", cs.copy())
             idx = []
             for b, lists in enumerate(state["centroid_lists"]):
                 moved = cs[b] - state["previous_centroids"][b]
@@ -929,8 +932,10 @@ class DeformationKernel:
         row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
             if c.level(j) != row:
-                # a new chamfer target: the neighbour lists of the last one do not hold for it
-                row, state = c.level(j), dict(scope)
+                # a new chamfer target: the neighbour lists of the last one do not hold for it, but
+                # the last positions do (the new lists' margins follow the vertices' speed)
+                carried = {key: state[key] for key in MOTION_KEYS if key in state}
+                row, state = c.level(j), {**scope, **carried}
                 targets = (self.prepare(points, normals) if row is None
                            else self.prepare(levels[0][:, row], None if normals is None else levels[1][:, row]))
             x = self.step(x, targets, j, generators, state)

@@ -317,6 +317,13 @@ class UniformGrid:
         self.sorted_points = np.ascontiguousarray(self.points[self.order])  # cell by cell: scans read memory in order
         self._tree = tree
 
+    @property
+    def tree(self) -> cKDTree:
+        """A KD-tree over the grid's points (built on first need, or the one given)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.points, leafsize=64)
+        return self._tree
+
     def query(self, queries: np.ndarray, k: int = 1, skip_self: bool = False,
               max_ring: int = 2, self_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """The k nearest grid points of every query (Q, 3), nearest first.
@@ -351,9 +358,7 @@ class UniformGrid:
                                          queries, k, self_ids, max_ring, add, band_mult, unit, idx, d2, unresolved)
         rows = np.flatnonzero(unresolved)
         if len(rows):
-            if self._tree is None:
-                self._tree = cKDTree(self.points, leafsize=64)
-            dist, i = self._tree.query(queries[rows], k=need)
+            dist, i = self.tree.query(queries[rows], k=need)
             dist, i = dist.reshape(len(rows), need), i.reshape(len(rows), need)
             if skip_self:
                 keep = i != self_ids[rows][:, None]

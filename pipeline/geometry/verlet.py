@@ -43,9 +43,13 @@ import numpy as np
 from .grid_nn import UniformGrid, _insert, merge_rows as _merge_rows
 
 # A skin lasts about this many steps of the motion measured when it is chosen (a forward list's
-# skin, and the reverse and self lists' common one).
-FORWARD_SKIN_STEPS = 30.0
-SKIN_STEPS = 12.0
+# skin, and the reverse and self lists' common one). Rebuilding a few rows costs only theirs
+# (`RowLists`), so short lists rebuilt more often time better than long ones (30 and 12 before:
+# beast under mesh_shared_thin.toml, runs side by side).
+FORWARD_SKIN_STEPS = 12.0
+SKIN_STEPS = 6.0
+# A forward row that would outrun the widest margin within this many steps gets no list.
+FAST_STEPS = 2.0
 # Rebuild all reverse and self lists once more than this fraction of the vertices are outliers.
 MAX_OUTLIER_FRACTION = 0.01
 # Reach of the reverse and self lists beyond a row's k-th distance, in skins (more than 2 and 4:
@@ -61,11 +65,11 @@ _SELF_BANDS = np.array([1.0, 2.0, 3.0, 4.5, 6.0])
 
 
 @numba.njit(nogil=True, cache=True)
-def _scan(queries, points, offsets, cand, band_end, row_r, band_mult, unit, slack, extra, k, self_ids, bound2,
+def _scan(queries, points, starts, stops, cand, band_end, row_r, band_mult, unit, slack, extra, k, self_ids, bound2,
           out_idx, out_d2, ok):
     """k best of each query over its list and the `extra` points (all scanned); ok[q] = k-th <= bound2[q].
 
-    Row q's list comes in bands: its first band_end[q, b] entries were within
+    Row q's list is cand[starts[q]:stops[q]] (a `RowLists` pool), in bands: its first band_end[q, b] entries were within
     row_r[q] + band_mult[b] * unit[q] of the query when the list was built (the bands of
     `UniformGrid.query_lists`, row_r its k-th distance then); slack[q] bounds how much
     nearer any entry not in `extra` can be now (the motion of query and entry since the build).
@@ -80,8 +84,8 @@ def _scan(queries, points, offsets, cand, band_end, row_r, band_mult, unit, slac
             out_idx[q, s] = -1
         n = 0
         b = 0
-        for c in range(offsets[q], offsets[q + 1]):
-            while b < B and c == offsets[q] + band_end[q, b]:  # band b (and any empty ones) done
+        for c in range(starts[q], stops[q]):
+            while b < B and c == starts[q] + band_end[q, b]:  # band b (and any empty ones) done
                 reach = row_r[q] + band_mult[b] * unit[q] - slack[q]
                 if n == k and reach > 0 and reach * reach * (1.0 - 4 * _SLACK) > out_d2[q, k - 1]:
                     b = B + 1
@@ -107,6 +111,62 @@ def _scan(queries, points, offsets, cand, band_end, row_r, band_mult, unit, slac
             if not seen:
                 n = _insert(q, j, d, n, k, out_idx, out_d2)
         ok[q] = n == k and out_d2[q, k - 1] <= bound2[q]
+
+
+@numba.njit(nogil=True, cache=True)
+def _compacted(buf, starts, stops):
+    """The rows buf[starts[i]:stops[i]] packed one after the other: (buffer, new starts, new stops)."""
+    n = starts.shape[0]
+    new_starts = np.empty(n, np.int64)
+    new_stops = np.empty(n, np.int64)
+    total = 0
+    for i in range(n):
+        total += stops[i] - starts[i]
+    out = np.empty(max(total, 16), np.int64)
+    at = 0
+    for i in range(n):
+        new_starts[i] = at
+        for c in range(starts[i], stops[i]):
+            out[at] = buf[c]
+            at += 1
+        new_stops[i] = at
+    return out, new_starts, new_stops
+
+
+class RowLists:
+    """Every row's candidate list in one buffer: row i's is ``buf[starts[i]:stops[i]]``.
+
+    Built from CSR (offsets (N+1,), entries). `replace` appends the new lists of some rows at the
+    end of the buffer, so rebuilding a few rows costs their entries, not every row's (as rewriting
+    the CSR would: a step of a DDK run rebuilds a handful of its thousands of rows). The rows'
+    old entries are left behind as garbage; once it outweighs the live entries the buffer is
+    packed again (amortised over at least as many appended entries)."""
+
+    def __init__(self, offsets: np.ndarray, entries: np.ndarray):
+        self.buf = np.ascontiguousarray(entries, dtype=np.int64)
+        self.starts = np.ascontiguousarray(offsets[:-1], dtype=np.int64).copy()
+        self.stops = np.ascontiguousarray(offsets[1:], dtype=np.int64).copy()
+        self.used = self.live = len(entries)
+
+    def replace(self, rows: np.ndarray, offsets: np.ndarray, entries: np.ndarray) -> None:
+        """Row rows[r]'s list becomes entries[offsets[r]:offsets[r+1]] (rows distinct)."""
+        old = int((self.stops[rows] - self.starts[rows]).sum())
+        end = self.used + len(entries)
+        if end > len(self.buf):
+            grown = np.empty(max(2 * len(self.buf), end, 16), np.int64)
+            grown[:self.used] = self.buf[:self.used]
+            self.buf = grown
+        self.buf[self.used:end] = entries
+        self.starts[rows] = self.used + offsets[:-1]
+        self.stops[rows] = self.used + offsets[1:]
+        self.used, self.live = end, self.live + len(entries) - old
+        if self.used > 2 * self.live + 4096:
+            self.buf, self.starts, self.stops = _compacted(self.buf, self.starts, self.stops)
+            self.used = self.live
+
+    def row(self, i: int) -> np.ndarray:
+        """Row i's list (a view)."""
+        return self.buf[self.starts[i]:self.stops[i]]
 
 
 def _sq_moved(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -144,13 +204,25 @@ class ForwardLists:
             else np.zeros(len(rows), np.int64)
         # wide enough to last some steps at the vertex's speed, narrow enough to keep lists short
         skin = np.clip(FORWARD_SKIN_STEPS * speed[rows], self.min_skin, self.max_skin)
+        # A row faster than the widest margin lasts gets no list (margin 0: searched again at its
+        # next step): far from a small target, as when a sphere first shrinks into a ball inside
+        # it, a list holds hundreds of points and is stale a step later.
+        fast = speed[rows] * FAST_STEPS > self.max_skin
+        skin[fast], level[fast] = 0.0, -1
         r = np.empty(len(rows))
         off, cand = np.zeros(len(rows) + 1, np.int64), np.zeros(0, np.int64)
         band_end = np.zeros((len(rows), len(_FORWARD_BANDS)), np.int64)
         for lv in np.unique(level):
             sub = np.flatnonzero(level == lv)
-            _, d2, o, c, ends = self.levels[lv].query_lists(q[sub], 1, 2 * skin[sub] * (1 + _SLACK), _FORWARD_BANDS,
-                                                            skin[sub])
+            if lv < 0:  # the nearest target alone, from the KD-tree
+                _, nearest = self.levels[0].tree.query(q[sub])
+                c = np.ascontiguousarray(nearest, dtype=np.int64)
+                o = np.arange(len(sub) + 1, dtype=np.int64)
+                d2 = _sq_moved(q[sub], self.targets[c])[:, None]
+                ends = np.ones((len(sub), len(_FORWARD_BANDS)), np.int64)
+            else:
+                _, d2, o, c, ends = self.levels[lv].query_lists(q[sub], 1, 2 * skin[sub] * (1 + _SLACK),
+                                                                _FORWARD_BANDS, skin[sub])
             r[sub] = np.sqrt(d2[:, 0])
             if len(sub) == len(rows):
                 off, cand = o, c
@@ -158,10 +230,10 @@ class ForwardLists:
                 off, cand = _merge_rows(off, cand, sub, o, c)
             band_end[sub] = ends
         if self.x0 is None:
-            self.x0, self.skin, self.r, self.offsets, self.cand, self.band_end = x.copy(), skin, r, off, cand, band_end
+            self.x0, self.skin, self.r, self.lists, self.band_end = x.copy(), skin, r, RowLists(off, cand), band_end
         else:
             self.x0[rows], self.skin[rows], self.r[rows], self.band_end[rows] = q, skin, r, band_end
-            self.offsets, self.cand = _merge_rows(self.offsets, self.cand, rows, off, cand)
+            self.lists.replace(rows, off, cand)
         self.rows_built += len(rows)
 
     def query(self, x: np.ndarray, speed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +255,8 @@ class ForwardLists:
         d2 = np.empty((len(x), 1))
         ok = np.empty(len(x), np.bool_)
         moved = np.sqrt(moved2)  # the targets are fixed: an entry is at most this much nearer than when listed
-        _scan(x, self.targets, self.offsets, self.cand, self.band_end, self.r, _FORWARD_BANDS, self.skin, moved,
+        lists = self.lists
+        _scan(x, self.targets, lists.starts, lists.stops, lists.buf, self.band_end, self.r, _FORWARD_BANDS, self.skin, moved,
               np.zeros(0, np.int64), 1, np.zeros(0, np.int64), np.full(len(x), np.inf), idx, d2, ok)
         self.last_d2 = d2[:, 0]
         return idx[:, 0], d2[:, 0]
@@ -211,10 +284,12 @@ class MovingLists:
     def _reset(self, x: np.ndarray, speed: np.ndarray) -> None:
         self.x0 = x.copy()
         self.s = min(max(SKIN_STEPS * float(np.quantile(speed, 0.98)) if len(speed) else 0.0, self.min_skin), self.max_skin)
-        _, d2, self.rev_off, self.rev_cand, self.rev_band_end = self._search(x, self.y, None)
+        _, d2, off, cand, self.rev_band_end = self._search(x, self.y, None)
+        self.rev_lists = RowLists(off, cand)
         self.rev_r = np.sqrt(d2[:, -1])
         if self.k:
-            _, d2, self.self_off, self.self_cand, self.self_band_end = self._search(x, x, np.arange(len(x)))
+            _, d2, off, cand, self.self_band_end = self._search(x, x, np.arange(len(x)))
+            self.self_lists = RowLists(off, cand)
             self.self_r = np.sqrt(d2[:, -1])
             self.self_at = x.copy()  # where each self row's list was built
         self.rev_moved_then = np.zeros(len(self.y))  # the farthest non-outlier from x0 when a row was built
@@ -258,12 +333,12 @@ class MovingLists:
             i, d2, off, cand, band_end = self._search(x, queries, None)
             self.rev_r[rows], self.rev_band_end[rows] = np.sqrt(d2[:, -1]), band_end
             self.rev_moved_then[rows] = self.moved_max
-            self.rev_off, self.rev_cand = _merge_rows(self.rev_off, self.rev_cand, rows, off, cand)
+            self.rev_lists.replace(rows, off, cand)
         else:
             i, d2, off, cand, band_end = self._search(x, queries, rows)
             self.self_r[rows], self.self_band_end[rows] = np.sqrt(d2[:, -1]), band_end
             self.self_at[rows], self.self_moved_then[rows] = queries, self.moved_max
-            self.self_off, self.self_cand = _merge_rows(self.self_off, self.self_cand, rows, off, cand)
+            self.self_lists.replace(rows, off, cand)
         self.rows_built += len(rows)
         return i, d2
 
@@ -277,7 +352,8 @@ class MovingLists:
         # distance from x0 then plus now), so one not in the list is beyond r + REVERSE_REACH s - slack.
         slack = self.rev_moved_then + self.moved_max
         bound2 = ((self.rev_r + REVERSE_REACH * self.s - slack) * (1 - _SLACK)) ** 2
-        _scan(self.y, x, self.rev_off, self.rev_cand, self.rev_band_end, self.rev_r, _REVERSE_BANDS, np.full(M, self.s),
+        lists = self.rev_lists
+        _scan(self.y, x, lists.starts, lists.stops, lists.buf, self.rev_band_end, self.rev_r, _REVERSE_BANDS, np.full(M, self.s),
               slack, self.outliers, 1, np.zeros(0, np.int64), bound2, idx, d2, ok)
         bad = np.flatnonzero(~ok)
         if len(bad):
@@ -293,7 +369,8 @@ class MovingLists:
         # as in `reverse`, plus the query's own motion since its list was built (at most 2 s)
         slack = np.sqrt(_sq_moved(x, self.self_at)) + self.self_moved_then + self.moved_max
         bound2 = ((self.self_r + SELF_REACH * self.s - slack) * (1 - _SLACK)) ** 2
-        _scan(x, x, self.self_off, self.self_cand, self.self_band_end, self.self_r, _SELF_BANDS, np.full(V, self.s),
+        lists = self.self_lists
+        _scan(x, x, lists.starts, lists.stops, lists.buf, self.self_band_end, self.self_r, _SELF_BANDS, np.full(V, self.s),
               slack, self.outliers, k, np.arange(V, dtype=np.int64), bound2, idx, d2, ok)
         ok[self.outliers] = False  # an outlier's own list was built where it no longer is
         bad = np.flatnonzero(~ok)
