@@ -6,6 +6,9 @@
 * mesh: mesh_shared.toml (5k-vertex sphere template, paper weights) on one shared mesh (spot),
   or on one synthetic blob when ../shared/data is absent.  The paper runs 2,000 steps; a
   measured prefix is extrapolated (the first steps, far from the target, are the slowest).
+* thin: mesh_shared_thin.toml's first run (retries off: a shape that misses a goal also runs its
+  second kernel) on the shared beast.obj, against the paper's kernel (mesh_shared_paper.toml) on
+  it in the same run: issue #14 asked the mesh DDK not to get slower than the paper's.
 * face: face_ict.toml (the neutral face, 6,706 vertices, toward jawOpen), the whole 500 steps
   through the ddk stage (store writes included); skipped when the shared faces are absent.
 * crossing test: the untangling's self-intersection test (`untangle_every`) on a 5k-vertex sphere
@@ -14,8 +17,9 @@
 * sampling: the reverse loop of `ddm-train sample` (noise, then one network step) for 40 steps
   with a tiny latent model, untrained: the cost does not depend on the weights.
 
-The path rows' ratio is the torch terms' seconds over the compiled path's; every other row's is
-1-thread seconds / 2-thread seconds (the baseline is the 1-thread run).
+The path rows' ratio is the torch terms' seconds over the compiled path's; the thin row's, the
+paper kernel's over the thin spec's (under 1: slower); every other row's is 1-thread seconds /
+2-thread seconds (the baseline is the 1-thread run).
 """
 
 from __future__ import annotations
@@ -115,26 +119,23 @@ def _face_path_row(tmp: Path) -> dict:
     return _path_row(spec, "shared jawOpen.obj", name, 100, 10.0)
 
 
-def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) -> dict:
-    """The whole run of one shape (no prefix: the far early steps cost more than the late ones),
-    the compiled CPU path (what `ddm-pipeline ddk` runs on a CPU) against the torch terms (the GPU
-    path) on the CPU, 1 thread; the kernel alone (no store writes)."""
+def _prepared_kernels(spec, steps: int):
+    """The spec (its full run's schedule, `steps` of it, one shape per batch) prepared on disk, and
+    its first shape's inputs: (spec, compiled kernel, torch kernel, points, normals, levels, the
+    levels' seconds). The compiled kernel is warmed up (on a fresh clone the first call compiles)."""
     import torch
     from rich.console import Console
 
     from pipeline.geometry.ddk import DeformationKernel
     from pipeline.stages.deform import _kernel, _rows, coarse_to_fine_targets, open_or_create_store
+    from pipeline.stages.template import read_template
 
-    steps = quick_steps if QUICK else spec.ddk.steps
-    full = spec.ddk.steps
-    # the full run's schedule (tau) even when QUICK measures a prefix
-    spec = spec.replace("ddk", steps=steps, relaxation_steps=spec.ddk.tau, batch_size=1,
+    # the full run's schedule (tau) even when a prefix is measured
+    spec = spec.replace("ddk", steps=steps, relaxation_steps=spec.ddk.tau, batch_size=1, retry_with=(), retry_seeds=0,
                         interval=spec.ddk.interval if steps % spec.ddk.interval == 0 else 1)
     _prepare(spec)
     group = open_or_create_store(spec, False, Console(quiet=True))
     compiled = _kernel(group, spec, torch.device("cpu"), 1)
-    from pipeline.stages.template import read_template
-
     basis = read_template(spec).basis if spec.template.basis else None  # the same shape basis (fitted on the CPU)
     plain = DeformationKernel(compiled.config, compiled.template, compiled.topology, compiled=False,
                               basis=None if basis is None else torch.tensor(basis))
@@ -142,12 +143,22 @@ def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) 
     t0 = time.perf_counter()
     levels = (coarse_to_fine_targets(spec, None, [0], [0], points.shape[1], torch.device("cpu"), points, normals)
               if spec.ddk.coarse_to_fine_levels else None)
-    level_s = time.perf_counter() - t0  # the target's flow levels, part of every shape's cost
-    seconds, chamfer, final = {}, {}, {}
+    level_s = time.perf_counter() - t0  # the target's levels, part of every shape's cost
     # untimed: loads (on a fresh clone, compiles) the numba kernels
     warm, state, prepared = compiled.template[None].clone(), {}, compiled.prepare(points, normals)  # level-free warm-up
     for j in range(3):
         warm = compiled.step(warm, prepared, j, [torch.Generator().manual_seed(0)], state)
+    return spec, compiled, plain, points, normals, levels, level_s
+
+
+def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) -> dict:
+    """The whole run of one shape (no prefix: the far early steps cost more than the late ones),
+    the compiled CPU path (what `ddm-pipeline ddk` runs on a CPU) against the torch terms (the GPU
+    path) on the CPU, 1 thread; the kernel alone (no store writes)."""
+    steps = quick_steps if QUICK else spec.ddk.steps
+    full = spec.ddk.steps
+    spec, compiled, plain, points, normals, levels, level_s = _prepared_kernels(spec, steps)
+    seconds, chamfer, final = {}, {}, {}
     for name, kernel in (("compiled", compiled), ("torch", plain)):
         t0 = time.perf_counter()
         result = kernel.run(points, normals, [0], levels=levels)
@@ -163,6 +174,40 @@ def _path_row(spec, source: str, title: str, quick_steps: int, target_s: float) 
                      f"target under {target_s:g} s per shape ({per_shape['compiled']:.1f} s); final chamfer "
                      f"{chamfer['compiled']:.3e} vs {chamfer['torch']:.3e}; final frames {apart:.2e} apart "
                      f"per vertex (mean), the motion {moved:.2e}")}
+
+
+def _compiled_seconds(spec, quick_steps: int) -> tuple[float, int]:
+    """Seconds per shape of the compiled CPU path's whole run of the spec's first shape (1 thread,
+    the kernel alone, retries off; under QUICK a prefix of quick_steps, extrapolated), and the
+    steps measured."""
+    steps = quick_steps if QUICK else spec.ddk.steps
+    full = spec.ddk.steps
+    spec, compiled, _, points, normals, levels, level_s = _prepared_kernels(spec, steps)
+    t0 = time.perf_counter()
+    compiled.run(points, normals, [0], levels=levels)
+    return (time.perf_counter() - t0 + level_s) * full / steps, steps
+
+
+def _thin_row(tmp: Path) -> dict:
+    """Issue #14: the thin-parts kernel's cost (its first run; a shape that misses a goal runs a
+    second kernel too) against the paper's mesh kernel on the same mesh, same process."""
+    from data_specs import SPECS_DIR, load_spec
+
+    name = "mesh DDK, mesh_shared_thin.toml (first run), s/shape vs the paper's kernel, 1 thread"
+    beast = SHARED / "meshes" / "beast.obj"
+    if not beast.exists():
+        return {"name": name, "note": f"skipped: shared meshes absent ({beast}; set DDM_SHARED_DATA)"}
+    seconds, measured = {}, {}
+    for spec_name in ("mesh_shared_paper", "mesh_shared_thin"):
+        spec = load_spec(SPECS_DIR / f"{spec_name}.toml").replace("experiment", output=str(tmp / spec_name))
+        spec = spec.replace("source", path=str(beast), split_fractions=(1.0, 0.0, 0.0))
+        seconds[spec_name], measured[spec_name] = _compiled_seconds(spec, 200)
+    paper, thin = seconds["mesh_shared_paper"], seconds["mesh_shared_thin"]
+    return {"name": name, "baseline": "mesh_shared_paper.toml (2000 steps), compiled path, same run",
+            "baseline_s": paper, "ours_s": thin, "ratio": paper / thin,
+            "note": (f"shared beast.obj; {measured['mesh_shared_thin']} of 4000 and {measured['mesh_shared_paper']} of "
+                     f"2000 steps measured{' (extrapolated)' if QUICK else ''}; the kernel alone; issue #14's "
+                     "reference: 115 s per shape for the paper's kernel on 2026-12-13 (before the compiled path)")}
 
 
 def _face_row(tmp: Path) -> dict:
@@ -241,6 +286,7 @@ def run() -> list[dict]:
         tmp = Path(d)
         rows.append(_mesh_path_row(tmp))
         rows.append(_mesh_row(tmp))
+        rows.append(_thin_row(tmp))
         rows.append(_face_path_row(tmp))
         rows.append(_face_row(tmp))
     rows.append(_crossings_row())

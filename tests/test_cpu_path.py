@@ -389,3 +389,27 @@ def test_edges_off_the_target_are_slackened_on_both_paths(mesh_case):
             touched[i] = touched[j] = True
     assert float((grads["torch"] - g_plain)[0, ~touched].abs().max()) <= 1e-6 * scale
     assert float((grads["torch"] - g_plain)[0, touched].abs().max()) > 1e-2 * scale
+
+
+def test_nearest_in_final_target_is_the_kdtree_answer(clouds):
+    """The final target's nearest samples that the density, unzip and transport steps ask for:
+    from lists kept in the run's state, the KD-tree's answer at every step of a drifting cloud
+    (and from the tree itself without that state)."""
+    from pipeline.geometry.ddk import _nearest_in_final
+
+    surface, _ = clouds
+    rng = np.random.default_rng(9)
+    tree = cKDTree(surface[:2000])
+    x = surface[2000:2500] * 1.2
+    state = {"final_nearest": {}}
+    for step in range(30):
+        x = x * 0.995 + rng.normal(0, 2e-3, x.shape)
+        distance, index = _nearest_in_final(state, 0, tree, x)
+        ref_distance, ref_index = tree.query(x)
+        np.testing.assert_allclose(distance, ref_distance, rtol=1e-14, atol=0)
+        assert (index == ref_index).all()
+    lists = state["final_nearest"][0][0]
+    assert lists.rows_built < 0.5 * 30 * len(x)  # the lists were kept, not rebuilt every step
+    distance, index = _nearest_in_final(None, 0, tree, x)
+    ref_distance, ref_index = tree.query(x)
+    assert (index == ref_index).all() and np.array_equal(distance, ref_distance)

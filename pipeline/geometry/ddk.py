@@ -757,9 +757,9 @@ class DeformationKernel:
         fields = _unzip_state(state, "unzip_step > 0")
         edges, faces = self.topology.edges.cpu().numpy(), self.topology.faces.cpu().numpy()
         moves = []
-        for xb, field in zip(x.detach().double().cpu().numpy(), fields):
+        for b, (xb, field) in enumerate(zip(x.detach().double().cpu().numpy(), fields)):
             _, _, _, spacing, toward = field
-            nearest, bridging = self._bridging(xb, edges, field)
+            nearest, bridging = self._bridging(xb, edges, field, state, b)
             moves.append(unzip_moves(xb, faces, edges, bridging, toward[nearest], self.config.unzip_step_at(j) * spacing))
         moves = np.stack(moves)
         moving = np.abs(moves).sum((0, 2)) > 0
@@ -775,15 +775,16 @@ class DeformationKernel:
         its final target and within WEB_RINGS edges of them (:func:`.unzip.web_vertices`), else 0.0: the vertices
         ``transport_hold_webs`` holds out of the transport's need."""
         edges = self.topology.edges.cpu().numpy()
-        return [web_vertices(self._bridging(xb, edges, field)[1], edges, len(xb)).astype(np.float64)
-                for xb, field in zip(xs, _unzip_state(state, "transport_hold_webs"))]
+        return [web_vertices(self._bridging(xb, edges, field, state, b)[1], edges, len(xb)).astype(np.float64)
+                for b, (xb, field) in enumerate(zip(xs, _unzip_state(state, "transport_hold_webs")))]
 
-    def _bridging(self, xb: np.ndarray, edges: np.ndarray, field: tuple) -> tuple[np.ndarray, np.ndarray]:
-        """One shape's vertices xb (V, 3) float64 against its unzip field (:meth:`unzip_fields`):
+    def _bridging(self, xb: np.ndarray, edges: np.ndarray, field: tuple, state: dict | None,
+                  b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Shape b's vertices xb (V, 3) float64 against its unzip field (:meth:`unzip_fields`):
         each vertex's nearest target sample (V,) and which edges (E, 2) bridge a gap of the target
         (E,) bool (:func:`.unzip.bridging_edges` at ``unzip_gap``)."""
         y, n, tree, spacing, _ = field
-        _, nearest = tree.query(xb)
+        _, nearest = _nearest_in_final(state, b, tree, xb)
         return nearest, bridging_edges(nearest, edges, y, n, tree, spacing, self.config.unzip_gap)
 
     def _transported(self, x: torch.Tensor, state: dict | None, j: int) -> torch.Tensor:
@@ -885,8 +886,8 @@ class DeformationKernel:
         xs = x.detach().double().cpu().numpy()
         reach = FEATURE_REACH * c.feature_size_cap
         out = []
-        for xb, (tree, size) in zip(xs, state["feature_sizes"]):
-            distance, nearest = tree.query(xb)
+        for b, (xb, (tree, size)) in enumerate(zip(xs, state["feature_sizes"])):
+            distance, nearest = _nearest_in_final(state, b, tree, xb)
             out.append(faded_off_target(density_factors(size[nearest], c.feature_size_cap, ratio), distance, reach))
         return np.stack(out)
 
@@ -927,7 +928,8 @@ class DeformationKernel:
         rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds]
                 if c.lambda_s > 0 and c.surface_quadrature == "random" else None)
         scope = {"feature_sizes": sizes, "surface_rngs": rngs,
-                 "unzip": self.unzip_fields(points, normals) if c.unzip_step > 0 else None}
+                 "unzip": self.unzip_fields(points, normals) if c.unzip_step > 0 else None,
+                 "final_nearest": {}}  # kept by every level's state: the final target does not change
         state: dict = dict(scope)
         row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
@@ -957,6 +959,28 @@ def _unzip_state(state: dict | None, needed_by: str) -> list[tuple]:
         raise ValueError(f"DDK: {needed_by} needs the targets' unzip fields; step through `run`, or pass "
                          "state={'unzip': kernel.unzip_fields(points, normals)}")
     return state["unzip"]
+
+
+def _nearest_in_final(state: dict | None, b: int, tree: cKDTree, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (V,) and index (V,) of the nearest final-target sample (the points of `tree`) to
+    each vertex of shape b's xb (V, 3) float64, as ``tree.query(xb)``. Within `run`
+    (state["final_nearest"]) from Verlet lists over the samples kept across its steps and levels
+    (exact; the relaxation's density, the unzipping and the transport ask it about nearby
+    positions every step), else from the tree."""
+    cache = None if state is None else state.get("final_nearest")
+    if cache is None:
+        return tree.query(xb)
+    entry = cache.get(b)
+    if entry is None:
+        y = np.ascontiguousarray(tree.data, dtype=np.float64)
+        spacing = median_spacing(y, tree)
+        grids = [UniformGrid(y, GRID_CELL * spacing * 4**level, tree) for level in range(GRID_LEVELS)]
+        entry = cache[b] = [ForwardLists(grids, MIN_SKIN * spacing, MAX_SKIN * spacing), xb]
+    lists, previous = entry
+    moved = xb - previous
+    index, d2 = lists.query(xb, np.sqrt(np.einsum("ij,ij->i", moved, moved)))
+    entry[1] = xb.copy()
+    return np.sqrt(d2), index
 
 
 def _samples_on_cpu(points: torch.Tensor, normals: torch.Tensor | None,
