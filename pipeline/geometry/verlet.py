@@ -26,6 +26,11 @@ snapshotted (``x0``, for the reference side):
   outlier's own self row, is searched afresh. When O grows past 1% of the vertices, ``x0`` is
   retaken and every list rebuilt.
 
+A forward row that moves faster than the widest margin lasts (the sphere's first shrink toward a
+target far inside it) keeps no list: its nearest comes from the KD-tree, again at its next step.
+Every row's list lives in one pooled buffer (`RowLists`): a rebuilt row's new list is appended,
+so a step that rebuilds a few rows costs theirs, not a rewrite of every row.
+
 A list is stored in bands of its build distances (`UniformGrid.within`), so a scan stops at the
 first band whose build radius, less the most any entry can have come nearer since, is beyond
 the k-th best found: most rows read only their first band.
