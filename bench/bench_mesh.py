@@ -145,11 +145,8 @@ def _prepared_kernels(spec, steps: int):
               if spec.ddk.coarse_to_fine_levels else None)
     level_s = time.perf_counter() - t0  # the target's levels, part of every shape's cost
     # untimed: loads (on a fresh clone, compiles) the numba kernels
-    warm, state, prepared = compiled.template[None].clone(), {}, compiled.prepare(points, normals)  # level-free warm-up
-    if spec.ddk.tangential_weights == "feature":
-        state["feature_sizes"] = compiled.feature_sizes(points, normals)
-    if spec.ddk.unzip_step > 0:
-        state["unzip"] = compiled.unzip_fields(points, normals)
+    warm, prepared = compiled.template[None].clone(), compiled.prepare(points, normals)  # level-free warm-up
+    state = compiled.run_scope(points, normals, [0])
     for j in range(3):
         warm = compiled.step(warm, prepared, j, [torch.Generator().manual_seed(0)], state)
     return spec, compiled, plain, points, normals, levels, level_s

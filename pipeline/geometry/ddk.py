@@ -512,9 +512,7 @@ class DeformationKernel:
             state["normals_np"] = targets.normals.double().numpy() if targets.normals is not None else None
             lists = []
             for y, tree in zip(ys, targets.index.trees):  # the targets' KD-trees, built by `prepare`
-                spacing = median_spacing(y, tree)
-                levels = [UniformGrid(y, GRID_CELL * spacing * 4**level, tree) for level in range(GRID_LEVELS)]
-                lists.append((ForwardLists(levels, MIN_SKIN * spacing, MAX_SKIN * spacing),
+                lists.append((_forward_lists(y, tree),
                               MovingLists(y, c.potential_k if c.lambda_p > 0 else 0, GRID_CELL * self._template_spacing,
                                           MIN_SKIN * self._template_spacing, MAX_SKIN / 4 * self._template_spacing)))
             state["lists"] = lists
@@ -891,6 +889,21 @@ class DeformationKernel:
             out.append(faded_off_target(density_factors(size[nearest], c.feature_size_cap, ratio), distance, reach))
         return np.stack(out)
 
+    def run_scope(self, points: torch.Tensor, normals: torch.Tensor | None, seeds: Sequence[int]) -> dict:
+        """What `run` keeps for the whole run of the final targets points (B, M, 3), normals
+        (B, M, 3) with these seeds, through every level: the state each level's steps start from
+        (a caller stepping by hand passes a copy of it as `step`'s state)."""
+        c = self.config
+        # "feature": the final targets' sizes steer the relaxation from the start, through every level
+        sizes = (self.feature_sizes(points, normals) if c.tangential_weights == "feature"
+                 and max(c.tangential_smoothing, c.tangential_smoothing_end) > 0 else None)
+        # lambda_s with random points: one generator per shape for them, kept across the levels
+        rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds]
+                if c.lambda_s > 0 and c.surface_quadrature == "random" else None)
+        return {"feature_sizes": sizes, "surface_rngs": rngs,
+                "unzip": self.unzip_fields(points, normals) if c.unzip_step > 0 else None,
+                "final_nearest": {}}  # the final targets' nearest samples: they hold at every level
+
     def run(
         self,
         points: torch.Tensor,
@@ -921,15 +934,7 @@ class DeformationKernel:
         generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
         x = self.template.unsqueeze(0).expand(points.shape[0], -1, -1).clone()
         kept = [x]
-        # "feature": the final targets' sizes steer the relaxation from the start, through every level
-        sizes = (self.feature_sizes(points, normals) if c.tangential_weights == "feature"
-                 and max(c.tangential_smoothing, c.tangential_smoothing_end) > 0 else None)
-        # lambda_s with random points: one generator per shape for them, kept across the levels
-        rngs = ([np.random.default_rng([SURFACE_SEED, int(seed)]) for seed in seeds]
-                if c.lambda_s > 0 and c.surface_quadrature == "random" else None)
-        scope = {"feature_sizes": sizes, "surface_rngs": rngs,
-                 "unzip": self.unzip_fields(points, normals) if c.unzip_step > 0 else None,
-                 "final_nearest": {}}  # kept by every level's state: the final target does not change
+        scope = self.run_scope(points, normals, seeds)
         state: dict = dict(scope)
         row = -1  # no row yet: level(j) is None or >= 0
         for j in range(c.steps):
@@ -961,6 +966,14 @@ def _unzip_state(state: dict | None, needed_by: str) -> list[tuple]:
     return state["unzip"]
 
 
+def _forward_lists(y: np.ndarray, tree: cKDTree) -> ForwardLists:
+    """Verlet lists for the nearest of the fixed samples y (M, 3) float64 (tree: a KD-tree over
+    them) to moving points: grids of GRID_CELL sample spacings and coarser, margins in spacings."""
+    spacing = median_spacing(y, tree)
+    grids = [UniformGrid(y, GRID_CELL * spacing * 4**level, tree) for level in range(GRID_LEVELS)]
+    return ForwardLists(grids, MIN_SKIN * spacing, MAX_SKIN * spacing)
+
+
 def _nearest_in_final(state: dict | None, b: int, tree: cKDTree, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance (V,) and index (V,) of the nearest final-target sample (the points of `tree`) to
     each vertex of shape b's xb (V, 3) float64, as ``tree.query(xb)``. Within `run`
@@ -972,10 +985,7 @@ def _nearest_in_final(state: dict | None, b: int, tree: cKDTree, xb: np.ndarray)
         return tree.query(xb)
     entry = cache.get(b)
     if entry is None:
-        y = np.ascontiguousarray(tree.data, dtype=np.float64)
-        spacing = median_spacing(y, tree)
-        grids = [UniformGrid(y, GRID_CELL * spacing * 4**level, tree) for level in range(GRID_LEVELS)]
-        entry = cache[b] = [ForwardLists(grids, MIN_SKIN * spacing, MAX_SKIN * spacing), xb]
+        entry = cache[b] = [_forward_lists(np.ascontiguousarray(tree.data, dtype=np.float64), tree), xb]
     lists, previous = entry
     moved = xb - previous
     index, d2 = lists.query(xb, np.sqrt(np.einsum("ij,ij->i", moved, moved)))
